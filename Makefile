@@ -1,0 +1,34 @@
+# The two commands the README documents: `make demo` and `make test`.
+# Both create the virtual environment themselves and are idempotent.
+PYTHON ?= python3
+VENV ?= .venv
+# The one place that says where torch comes from. On the project's machines
+# `torch==2.13.0` resolves to the CPU wheel on local disk; it must be installed before
+# the other dependencies or pip pulls a multi-GB CUDA build. With a GPU, override:
+#   make test TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu128"
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export HF_HUB_OFFLINE ?= 1
+export HF_DATASETS_OFFLINE ?= 1
+export TOKENIZERS_PARALLELISM ?= false
+
+.PHONY: install test demo bench clean
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q $(TORCH_SPEC)
+	$(BIN)/python -m pip install -q -e ".[dev,bench]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest -q
+
+demo: install
+	$(BIN)/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
+
+clean:
+	rm -rf $(VENV) runs

@@ -1,0 +1,185 @@
+"""Run directories: refuse to clobber, save the resolved config, log metrics, write atomically.
+
+Shared by `rlhf control` and every language-model stage. This is I/O plumbing, kept
+apart from the math modules (which import only torch).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from rl_core.config import UserError, to_dict
+
+CONFIG_FILE = "config.yaml"
+METRICS_FILE = "metrics.jsonl"
+SUMMARY_FILE = "summary.json"
+
+
+def holds_run(path: Path) -> bool:
+    """A directory holds a run when it has anything beyond a saved config."""
+    return path.is_dir() and any(p.name != CONFIG_FILE for p in path.iterdir())
+
+
+def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = False, resume: bool = False) -> Path:
+    """Create the output directory, refusing to mix runs.
+
+    - a directory that already holds a run is refused unless ``overwrite`` (delete it
+      first) or ``resume`` (continue it: its saved config must match ``cfg``);
+    - the resolved config is saved as ``config.yaml``.
+    Nothing is deleted or written before every check has passed.
+    """
+    out = Path(output_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"output_dir {out} exists and is not a directory")
+    if overwrite and resume:
+        raise UserError("--overwrite and --resume are mutually exclusive")
+    if holds_run(out):
+        if resume:
+            saved = out / CONFIG_FILE
+            if saved.is_file():
+                diff = config_diff(load_config_dict(saved), to_dict(cfg))
+                if diff:
+                    raise UserError(f"--resume: the config differs from the one saved in {saved}: "
+                                    + ", ".join(diff[:5]) + ("" if len(diff) <= 5 else f" (+{len(diff) - 5} more)"))
+        elif overwrite:
+            shutil.rmtree(out)
+        else:
+            raise UserError(f"output_dir {out} already holds a run; pass --resume to continue it "
+                            "or --overwrite to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / CONFIG_FILE)
+    return out
+
+
+def config_yaml(cfg: Any) -> str:
+    import yaml
+
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False)
+
+
+def save_config(cfg: Any, path: Path) -> None:
+    atomic_write_text(path, config_yaml(cfg))
+
+
+def load_config_dict(path: Path) -> dict[str, Any]:
+    import yaml
+
+    return yaml.safe_load(path.read_text()) or {}
+
+
+def config_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    """Keys whose values differ between two nested config dicts, as 'key: old -> new'."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
+    return out
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write via a temporary file in the same directory and rename, so a crash or a
+    full disk never leaves a half-written file in place of a good one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise UserError(f"could not write {path}: {e.strerror or e}") from None
+
+
+def write_json(path: Path, data: Any) -> None:
+    atomic_write_text(path, json.dumps(_jsonable(data), indent=2, sort_keys=False) + "\n")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None if math.isnan(x) else (1e308 if x > 0 else -1e308)
+    if hasattr(x, "item") and callable(x.item):
+        return _jsonable(x.item())
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+class MetricsLogger:
+    """Appends one JSON object per logged step to ``metrics.jsonl``; mirrors to
+    TensorBoard when it is installed and ``tensorboard=True``.
+
+    On resume, lines past ``truncate_after_step`` (written after the checkpoint being
+    resumed from, by the run that was killed) are dropped, so the file ends up equal to
+    an uninterrupted run's.
+    """
+
+    def __init__(self, output_dir: str | Path, *, tensorboard: bool = False, truncate_after_step: int | None = None,
+                 enabled: bool = True):
+        self.path = Path(output_dir) / METRICS_FILE
+        self.enabled = enabled
+        self._tb = None
+        if not enabled:
+            return
+        if truncate_after_step is not None and self.path.exists():
+            keep = [ln for ln in self.path.read_text().splitlines()
+                    if ln.strip() and _step_of(ln) is not None and _step_of(ln) <= truncate_after_step]
+            atomic_write_text(self.path, "".join(k + "\n" for k in keep))
+        elif truncate_after_step is None and self.path.exists():
+            self.path.unlink()
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self._tb = SummaryWriter(str(Path(output_dir) / "tensorboard"))
+            except Exception:  # tensorboard not installed: jsonl only
+                self._tb = None
+
+    def log(self, metrics: dict[str, Any], step: int) -> None:
+        if not self.enabled:
+            return
+        row = {"step": int(step), **{k: _jsonable(v) for k, v in metrics.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self._tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, (int, float)):
+                    self._tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _step_of(line: str) -> int | None:
+    try:
+        return int(json.loads(line).get("step"))
+    except (ValueError, TypeError, AttributeError):
+        return None
+
+
+def read_metrics(path: str | Path) -> list[dict[str, Any]]:
+    """All rows of a metrics.jsonl file (missing file: empty list)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / METRICS_FILE
+    if not p.exists():
+        return []
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()]
+
+
