@@ -1,0 +1,290 @@
+"""The PPO update: epochs x shuffled minibatches x micro-batches, generic over an ``evaluate`` callable.
+
+The same function trains a CartPole actor-critic, an RLHF policy with a value head, and the
+critic-free GRPO/RLOO/REINFORCE variants: it knows nothing of language models or environments,
+only of a dict of tensors and a callable that re-evaluates a minibatch under the current policy.
+
+Seed notes sec. 2.10 ("PPO with GAE", lines 8-13): for each of K epochs and each minibatch, compute
+``r = pi / pi_old``, the clipped surrogate, the value regression and the entropy bonus, then one
+gradient step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping
+from typing import Literal
+
+import torch
+
+from rl_core.losses import (
+    _ratio_stats,
+    entropy_loss,
+    policy_gradient_loss,
+    ppo_clip_loss,
+    ppo_kl_penalty_loss,
+    value_loss,
+)
+from rl_core.masked import explained_variance, masked_whiten
+
+__all__ = ["ppo_update"]
+
+LossKind = Literal["clip", "kl_penalty", "pg"]
+Evaluate = Callable[
+    [dict[str, torch.Tensor]],
+    tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None],
+]
+
+
+def _align(x: torch.Tensor | None, ref: torch.Tensor) -> torch.Tensor | None:
+    """Append trailing singleton dims so a per-sample ``[N]`` tensor broadcasts against ``[N, T]``."""
+    if x is None:
+        return None
+    while x.dim() < ref.dim():
+        x = x.unsqueeze(-1)
+    return x
+
+
+def _index(batch: Mapping[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    on_device: dict[torch.device, torch.Tensor] = {}
+    out = {}
+    for key, value in batch.items():
+        if value.device not in on_device:
+            on_device[value.device] = idx.to(value.device)
+        out[key] = value[on_device[value.device]]
+    return out
+
+
+def ppo_update(
+    evaluate: Evaluate,
+    batch: Mapping[str, torch.Tensor],
+    optimizer: torch.optim.Optimizer,
+    params: Iterable[torch.nn.Parameter],
+    *,
+    n_epochs: int,
+    minibatch_size: int,
+    clip_eps: float = 0.2,
+    vf_coef: float = 0.5,
+    ent_coef: float = 0.0,
+    max_grad_norm: float | None = 0.5,
+    value_clip_eps: float | None = None,
+    target_kl: float | None = None,
+    loss_kind: LossKind = "clip",
+    kl_coef: float = 0.0,
+    normalize_advantages: bool = False,
+    micro_batch_size: int | None = None,
+    lr: float | None = None,
+    generator: torch.Generator | None = None,
+    backward: Callable[[torch.Tensor], None] | None = None,
+    clip_grad_norm: Callable[[list[torch.nn.Parameter], float], torch.Tensor | float] | None = None,
+) -> dict[str, float]:
+    """Run ``n_epochs`` of minibatch gradient steps on a rollout batch; return mean diagnostics.
+
+    Args:
+        evaluate: ``evaluate(minibatch) -> (logprobs, entropy, values)``. ``minibatch`` is a dict
+            with every key of ``batch`` indexed to the minibatch's rows (raw: advantages are not
+            normalised there). ``logprobs`` must have ``old_logprobs``' shape; ``entropy`` and
+            ``values`` that shape too, or ``None`` (no entropy term / no critic, e.g. GRPO, RLOO).
+        batch: dict of tensors sharing dim 0 (N rows). Required ``"old_logprobs"`` (``[N]`` or
+            ``[N, T]``) and ``"advantages"`` (same, or ``[N]`` per-row for ``[N, T]`` logprobs);
+            optional ``"returns"`` (needed when ``evaluate`` returns values), ``"old_values"``
+            (needed for ``value_clip_eps``; with ``"returns"`` also gives ``explained_variance``),
+            ``"mask"`` (``[N]`` or ``[N, T]``, 1 on real steps). Other keys reach ``evaluate`` only.
+        optimizer: stepped once per minibatch; ``zero_grad`` is called before each minibatch.
+        params: the parameters whose global grad norm is clipped (and reported).
+        n_epochs, minibatch_size: passes over the batch, and rows per minibatch (the last minibatch
+            of an epoch may be smaller). Rows are shuffled each epoch with
+            ``torch.randperm(N, generator=generator)``.
+        clip_eps: PPO ratio clip (``loss_kind="clip"``); also defines ``clipfrac``.
+        vf_coef, ent_coef: total loss = policy + ``vf_coef`` * value + ``ent_coef`` * entropy_loss,
+            where entropy_loss = -mean entropy.
+        max_grad_norm: global L2 grad-norm clip before each step; ``None`` = no clipping (the norm is
+            still measured).
+        value_clip_eps: clip the value prediction around ``old_values`` (see ``value_loss``).
+        target_kl: early stop. When not ``None`` and a minibatch's ``approx_kl`` (k3 estimate of
+            KL(pi_old || pi), measured on that minibatch before its step) exceeds
+            ``1.5 * target_kl``, that minibatch's gradients are discarded and the whole update
+            stops, before the step (Stable-Baselines3's rule).
+        loss_kind: ``"clip"`` (:func:`ppo_clip_loss`), ``"kl_penalty"`` (:func:`ppo_kl_penalty_loss`
+            with ``kl_coef``) or ``"pg"`` (:func:`policy_gradient_loss`: REINFORCE/A2C, usually
+            ``n_epochs=1`` and ``minibatch_size=N``).
+        kl_coef: penalty coefficient for ``"kl_penalty"`` (adapt with ``ppo_penalty_coef_update``).
+        normalize_advantages: whiten advantages per minibatch (masked, over real elements).
+        micro_batch_size: split each minibatch into micro-batches of this many rows, backward each
+            (gradient accumulation) and step once. Each micro-batch's loss (a masked mean over its own
+            real elements) is scaled by its share of the minibatch's real elements, so the summed
+            gradient equals that of the whole minibatch. With DDP, pass a ``backward`` that skips
+            gradient sync on all but the last micro-batch if that matters to you.
+        lr: if given, set on every optimizer param group at the start (the caller anneals it).
+        generator: RNG for the shuffles.
+        backward: ``backward(loss)``; default ``loss.backward()`` (pass ``accelerator.backward``).
+        clip_grad_norm: ``clip_grad_norm(params, max_norm) -> total_norm``; default
+            ``torch.nn.utils.clip_grad_norm_`` (pass ``accelerator.clip_grad_norm_``).
+
+    Returns:
+        Means over the performed minibatches (those that took an optimizer step):
+        ``policy_loss``, ``approx_kl``, ``ratio``, ``loss`` (total), ``grad_norm`` (pre-clip);
+        ``clipfrac`` (only for ``loss_kind="clip"``); ``value_loss`` (only when ``evaluate``
+        returns values) and ``value_clipfrac`` (with ``value_clip_eps``); ``entropy`` (only when it
+        returns entropy). Plus ``explained_variance`` of ``old_values`` vs ``returns`` computed once
+        before any update (only if both are in ``batch``), ``n_minibatches`` (steps taken) and
+        ``early_stopped`` (0.0/1.0). If the very first minibatch triggers the early stop, the
+        means are that minibatch's diagnostics, with ``n_minibatches = 0`` and ``grad_norm = 0.0``.
+
+    Naive structure (what the code does, micro-batching aside)::
+
+        for epoch in range(n_epochs):
+            for idx in shuffled minibatches:
+                logprobs, entropy, values = evaluate(batch[idx])
+                loss = policy(logprobs, old_logprobs, A) + vf_coef * value(values, returns)
+                       - ent_coef * mean(entropy)
+                if target_kl is not None and approx_kl > 1.5 * target_kl: stop
+                loss.backward(); clip grads; optimizer.step()
+    """
+    # ---- 0. validate
+    if loss_kind not in ("clip", "kl_penalty", "pg"):
+        raise ValueError(f"loss_kind must be 'clip', 'kl_penalty' or 'pg', got {loss_kind!r}")
+    for key in ("old_logprobs", "advantages"):
+        if key not in batch:
+            raise KeyError(f"batch needs {key!r}; it has {sorted(batch)}")
+    if n_epochs < 1 or minibatch_size < 1:
+        raise ValueError("n_epochs and minibatch_size must be >= 1")
+    if micro_batch_size is not None and micro_batch_size < 1:
+        raise ValueError("micro_batch_size must be >= 1 or None")
+    n = batch["old_logprobs"].shape[0]
+    for key, value in batch.items():
+        if not isinstance(value, torch.Tensor) or value.dim() == 0 or value.shape[0] != n:
+            raise ValueError(f"batch[{key!r}] must be a tensor with dim 0 of size {n}")
+    if value_clip_eps is not None and "old_values" not in batch:
+        raise ValueError("value_clip_eps needs batch['old_values']")
+    params = list(params)
+    backward = backward if backward is not None else (lambda loss: loss.backward())
+    clip_grad_norm = clip_grad_norm if clip_grad_norm is not None else torch.nn.utils.clip_grad_norm_
+    max_norm = math.inf if max_grad_norm is None else float(max_grad_norm)
+    if lr is not None:
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+    # ---- 1. diagnostics of the rollout's critic, before any update
+    out: dict[str, float] = {}
+    if "old_values" in batch and "returns" in batch:
+        ev_mask = _align(batch.get("mask"), batch["returns"])
+        out["explained_variance"] = explained_variance(batch["old_values"], batch["returns"], ev_mask)
+
+    # ---- 2. epochs x minibatches x micro-batches
+    performed: list[dict[str, float]] = []
+    stopped: dict[str, float] | None = None
+    micro = micro_batch_size or minibatch_size
+    for _epoch in range(n_epochs):
+        perm = torch.randperm(n, generator=generator, device=generator.device if generator else "cpu")
+        for start in range(0, n, minibatch_size):
+            mb = _index(batch, perm[start : start + minibatch_size])
+            old_logprobs = mb["old_logprobs"]
+            mask = _align(mb.get("mask"), old_logprobs)
+            advantages = _align(mb["advantages"], old_logprobs)
+            if normalize_advantages:
+                advantages = masked_whiten(advantages, mask)
+            # Real elements per row; a micro-batch's loss weight is its share of the minibatch's.
+            if mask is None:
+                counts = torch.full((old_logprobs.shape[0],), old_logprobs[0].numel(), dtype=torch.float64)
+            else:
+                keep = torch.broadcast_to(mask != 0, old_logprobs.shape)
+                counts = keep.reshape(keep.shape[0], -1).sum(dim=1).to(torch.float64).cpu()
+            total_count = max(float(counts.sum()), 1.0)
+
+            optimizer.zero_grad(set_to_none=True)
+            acc: dict[str, float] = {}
+            for m0 in range(0, old_logprobs.shape[0], micro):
+                sl = slice(m0, m0 + micro)
+                weight = float(counts[sl].sum()) / total_count
+                stats = _micro_step(
+                    evaluate,
+                    {k: v[sl] for k, v in mb.items()},
+                    advantages[sl],
+                    None if mask is None else mask[sl],
+                    weight,
+                    backward,
+                    loss_kind=loss_kind,
+                    clip_eps=clip_eps,
+                    kl_coef=kl_coef,
+                    vf_coef=vf_coef,
+                    ent_coef=ent_coef,
+                    value_clip_eps=value_clip_eps,
+                )
+                for k, v in stats.items():
+                    acc[k] = acc.get(k, 0.0) + weight * v
+
+            # SB3's target-KL rule: stop before stepping on a minibatch that drifted too far.
+            if target_kl is not None and acc["approx_kl"] > 1.5 * target_kl:
+                optimizer.zero_grad(set_to_none=True)
+                stopped = acc
+                break
+            grad_norm = clip_grad_norm(params, max_norm)
+            optimizer.step()
+            acc["grad_norm"] = float("nan") if grad_norm is None else float(grad_norm)
+            performed.append(acc)
+        if stopped is not None:
+            break
+
+    # ---- 3. means over performed minibatches
+    if performed:
+        for key in performed[0]:
+            out[key] = sum(s[key] for s in performed) / len(performed)
+    elif stopped is not None:
+        out.update(stopped)
+        out["grad_norm"] = 0.0
+    out["n_minibatches"] = float(len(performed))
+    out["early_stopped"] = 1.0 if stopped is not None else 0.0
+    return out
+
+
+def _micro_step(
+    evaluate: Evaluate,
+    micro: dict[str, torch.Tensor],
+    advantages: torch.Tensor,
+    mask: torch.Tensor | None,
+    weight: float,
+    backward: Callable[[torch.Tensor], None],
+    *,
+    loss_kind: str,
+    clip_eps: float,
+    kl_coef: float,
+    vf_coef: float,
+    ent_coef: float,
+    value_clip_eps: float | None,
+) -> dict[str, float]:
+    """Forward one micro-batch, backward ``weight * total_loss``, return its (unweighted) stats."""
+    old_logprobs = micro["old_logprobs"]
+    logprobs, entropy, values = evaluate(micro)
+    for name, x in (("logprobs", logprobs), ("entropy", entropy), ("values", values)):
+        if x is not None and x.shape != old_logprobs.shape:
+            raise ValueError(
+                f"evaluate returned {name} of shape {tuple(x.shape)}; expected old_logprobs' "
+                f"shape {tuple(old_logprobs.shape)}"
+            )
+
+    if loss_kind == "clip":
+        loss, stats = ppo_clip_loss(logprobs, old_logprobs, advantages, clip_eps, mask)
+    elif loss_kind == "kl_penalty":
+        loss, stats = ppo_kl_penalty_loss(logprobs, old_logprobs, advantages, kl_coef, mask)
+    else:
+        loss, stats = policy_gradient_loss(logprobs, advantages, mask)
+        stats.update(_ratio_stats(logprobs, old_logprobs, mask))
+
+    if values is not None:
+        if "returns" not in micro:
+            raise KeyError("evaluate returned values but batch has no 'returns'")
+        returns = _align(micro["returns"], values)
+        old_values = _align(micro.get("old_values"), values)
+        v_loss, v_stats = value_loss(values, returns, old_values, value_clip_eps, mask)
+        loss = loss + vf_coef * v_loss
+        stats.update(v_stats)
+    if entropy is not None:
+        e_loss, e_stats = entropy_loss(entropy, mask)
+        if ent_coef != 0.0:
+            loss = loss + ent_coef * e_loss
+        stats.update(e_stats)
+
+    stats["loss"] = float(loss.detach())
+    backward(loss * weight)
+    return stats
