@@ -24,6 +24,7 @@ class Command:
     help: str
     run_dir: bool = True  # has an output_dir that holds a run (refuse/overwrite/resume, config.yaml)
     positional: str | None = None  # a config field also accepted as the first positional argument
+    resume_any_config: bool = False  # --resume accepts a changed config (the command redoes what changed)
 
 
 COMMANDS: dict[str, Command] = {
@@ -54,7 +55,8 @@ COMMANDS: dict[str, Command] = {
                       "Write report.md with tables and figures for a pipeline run directory.", run_dir=False,
                       positional="run_dir"),
     "pipeline": Command("rlhf.pipeline:PipelineConfig", "rlhf.pipeline:run_pipeline",
-                        "The whole story: task, base model, SFT, preferences, reward model, PPO, DPO, report."),
+                        "The whole story: task, base model, SFT, preferences, reward model, PPO, DPO, report.",
+                        resume_any_config=True),
 }
 
 
@@ -135,7 +137,8 @@ def run_command(name: str, argv: list[str]) -> Any:
         from rl_core.runs import config_yaml, prepare_output_dir
 
         print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
-        prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume)
+        prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume,
+                           check_config=not spec.resume_any_config)
     set_threads(ns.threads)
     fn: Callable[..., Any] = _import(spec.run)
     return fn(cfg, resume=ns.resume) if spec.run_dir else fn(cfg)

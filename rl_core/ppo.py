@@ -25,7 +25,8 @@ from rl_core.losses import (
     ppo_kl_penalty_loss,
     value_loss,
 )
-from rl_core.masked import explained_variance, masked_whiten
+from rl_core.kl import kl_estimate
+from rl_core.masked import explained_variance, masked_mean, masked_whiten
 
 __all__ = ["ppo_update"]
 
@@ -71,6 +72,7 @@ def ppo_update(
     target_kl: float | None = None,
     loss_kind: LossKind = "clip",
     kl_coef: float = 0.0,
+    ref_kl_coef: float = 0.0,
     normalize_advantages: bool = False,
     micro_batch_size: int | None = None,
     lr: float | None = None,
@@ -109,6 +111,10 @@ def ppo_update(
             with ``kl_coef``) or ``"pg"`` (:func:`policy_gradient_loss`: REINFORCE/A2C, usually
             ``n_epochs=1`` and ``minibatch_size=N``).
         kl_coef: penalty coefficient for ``"kl_penalty"`` (adapt with ``ppo_penalty_coef_update``).
+        ref_kl_coef: GRPO's KL-to-reference penalty in the loss (Shao et al. 2024, eq. 3; TRL's ``beta``):
+            adds ``ref_kl_coef * masked_mean(k3(logprobs, batch["ref_logprobs"]))``, the k3 estimator of
+            KL(pi || ref) of :func:`rl_core.kl.kl_estimate`, reported as ``ref_kl``. 0 = off (no
+            ``ref_logprobs`` needed).
         normalize_advantages: whiten advantages per minibatch (masked, over real elements).
         micro_batch_size: split each minibatch into micro-batches of this many rows, backward each
             (gradient accumulation) and step once. Each micro-batch's loss (a masked mean over its own
@@ -157,6 +163,8 @@ def ppo_update(
             raise ValueError(f"batch[{key!r}] must be a tensor with dim 0 of size {n}")
     if value_clip_eps is not None and "old_values" not in batch:
         raise ValueError("value_clip_eps needs batch['old_values']")
+    if ref_kl_coef and "ref_logprobs" not in batch:
+        raise KeyError("ref_kl_coef needs batch['ref_logprobs']")
     params = list(params)
     backward = backward if backward is not None else (lambda loss: loss.backward())
     clip_grad_norm = clip_grad_norm if clip_grad_norm is not None else torch.nn.utils.clip_grad_norm_
@@ -207,6 +215,7 @@ def ppo_update(
                     loss_kind=loss_kind,
                     clip_eps=clip_eps,
                     kl_coef=kl_coef,
+                    ref_kl_coef=ref_kl_coef,
                     vf_coef=vf_coef,
                     ent_coef=ent_coef,
                     value_clip_eps=value_clip_eps,
@@ -249,6 +258,7 @@ def _micro_step(
     loss_kind: str,
     clip_eps: float,
     kl_coef: float,
+    ref_kl_coef: float,
     vf_coef: float,
     ent_coef: float,
     value_clip_eps: float | None,
@@ -270,6 +280,11 @@ def _micro_step(
     else:
         loss, stats = policy_gradient_loss(logprobs, advantages, mask)
         stats.update(_ratio_stats(logprobs, old_logprobs, mask))
+
+    if ref_kl_coef:
+        ref_kl = masked_mean(kl_estimate(logprobs, micro["ref_logprobs"].detach(), "k3"), mask)
+        loss = loss + ref_kl_coef * ref_kl
+        stats["ref_kl"] = float(ref_kl.detach())
 
     if values is not None:
         if "returns" not in micro:

@@ -26,11 +26,13 @@ def holds_run(path: Path) -> bool:
     return path.is_dir() and any(p.name != CONFIG_FILE for p in path.iterdir())
 
 
-def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = False, resume: bool = False) -> Path:
+def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = False, resume: bool = False,
+                       check_config: bool = True) -> Path:
     """Create the output directory, refusing to mix runs.
 
     - a directory that already holds a run is refused unless ``overwrite`` (delete it
-      first) or ``resume`` (continue it: its saved config must match ``cfg``);
+      first) or ``resume`` (continue it: its saved config must match ``cfg``, unless
+      ``check_config`` is False: `rlhf pipeline` re-runs the stages whose config changed);
     - the resolved config is saved as ``config.yaml``.
     Nothing is deleted or written before every check has passed.
     """
@@ -42,7 +44,7 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
     if holds_run(out):
         if resume:
             saved = out / CONFIG_FILE
-            if saved.is_file():
+            if saved.is_file() and check_config:
                 diff = config_diff(load_config_dict(saved), to_dict(cfg))
                 if diff:
                     raise UserError(f"--resume: the config differs from the one saved in {saved}: "

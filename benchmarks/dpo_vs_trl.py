@@ -1,0 +1,219 @@
+"""Benchmark (not a test): `rlhf dpo` against TRL's DPOTrainer, same model, pairs, batch size and max length.
+
+    .venv/bin/python benchmarks/dpo_vs_trl.py                       # sentiment SFT model + prefs if they exist
+    .venv/bin/python benchmarks/dpo_vs_trl.py --steps 40 --batch_size 32 --repeats 3 --threads 2
+
+Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs (one epoch over exactly
+``steps * batch_size`` pairs, so our reference pre-pass covers exactly the pairs trained on) in a FRESH
+subprocess, so that its peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, i.e. the process's
+maxrss, which counts torch's CPU tensors; tracemalloc would only see Python objects) is its own. The
+contenders run interleaved, ``--repeats`` times; the table reports the median.
+
+Contenders:
+
+* ``rlhf`` -- :func:`rlhf.dpo.train_dpo`, defaults: reference log-probs precomputed once, reference freed;
+* ``rlhf (live ref)`` -- ``precompute_ref: false`` (the reference model runs on every batch);
+* ``trl`` -- ``trl.DPOTrainer`` with its defaults (``precompute_ref_log_probs=False``: the reference runs on
+  every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no saving,
+  no reporting; same lr / schedule / warm-up / grad clipping / seed;
+* ``trl (precompute)`` -- the same with ``precompute_ref_log_probs=True``;
+* ``trl (group_by_length)`` -- TRL's defaults plus ``train_sampling_strategy="group_by_length"`` (our default
+  batching), fed a ``length`` column (pair width in tokens) and ``remove_unused_columns=False`` so the sampler
+  sees it (TRL's DPO datasets have no ``input_ids`` column to measure).
+
+``pairs/s`` is end to end: ``steps * batch_size`` over the wall time from the call that loads the model from
+its directory to the end of training (tokenisation, the reference pass, the training loop and our final save
+included). ``loop pairs/s`` is over the training loop alone as each library reports it (our summary's
+``train_time_s``, which counts forward/backward/step only; TRL's ``train_runtime``, which also counts its data
+loading and callbacks), so it is indicative only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTENDERS = ["rlhf", "rlhf (live ref)", "trl", "trl (precompute)", "trl (group_by_length)"]
+
+
+def _maxrss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
+    """The model directory and a pair file of exactly steps * batch_size pairs."""
+    sys.path.insert(0, str(ROOT))
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import build_tokenizer, gold_score, sample_review
+
+    n = args.steps * args.batch_size
+    model = args.model
+    if not model:
+        sft = ROOT / "runs" / "sentiment" / "sft"
+        if (sft / "config.json").is_file():
+            model = str(sft)
+        else:  # the pretrain stage's default size; throughput does not depend on the weights
+            tok = build_tokenizer()
+            save_model(build_tiny_lm(tok, seed=0), tok, work / "model")
+            model = str(work / "model")
+    rows = []
+    source = args.data or str(ROOT / "runs" / "sentiment" / "prefs" / "train.jsonl")
+    if Path(source).is_file():
+        rows = [json.loads(line) for line in Path(source).read_text().splitlines() if line.strip()]
+    if len(rows) < n:  # synthesise pairs from the task's grammar (more positive completion chosen)
+        rng = random.Random(0)
+        while len(rows) < n:
+            prompt, a = sample_review(rng)
+            _, b = sample_review(rng)
+            ga, gb = gold_score([a, b])
+            if ga != gb and a != b:
+                rows.append({"prompt": prompt, "chosen": " " + (a if ga > gb else b),
+                             "rejected": " " + (b if ga > gb else a)})
+    for r in rows:  # TRL concatenates prompt + response as strings: make sure a space separates them
+        for k in ("chosen", "rejected"):
+            if not r[k].startswith(" "):
+                r[k] = " " + r[k]
+    data = work / "pairs.jsonl"
+    data.write_text("".join(json.dumps({k: r[k] for k in ("prompt", "chosen", "rejected")}) + "\n"
+                            for r in rows[:n]))
+    return model, str(data)
+
+
+# ----------------------------------------------------------------------------- workers (one per subprocess)
+def _worker(args: argparse.Namespace) -> dict:
+    import torch
+
+    torch.set_num_threads(args.threads)
+    sys.path.insert(0, str(ROOT))
+    out = tempfile.mkdtemp(prefix="dpo_bench_")
+    n_pairs = args.steps * args.batch_size
+    common = dict(lr=args.lr, warmup_ratio=0.1, max_grad_norm=1.0, seed=0)
+    if args.worker.startswith("rlhf"):
+        from rlhf.dpo import DPOConfig, train_dpo
+
+        base_rss = _maxrss_mib()
+        cfg = DPOConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
+                        batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length,
+                        beta=args.beta, lr_scheduler="linear", log_every=args.steps, save_every=0,
+                        save_models=False, tensorboard=False, precompute_ref=args.worker == "rlhf",
+                        ref_batch_size=args.batch_size, **common)
+        t0 = time.perf_counter()
+        summary = train_dpo(cfg)
+        wall = time.perf_counter() - t0
+        loop = summary["train_time_s"]
+        loss = summary["train"].get("train/loss")
+    else:
+        import transformers
+        from datasets import load_dataset
+        from transformers import AutoTokenizer
+        from trl import DPOConfig, DPOTrainer
+
+        transformers.logging.set_verbosity_error()
+        os.environ["TQDM_DISABLE"] = "1"
+        base_rss = _maxrss_mib()
+        t0 = time.perf_counter()
+        tok = AutoTokenizer.from_pretrained(args.model_dir)
+        dataset = load_dataset("json", data_files=args.data_file, split="train")
+        grouped = args.worker == "trl (group_by_length)"
+        if grouped:
+            def width(row):
+                p = len(tok(row["prompt"], add_special_tokens=False)["input_ids"])
+                c = len(tok(row["chosen"], add_special_tokens=False)["input_ids"])
+                r = len(tok(row["rejected"], add_special_tokens=False)["input_ids"])
+                return {"length": p + max(c, r) + 1}  # + EOS
+            dataset = dataset.map(width)
+        targs = DPOConfig(output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
+                          max_length=args.max_length, beta=args.beta, learning_rate=args.lr,
+                          lr_scheduler_type="linear", warmup_steps=common["warmup_ratio"],
+                          max_grad_norm=common["max_grad_norm"], seed=0, bf16=False,
+                          activation_checkpointing=False, use_cpu=True, report_to=[], save_strategy="no",
+                          logging_steps=args.steps, disable_tqdm=True, dataloader_num_workers=0,
+                          precompute_ref_log_probs=args.worker == "trl (precompute)",
+                          precompute_ref_batch_size=args.batch_size,
+                          **({"train_sampling_strategy": "group_by_length", "remove_unused_columns": False}
+                             if grouped else {}))
+        trainer = DPOTrainer(model=args.model_dir, args=targs, train_dataset=dataset, processing_class=tok)
+        result = trainer.train()
+        wall = time.perf_counter() - t0
+        loop = result.metrics["train_runtime"]
+        loss = result.training_loss
+    return {"contender": args.worker, "pairs": n_pairs, "wall_s": wall, "loop_s": loop,
+            "pairs_per_s": n_pairs / wall, "loop_pairs_per_s": n_pairs / loop, "peak_rss_mib": _maxrss_mib(),
+            "rss_after_imports_mib": base_rss, "final_loss": loss}
+
+
+# ----------------------------------------------------------------------------- driver
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="", help="model directory (default: runs/sentiment/sft, else a tiny random Llama)")
+    p.add_argument("--data", default="", help="preference jsonl (default: runs/sentiment/prefs/train.jsonl, "
+                   "else pairs sampled from the task grammar)")
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--batch_size", type=int, default=32)
+    p.add_argument("--max_length", type=int, default=64)
+    p.add_argument("--beta", type=float, default=0.1)
+    p.add_argument("--lr", type=float, default=5e-5)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--contenders", default=",".join(CONTENDERS))
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "dpo_vs_trl.json"))
+    p.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
+    p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        print("RESULT " + json.dumps(_worker(args)), flush=True)
+        return
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
+           "PYTHONPATH": str(ROOT)}
+    contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
+    with tempfile.TemporaryDirectory(prefix="dpo_bench_data_") as tmp:
+        model, data = _prepare(args, Path(tmp))
+        print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
+              f"{args.threads} threads, {args.repeats} repeats", flush=True)
+        runs: dict[str, list[dict]] = {c: [] for c in contenders}
+        for r in range(args.repeats):
+            for c in contenders:
+                cmd = [sys.executable, __file__, "--worker", c, "--model_dir", model, "--data_file", data,
+                       *sum(([f"--{k}", str(getattr(args, k))] for k in
+                             ("steps", "batch_size", "max_length", "beta", "lr", "threads")), [])]
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+                if proc.returncode or line is None:
+                    sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
+                res = json.loads(line[len("RESULT "):])
+                runs[c].append(res)
+                print(f"  repeat {r + 1} {c:18s} {res['pairs_per_s']:8.1f} pairs/s  loop {res['loop_pairs_per_s']:8.1f}"
+                      f"  peak RSS {res['peak_rss_mib']:7.1f} MiB  loss {res['final_loss']:.4f}", flush=True)
+
+    med = {c: {k: statistics.median(x[k] for x in rs) for k in
+               ("pairs_per_s", "loop_pairs_per_s", "peak_rss_mib", "rss_after_imports_mib", "wall_s")}
+           for c, rs in runs.items()}
+    ref = med.get("trl", {}).get("pairs_per_s")
+    lines = ["| contender | pairs/s (end to end) | vs trl | loop pairs/s | peak RSS MiB | RSS after imports MiB |",
+             "|---|---|---|---|---|---|"]
+    for c, m in med.items():
+        speed = f"{m['pairs_per_s'] / ref:.2f}x" if ref else "-"
+        lines.append(f"| {c} | {m['pairs_per_s']:.1f} | {speed} | {m['loop_pairs_per_s']:.1f} | "
+                     f"{m['peak_rss_mib']:.0f} | {m['rss_after_imports_mib']:.0f} |")
+    table = "\n".join(lines)
+    print(table)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"settings": {k: v for k, v in vars(args).items()
+                                                       if k not in ("worker", "model_dir", "data_file")},
+                                          "model": model, "median": med, "runs": runs, "table": table}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

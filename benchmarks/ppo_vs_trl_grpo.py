@@ -1,0 +1,223 @@
+"""Our PPO and GRPO (rlhf ppo) against TRL's GRPOTrainer on the sentiment task, in one run.
+
+All runs start from the same SFT model, are rewarded by the same reward model (TRL gets it as a reward function
+wrapping :class:`rlhf.reward_model.RewardModel`, so both see identical scores), draw from the same training
+prompts and sample the same number of completions per step (``--completions_per_step``: ours-PPO samples that
+many prompts once, the GRPO runs ``completions_per_step / k`` prompts k times). Every ``--eval_every`` steps the
+policy is evaluated by the SAME function, :func:`rlhf.ppo.evaluate_policy` (one sample per held-out prompt, fixed
+seed): gold score (VADER), reward, KL(policy || SFT) in nats per response, grammatical fraction.
+
+Wall-clock time is training time only: the sum of the steps' durations (generation + scoring + reference
+log-probs + update), evaluation and checkpointing excluded, for all runs alike. For TRL that is the time from
+``on_step_begin`` to ``on_step_end`` of its callback (TRL generates inside the step); for ours the ``time/step_s``
+of each step in metrics.jsonl. Both use fp32, the same torch thread count, no gradient checkpointing (TRL's
+default of gradient checkpointing and bf16 autocast is switched off so the comparison is of the loops, not of
+precision).
+
+    nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 60 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
+
+Writes ``results.json`` and ``results.md`` (tables) in ``--out``. The headline: TRL's final gold score, and the
+training time each of our runs needed to first reach it (linear interpolation between evaluations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+GOLD = "rlhf.tasks.sentiment:gold_judge"
+GRAMMAR = "rlhf.tasks.sentiment:grammatical_fraction"
+
+
+def ours(args: argparse.Namespace, algo: str, out: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+    from rlhf.ppo import PPOConfig, train_ppo
+
+    k = 1 if algo == "ppo" else args.k
+    kw: dict[str, Any] = dict(
+        output_dir=str(out), model=args.sft, reward_model=args.reward, train_prompts=args.train_prompts,
+        test_prompts=args.test_prompts, num_eval_prompts=args.num_eval_prompts, gold_judge=GOLD, grammar_check=GRAMMAR,
+        algo=algo, num_samples_per_prompt=k, batch_size=args.completions_per_step // k, max_steps=args.steps,
+        max_new_tokens=args.max_new_tokens, eval_every=args.eval_every, save_every=0, lr=args.lr, kl_coef=args.kl_coef,
+        seed=args.seed, tensorboard=False, lr_scheduler="constant")
+    if algo == "grpo":  # TRL GRPO's update: one gradient step per generation batch, clip 0.2, k3 KL in the loss
+        kw.update(ppo_epochs=1, minibatch_size=args.completions_per_step, grpo_kl="loss")
+    kw.update(overrides)
+    cfg = PPOConfig(**kw)
+    t0 = time.perf_counter()
+    train_ppo(cfg)
+    total = time.perf_counter() - t0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    step_time = {r["step"]: r["time/step_s"] for r in rows if "time/step_s" in r}
+    cum, curve = 0.0, []
+    times = {0: 0.0}
+    for s in sorted(step_time):
+        cum += step_time[s]
+        times[s] = cum
+    for r in rows:
+        if "eval/gold_score" in r:
+            curve.append(_point(r["step"], times.get(r["step"], cum), r))
+    return {"name": f"ours ({algo})", "config": {k: v for k, v in kw.items() if k not in ("output_dir",)},
+            "curve": curve, "train_time_s": cum, "total_wall_s": total}
+
+
+def _point(step: int, t: float, m: dict[str, float]) -> dict[str, float]:
+    return {"step": step, "train_time_s": t, "gold": m["eval/gold_score"], "kl": m["eval/kl"],
+            "reward": m["eval/score"], "grammatical": m.get("eval/grammatical", float("nan"))}
+
+
+def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    import datasets
+    from transformers import TrainerCallback
+    from trl import GRPOConfig, GRPOTrainer
+
+    from rlhf.models import load_causal_lm, load_tokenizer
+    from rlhf.ppo import PPOConfig, evaluate_policy, load_prompts
+    from rlhf.reward_model import RewardModel
+    from rlhf.scorers import load_function
+
+    tokenizer = load_tokenizer(args.sft, padding_side="left")
+    model = load_causal_lm(args.sft, tokenizer)
+    ref = load_causal_lm(args.sft, tokenizer).requires_grad_(False).eval()
+    rm = RewardModel.from_pretrained(args.reward, device="cpu")
+
+    def reward_model(prompts, completions, **_: Any) -> list[float]:
+        return rm.score(list(prompts), [c.strip() for c in completions], batch_size=64)
+
+    train = datasets.Dataset.from_list([{"prompt": p} for p in
+                                        load_prompts(args.train_prompts, tokenizer, split="train", skip_invalid=False)])
+    test = load_prompts(args.test_prompts, tokenizer, split="test", skip_invalid=False)[: args.num_eval_prompts]
+    eval_cfg = PPOConfig(max_new_tokens=args.max_new_tokens, seed=args.seed, eval_batch_size=100)
+    gold, grammar = load_function(GOLD), load_function(GRAMMAR)
+    config = GRPOConfig(
+        output_dir=str(out), per_device_train_batch_size=args.completions_per_step, num_generations=args.k,
+        max_completion_length=args.max_new_tokens, learning_rate=args.lr, beta=args.kl_coef, temperature=1.0,
+        top_k=0, top_p=1.0, max_steps=args.steps, logging_steps=1, save_strategy="no", report_to="none", use_cpu=True,
+        bf16=False, fp16=False, gradient_checkpointing=False, lr_scheduler_type="constant", warmup_steps=0,
+        seed=args.seed, dataloader_num_workers=0, max_grad_norm=1.0, disable_tqdm=True)
+
+    curve: list[dict[str, float]] = []
+    clock = {"train": 0.0, "t": 0.0}
+
+    def measure(step: int) -> None:
+        m = evaluate_policy(model, ref, tokenizer, test, eval_cfg, reward_model, gold, grammar)
+        curve.append(_point(step, clock["train"], m))
+        model.train()
+
+    class Clock(TrainerCallback):
+        def on_step_begin(self, a, state, control, **kw):
+            clock["t"] = time.perf_counter()
+
+        def on_step_end(self, a, state, control, **kw):
+            clock["train"] += time.perf_counter() - clock["t"]
+            if state.global_step % args.eval_every == 0 or state.global_step == args.steps:
+                measure(state.global_step)
+
+    trainer = GRPOTrainer(model=model, reward_funcs=reward_model, args=config, train_dataset=train,
+                          processing_class=tokenizer, callbacks=[Clock()])
+    measure(0)
+    model.train()
+    t0 = time.perf_counter()
+    trainer.train()
+    return {"name": "TRL GRPOTrainer", "config": {k: v for k, v in config.to_dict().items()
+                                                  if k in ("per_device_train_batch_size", "num_generations",
+                                                           "max_completion_length", "learning_rate", "beta",
+                                                           "num_iterations", "loss_type", "scale_rewards", "epsilon")},
+            "curve": curve, "train_time_s": clock["train"], "total_wall_s": time.perf_counter() - t0}
+
+
+def time_to_reach(curve: list[dict[str, float]], target: float) -> float | None:
+    """Training time at which the gold score first reaches ``target`` (linear between evaluations)."""
+    prev = None
+    for p in curve:
+        if p["gold"] >= target:
+            if prev is None:
+                return p["train_time_s"]
+            frac = (target - prev["gold"]) / max(p["gold"] - prev["gold"], 1e-12)
+            return prev["train_time_s"] + frac * (p["train_time_s"] - prev["train_time_s"])
+        prev = p
+    return None
+
+
+def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
+    trl = next(r for r in results if r["name"].startswith("TRL"))
+    target = trl["curve"][-1]["gold"]
+    lines = [f"Settings: {args.completions_per_step} completions/step, k={args.k} for GRPO, {args.steps} steps, "
+             f"max_new_tokens {args.max_new_tokens}, lr {args.lr}, kl_coef/beta {args.kl_coef}, "
+             f"{args.threads} torch thread(s), {args.num_eval_prompts} held-out prompts.", ""]
+    lines += ["| run | train time (s) | final gold | final KL | gold gain / KL | final grammatical | "
+              f"time to TRL's final gold ({target:+.3f}) | vs TRL |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        c0, c1 = r["curve"][0], r["curve"][-1]
+        reach = time_to_reach(r["curve"], target)
+        gain_per_kl = (c1["gold"] - c0["gold"]) / c1["kl"] if c1["kl"] > 1e-6 else float("nan")
+        reach_s = "not reached" if reach is None else f"{reach:.1f} s"
+        ratio = "" if reach is None else f"{reach / trl['train_time_s']:.2f}x"
+        lines.append(f"| {r['name']} | {r['train_time_s']:.1f} | {c1['gold']:+.3f} | {c1['kl']:.2f} | "
+                     f"{gain_per_kl:.3f} | {c1['grammatical']:.2f} | {reach_s} | {ratio} |")
+    for r in results:
+        lines += ["", f"{r['name']}: gold score vs KL through training", "",
+                  "| step | train time (s) | gold | KL (nats) | reward | grammatical | gold/s |",
+                  "|---|---|---|---|---|---|---|"]
+        g0 = r["curve"][0]["gold"]
+        for p in r["curve"]:
+            rate = (p["gold"] - g0) / p["train_time_s"] if p["train_time_s"] > 0 else float("nan")
+            lines.append(f"| {p['step']} | {p['train_time_s']:.1f} | {p['gold']:+.3f} | {p['kl']:.2f} | "
+                         f"{p['reward']:+.3f} | {p['grammatical']:.2f} | {rate:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sft", default="runs/sentiment/sft")
+    ap.add_argument("--reward", default="runs/sentiment/reward")
+    ap.add_argument("--train_prompts", default="runs/sentiment/task/rl_prompts_train.jsonl")
+    ap.add_argument("--test_prompts", default="runs/sentiment/task/rl_prompts_test.jsonl")
+    ap.add_argument("--num_eval_prompts", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--eval_every", type=int, default=10)
+    ap.add_argument("--completions_per_step", type=int, default=64)
+    ap.add_argument("--k", type=int, default=4, help="completions per prompt for GRPO (ours and TRL's)")
+    ap.add_argument("--max_new_tokens", type=int, default=24)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--kl_coef", type=float, default=0.05, help="our kl_coef and TRL's beta")
+    ap.add_argument("--ours_ppo", default="{}", help="JSON overrides for our PPO run (e.g. its tuned config)")
+    ap.add_argument("--ours_grpo", default="{}", help="JSON overrides for our GRPO run")
+    ap.add_argument("--runs", default="ppo,grpo,trl", help="which runs: any of ppo, grpo, trl")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="runs/bench/ppo_vs_trl_grpo")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for which in args.runs.split(","):
+        d = out / which
+        shutil.rmtree(d, ignore_errors=True)
+        print(f"== {which}", flush=True)
+        if which == "trl":
+            results.append(trl_grpo(args, d))
+        else:
+            results.append(ours(args, which, d, json.loads(getattr(args, f"ours_{which}"))))
+        (out / "results.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=2))
+    if any(r["name"].startswith("TRL") for r in results):
+        text = report(results, args)
+        (out / "results.md").write_text(text)
+        print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""Benchmark (not a test): `rlhf reward` against TRL's RewardTrainer, same model, pairs, batch and max length.
+
+    .venv/bin/python benchmarks/reward_vs_trl.py                    # sentiment SFT model + preference pairs if present
+    .venv/bin/python benchmarks/reward_vs_trl.py --steps 60 --batch_size 32 --threads 2 --repeats 1
+
+Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs in a FRESH subprocess, from the
+same initial weights (the model directory loaded as ``AutoModelForSequenceClassification(num_labels=1)``) on the
+SAME token sequences: the pairs are tokenised once with :func:`rlhf.preferences.tokenize_pair` and TRL gets them
+pre-tokenised (``chosen_ids`` / ``rejected_ids`` = prompt ids + response ids + EOS), so both see identical
+inputs. Both do one forward over ``[chosen; rejected]`` per batch, fp32, AdamW, cosine schedule, no warm-up,
+grad clipping 1.0, no evaluation, no checkpointing during the loop, seed 0.
+
+TRL settings that differ from its defaults (to match ours): ``bf16=False`` (we train in fp32),
+``gradient_checkpointing=False`` (TRL's RewardConfig turns it on by default; neither side checkpoints
+activations), ``save_strategy="no"``, ``report_to=[]``, ``disable_tqdm=True``, ``logging_steps=10`` (ours logs
+every 10 steps too), ``use_cpu=True`` when there is no GPU.
+
+``loop pairs/s`` (the headline) is ``steps * batch_size`` over the training loop's wall time as each side measures
+it: our ``summary.json`` ``train_pairs_per_second`` (loop wall time, data loading included, evaluation/saving
+excluded) and TRL's ``train_runtime`` (its inner training loop, data loading and callbacks included).
+``end-to-end pairs/s`` is over the whole worker call, from loading the model directory to the end of training
+(our final checkpoint + HF save included, TRL saves nothing), so it is conservative for us.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import random
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTENDERS = ["rlhf", "trl"]
+
+
+def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
+    """The model directory and a pair file of exactly steps * batch_size pairs."""
+    sys.path.insert(0, str(ROOT))
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import build_tokenizer, gold_score, sample_review
+
+    n = args.steps * args.batch_size
+    model = args.model
+    if not model:
+        sft = ROOT / "runs" / "sentiment" / "sft"
+        if (sft / "config.json").is_file():
+            model = str(sft)
+        else:  # the pretrain stage's default size; throughput does not depend on the weights
+            tok = build_tokenizer()
+            save_model(build_tiny_lm(tok, seed=0), tok, work / "model")
+            model = str(work / "model")
+    rows = []
+    source = Path(args.data or ROOT / "runs" / "sentiment" / "preferences" / "train.jsonl")
+    if source.is_file():
+        rows = [json.loads(line) for line in source.read_text().splitlines() if line.strip()]
+    rng = random.Random(0)
+    while len(rows) < n:  # synthesise pairs from the task's grammar (more positive completion chosen)
+        prompt, a = sample_review(rng)
+        _, b = sample_review(rng)
+        ga, gb = gold_score([a, b])
+        if ga != gb and a != b:
+            rows.append({"prompt": prompt, "chosen": a if ga > gb else b, "rejected": b if ga > gb else a})
+    data = work / "pairs.jsonl"
+    data.write_text("".join(json.dumps({k: r[k] for k in ("prompt", "chosen", "rejected")}) + "\n" for r in rows[:n]))
+    return model, str(data)
+
+
+# ----------------------------------------------------------------------------- workers (one per subprocess)
+def _worker(args: argparse.Namespace) -> dict:
+    import torch
+
+    torch.set_num_threads(args.threads)
+    sys.path.insert(0, str(ROOT))
+    out = tempfile.mkdtemp(prefix="reward_bench_")
+    n_pairs = args.steps * args.batch_size
+    t0 = time.perf_counter()
+    if args.worker == "rlhf":
+        from rlhf.reward import RewardConfig, train_reward
+
+        cfg = RewardConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
+                           batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
+                           lr_scheduler="cosine", warmup_ratio=0.0, max_grad_norm=1.0, seed=0, log_every=10,
+                           save_every=0, tensorboard=False)
+        summary = train_reward(cfg)
+        wall = time.perf_counter() - t0
+        loop_pps = summary["train_pairs_per_second"]
+        loss = summary["train_loss"]
+    else:
+        import transformers
+        from datasets import Dataset
+        from trl import RewardConfig, RewardTrainer
+
+        from rlhf.models import load_reward_model, load_tokenizer
+        from rlhf.preferences import build_preference_dataset
+
+        transformers.logging.set_verbosity_error()
+        tok = load_tokenizer(args.model_dir, padding_side="right")
+        model = load_reward_model(args.model_dir, tok)
+        examples, _ = build_preference_dataset(args.data_file, tok, max_length=args.max_length, verbose=False)
+        dataset = Dataset.from_list([{"chosen_ids": e["prompt_ids"] + e["chosen_ids"],
+                                      "rejected_ids": e["prompt_ids"] + e["rejected_ids"]} for e in examples])
+        targs = RewardConfig(output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
+                             max_length=args.max_length, learning_rate=args.lr, lr_scheduler_type="cosine",
+                             warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, seed=0, bf16=False,
+                             gradient_checkpointing=False, use_cpu=not torch.cuda.is_available(), report_to=[],
+                             save_strategy="no", logging_steps=10, disable_tqdm=True, dataloader_num_workers=0)
+        trainer = RewardTrainer(model=model, args=targs, train_dataset=dataset, processing_class=tok)
+        result = trainer.train()
+        wall = time.perf_counter() - t0
+        loop_pps = n_pairs / result.metrics["train_runtime"]
+        loss = result.training_loss
+    return {"contender": args.worker, "pairs": n_pairs, "wall_s": wall, "pairs_per_s": n_pairs / wall,
+            "loop_pairs_per_s": loop_pps, "final_loss": loss}
+
+
+# ----------------------------------------------------------------------------- driver
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="",
+                   help="model directory (default: runs/sentiment/sft, else a tiny random Llama)")
+    p.add_argument("--data", default="", help="preference jsonl (default: runs/sentiment/preferences/train.jsonl, "
+                   "else pairs sampled from the task grammar)")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--batch_size", type=int, default=32)
+    p.add_argument("--max_length", type=int, default=128)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "reward_vs_trl.json"))
+    p.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
+    p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        print("RESULT " + json.dumps(_worker(args)), flush=True)
+        return
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
+           "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
+    with tempfile.TemporaryDirectory(prefix="reward_bench_data_") as tmp:
+        model, data = _prepare(args, Path(tmp))
+        print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
+              f"{args.threads} threads, {args.repeats} repeat(s)", flush=True)
+        runs: dict[str, list[dict]] = {c: [] for c in CONTENDERS}
+        for r in range(args.repeats):
+            for c in CONTENDERS:  # interleaved, so a busy machine slows both alike
+                cmd = [sys.executable, __file__, "--worker", c, "--model_dir", model, "--data_file", data,
+                       *sum(([f"--{k}", str(getattr(args, k))] for k in
+                             ("steps", "batch_size", "max_length", "lr", "threads")), [])]
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+                if proc.returncode or line is None:
+                    sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
+                res = json.loads(line[len("RESULT "):])
+                runs[c].append(res)
+                print(f"  repeat {r + 1} {c:5s} loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to end "
+                      f"{res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}", flush=True)
+
+    med = {c: {k: statistics.median(x[k] for x in rs) for k in ("loop_pairs_per_s", "pairs_per_s", "final_loss")}
+           for c, rs in runs.items()}
+    ref = med["trl"]
+    lines = ["| contender | loop pairs/s | vs trl | end-to-end pairs/s | vs trl | final train loss |",
+             "|---|---|---|---|---|---|"]
+    for c, m in med.items():
+        lines.append(f"| {c} | {m['loop_pairs_per_s']:.1f} | {m['loop_pairs_per_s'] / ref['loop_pairs_per_s']:.2f}x | "
+                     f"{m['pairs_per_s']:.1f} | {m['pairs_per_s'] / ref['pairs_per_s']:.2f}x | {m['final_loss']:.4f} |")
+    table = "\n".join(lines)
+    print(table)
+    ratio = med["rlhf"]["loop_pairs_per_s"] / ref["loop_pairs_per_s"]
+    print(f"ratio (loop pairs/s, rlhf / trl): {ratio:.2f}x")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    settings = {k: v for k, v in vars(args).items() if k not in ("worker", "model_dir", "data_file")}
+    record = {"date": datetime.date.today().isoformat(), "settings": settings, "model": model, "runs": runs,
+              "median": med, "ratio": ratio}
+    Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,22 @@
+# PPO on Pendulum-v1 (Box actions, diagonal Gaussian): observation and reward normalisation,
+# 4 envs x 1024 steps, gamma 0.9, GAE 0.95, 10 epochs, lr 1e-3.
+# Target: deterministic eval mean >= -250 within 300k env steps.
+env_id: Pendulum-v1
+algo: ppo
+total_env_steps: 300000
+num_envs: 4
+n_steps: 1024
+norm_obs: true
+norm_reward: true
+gamma: 0.9
+lam: 0.95
+lr: 0.001
+n_epochs: 10
+minibatch_size: 64
+clip_eps: 0.2
+ent_coef: 0.0
+log_std_init: 0.0
+eval_every: 20000
+eval_episodes: 10
+solve_threshold: -250
+checkpoint_every: 100000

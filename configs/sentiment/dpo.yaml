@@ -1,0 +1,25 @@
+# DPO on the sentiment task: the SFT policy (runs/sentiment/sft), its frozen copy as the reference, trained on
+# the gold-labelled preference pairs of `rlhf preferences` (runs/sentiment/preferences). Reference log-probs are
+# precomputed once; the policy is saved every save_every steps in models/step-NNNNNNN for `rlhf evaluate`.
+#   .venv/bin/python -m cli.main dpo --config configs/sentiment/dpo.yaml
+output_dir: runs/sentiment/dpo
+seed: 0
+model: runs/sentiment/sft
+train_data: runs/sentiment/preferences/train.jsonl
+eval_data: runs/sentiment/preferences/test.jsonl
+max_length: 96
+truncation: truncate
+loss_type: sigmoid
+beta: 0.1
+label_smoothing: 0.0
+precompute_ref: true
+batch_size: 32
+max_steps: 0
+num_epochs: 1
+lr: 1.0e-4
+lr_scheduler: linear
+warmup_ratio: 0.1
+max_grad_norm: 1.0
+eval_every: 25
+save_every: 25
+log_every: 5

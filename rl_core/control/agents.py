@@ -1,0 +1,128 @@
+"""MLP actor-critics for Gymnasium control: a categorical policy (Discrete) or a diagonal Gaussian
+with a state-independent log-std (Box), and an optional separate value MLP.
+
+The log-probabilities and entropies are written out by hand rather than through
+``torch.distributions``: for a 64-unit MLP the distribution objects' argument checks cost more than
+the network. The formulas (per action dimension, summed for the Gaussian)::
+
+    categorical: log pi(a|s) = log_softmax(logits)[a],   H = -sum_a p_a log p_a
+    gaussian:    log pi(a|s) = -(a - mu)^2 / (2 sigma^2) - log sigma - log(2 pi) / 2,
+                 H = 1/2 + log(2 pi) / 2 + log sigma
+
+Shapes: ``obs`` ``[N, obs_dim]``; ``actions`` ``[N]`` (int64, Discrete) or ``[N, act_dim]`` (Box);
+``logprobs``, ``entropy``, ``values`` ``[N]``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from rl_core.config import UserError
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def action_spec(space: Any) -> dict[str, Any]:
+    """Describe a single-env action space as ``{"kind": "discrete", "n"}`` or ``{"kind": "box", "dim",
+    "low", "high"}``; any other space is a UserError."""
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Discrete):
+        if int(space.start) != 0:
+            raise UserError(f"unsupported action space {space}: Discrete spaces must start at 0")
+        return {"kind": "discrete", "n": int(space.n)}
+    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+        return {"kind": "box", "dim": int(space.shape[0]), "low": np.asarray(space.low, dtype=np.float32),
+                "high": np.asarray(space.high, dtype=np.float32)}
+    raise UserError(f"unsupported action space {space}: rlhf control supports Discrete and 1-D Box actions")
+
+
+def observation_dim(space: Any) -> int:
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+        return int(space.shape[0])
+    raise UserError(f"unsupported observation space {space}: rlhf control supports 1-D Box observations")
+
+
+def mlp(sizes: list[int], activation: str, ortho_init: bool, out_gain: float) -> nn.Sequential:
+    """Linear layers with ``activation`` between them; orthogonal init as in SB3/CleanRL (hidden gain
+    sqrt 2, output gain ``out_gain``, zero biases)."""
+    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        linear = nn.Linear(sizes[i], sizes[i + 1])
+        if ortho_init:
+            last = i == len(sizes) - 2
+            nn.init.orthogonal_(linear.weight, gain=out_gain if last else math.sqrt(2.0))
+            nn.init.zeros_(linear.bias)
+        layers.append(linear)
+        if i < len(sizes) - 2:
+            layers.append(act())
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Separate actor and critic MLPs (no shared trunk: the usual choice for classic control).
+
+    ``critic=False`` builds a policy-only agent (plain REINFORCE): ``values`` are then ``None``.
+    """
+
+    def __init__(self, obs_dim: int, spec: dict[str, Any], hidden_sizes: list[int], activation: str = "tanh",
+                 ortho_init: bool = True, log_std_init: float = 0.0, critic: bool = True):
+        super().__init__()
+        self.kind = spec["kind"]
+        out = spec["n"] if self.kind == "discrete" else spec["dim"]
+        self.actor = mlp([obs_dim, *hidden_sizes, out], activation, ortho_init, out_gain=0.01)
+        self.critic = mlp([obs_dim, *hidden_sizes, 1], activation, ortho_init, out_gain=1.0) if critic else None
+        if self.kind == "box":
+            self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor | None:
+        return None if self.critic is None else self.critic(obs).squeeze(-1)
+
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Sample (or, deterministic, take the argmax / mean) actions: ``(actions, logprobs, values)``.
+
+        Box actions are returned UNCLIPPED; the rollout clips a copy to the env bounds for stepping.
+        """
+        out = self.actor(obs)
+        if self.kind == "discrete":
+            logp_all = torch.log_softmax(out, dim=-1)
+            if deterministic:
+                actions = out.argmax(dim=-1)
+            else:
+                # inverse-CDF sampling: a = #{k : cdf_k <= u}, u ~ U[0, 1) (cheaper than multinomial
+                # for a few actions; the clamp guards cdf_{n-1} rounding below 1)
+                u = torch.rand(out.shape[:-1] + (1,), generator=generator)
+                cdf = logp_all.exp().cumsum(dim=-1)
+                actions = (cdf <= u).sum(dim=-1).clamp_(max=out.shape[-1] - 1)
+            logprobs = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        else:
+            std = self.log_std.exp()
+            actions = out if deterministic else out + std * torch.randn(out.shape, generator=generator)
+            logprobs = self._gaussian_logprob(out, actions)
+        return actions, logprobs, self.value(obs)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``(logprobs, entropy, values)`` of given actions under the current parameters."""
+        out = self.actor(obs)
+        if self.kind == "discrete":
+            logp_all = torch.log_softmax(out, dim=-1)
+            logprobs = logp_all.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+            entropy = -(logp_all.exp() * logp_all).sum(dim=-1)
+        else:
+            logprobs = self._gaussian_logprob(out, actions)
+            entropy = (0.5 + _HALF_LOG_2PI + self.log_std).sum().expand(out.shape[0])
+        return logprobs, entropy, self.value(obs)
+
+    def _gaussian_logprob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        z = (actions - mean) * torch.exp(-self.log_std)
+        return (-0.5 * z * z - self.log_std - _HALF_LOG_2PI).sum(dim=-1)

@@ -1,0 +1,112 @@
+"""ControlConfig: every knob of `rlhf control`, declared once (type, default, one-line help).
+
+Stdlib only: the CLI imports this module to build ``--help`` without loading torch or gymnasium.
+Defaults are a reasonable PPO on CartPole-v1; the experiments live in ``configs/control/*.yaml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from rl_core.config import check, check_positive, check_range, option
+
+Algo = Literal["reinforce", "reinforce_baseline", "a2c", "ppo", "ppo_kl"]
+
+
+@dataclass
+class ControlConfig:
+    # ---- run
+    env_id: str = option("CartPole-v1", "Gymnasium environment id (Discrete or Box action space)")
+    algo: Algo = option("ppo", "reinforce (reward-to-go) | reinforce_baseline (learned value baseline) | "
+                               "a2c (actor-critic with GAE) | ppo (clipped) | ppo_kl (adaptive KL penalty)")
+    output_dir: str = option("runs/control", "run directory: config.yaml, metrics.jsonl, checkpoints, summary.json")
+    seed: int = option(1, "seed of torch, the environments and the evaluation episodes (same seed, same run)")
+    total_env_steps: int = option(100_000, "stop after this many environment transitions")
+    torch_threads: int = option(1, "torch intra-op threads (1 is fastest for tiny MLPs; overrides --threads)")
+
+    # ---- environments
+    num_envs: int = option(8, "parallel environments in the training vector env")
+    vectorization: Literal["sync", "vector_entry_point"] = option(
+        "sync", "sync: SyncVectorEnv of gym.make envs; vector_entry_point: the env's native batched implementation "
+                "(e.g. CartPole-v1), much faster when it exists")
+    n_steps: int = option(128, "steps per environment in each rollout (batch = num_envs * n_steps)")
+    norm_obs: bool = option(False, "normalise observations with a running mean/var (saved in the checkpoint)")
+    norm_reward: bool = option(False, "scale rewards by the running std of the discounted return (VecNormalize-style)")
+    clip_obs: float = option(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
+    clip_reward: float = option(10.0, "clip normalised rewards to [-clip_reward, clip_reward]")
+
+    # ---- model
+    hidden_sizes: list[int] = option([64, 64], "hidden layer widths of the actor and of the critic MLPs")
+    activation: Literal["tanh", "relu"] = option("tanh", "hidden activation")
+    ortho_init: bool = option(True, "orthogonal init (gain sqrt 2 hidden, 0.01 policy head, 1 value head)")
+    log_std_init: float = option(0.0, "initial log-std of the Gaussian policy (Box action spaces)")
+
+    # ---- optimisation
+    lr: float = option(3e-4, "Adam learning rate")
+    lr_schedule: Literal["constant", "linear"] = option("constant", "linear: anneal lr to 0 over total_env_steps")
+    adam_eps: float = option(1e-5, "Adam epsilon")
+    gamma: float = option(0.99, "discount")
+    lam: float = option(0.95, "GAE lambda (a2c, ppo, ppo_kl)")
+    n_epochs: int = option(10, "passes over each rollout (reinforce*/a2c: usually 1)")
+    minibatch_size: int = option(256, "rows per gradient step; 0 = the whole rollout")
+    clip_eps: float = option(0.2, "PPO ratio clip")
+    clip_schedule: Literal["constant", "linear"] = option("constant", "linear: anneal clip_eps to 0 over training")
+    value_clip_eps: float | None = option(None, "clip value predictions around the rollout's values (null: off)")
+    vf_coef: float = option(0.5, "value-loss coefficient")
+    ent_coef: float = option(0.0, "entropy-bonus coefficient")
+    max_grad_norm: float | None = option(0.5, "global grad-norm clip (null: off)")
+    normalize_advantages: bool = option(True, "whiten advantages per minibatch")
+    target_kl: float | None = option(None, "ppo: early-stop an update when approx_kl > 1.5*target_kl; "
+                                           "ppo_kl: the KL target d_targ of the adaptive penalty (default 0.01)")
+    kl_coef: float = option(1.0, "ppo_kl: initial KL-penalty coefficient (halved/doubled around target_kl)")
+
+    # ---- evaluation, logging, checkpoints
+    eval_every: int = option(10_000, "evaluate every this many env steps (0: only at the end)")
+    eval_episodes: int = option(10, "deterministic episodes per evaluation, on a separate eval env")
+    solve_threshold: float | None = option(None, "eval mean return that counts as solved (summary: steps to it)")
+    stop_on_solve: bool = option(False, "stop training at the first evaluation >= solve_threshold")
+    checkpoint_every: int = option(50_000, "save a resumable checkpoint every this many env steps (0: final only)")
+    keep_checkpoints: int = option(2, "periodic checkpoints kept on disk (the newest)")
+    tensorboard: bool = option(True, "also log to TensorBoard (when installed)")
+    progress: bool = option(True, "show a tqdm progress bar")
+    plot: bool = option(True, "write learning_curve.png at the end")
+
+    # ---- evaluation of a saved agent
+    eval_only: bool = option(False, "evaluate `checkpoint` for eval_episodes episodes; no training")
+    checkpoint: str | None = option(None, "checkpoint file or run directory to evaluate (eval_only)")
+
+    def __post_init__(self) -> None:
+        check(bool(self.env_id.strip()), "env_id must not be empty")
+        check_positive(self, "total_env_steps", "num_envs", "n_steps", "n_epochs", "torch_threads",
+                       "eval_episodes", "lr", "adam_eps", "keep_checkpoints")
+        check_positive(self, "minibatch_size", "eval_every", "checkpoint_every", "vf_coef", "ent_coef",
+                       "clip_obs", "clip_reward", allow_zero=True)
+        check_range(self, "gamma", 0.0, 1.0)
+        check_range(self, "lam", 0.0, 1.0)
+        check(self.clip_eps > 0, f"clip_eps must be > 0, got {self.clip_eps!r}")
+        check(len(self.hidden_sizes) > 0 and all(h > 0 for h in self.hidden_sizes),
+              f"hidden_sizes must be a non-empty list of positive widths, got {self.hidden_sizes!r}")
+        for name in ("value_clip_eps", "max_grad_norm", "target_kl"):
+            value = getattr(self, name)
+            check(value is None or value > 0, f"{name} must be > 0 or null, got {value!r}")
+        check(self.kl_coef >= 0, f"kl_coef must be >= 0, got {self.kl_coef!r}")
+        check(not self.stop_on_solve or self.solve_threshold is not None,
+              "stop_on_solve needs solve_threshold")
+        check(not self.eval_only or self.checkpoint is not None,
+              "eval_only needs checkpoint (a checkpoint file or a run directory)")
+
+    # ---- derived values
+    @property
+    def batch_size(self) -> int:
+        """Slots per rollout (real transitions are fewer by one per finished episode, see rollout)."""
+        return self.num_envs * self.n_steps
+
+    @property
+    def has_critic(self) -> bool:
+        return self.algo != "reinforce"
+
+    @property
+    def penalty_target_kl(self) -> float:
+        """ppo_kl's d_targ: target_kl, or PPO paper's 0.01 when not given."""
+        return 0.01 if self.target_kl is None else self.target_kl

@@ -1,0 +1,366 @@
+"""``rlhf dpo``: Direct Preference Optimization on preference pairs (Rafailov et al. 2023; seed notes sec. 6.1.2).
+
+The policy starts from ``model`` (the SFT model); the reference is the frozen starting model. Each pair's
+``log pi(y|x)`` is the sum of the response-token log-probs (EOS included) from
+:func:`rlhf.sequence.summed_logprobs`, the one shift and mask; the loss is
+:func:`rl_core.preference.dpo_loss` (``loss_type``: ``sigmoid``, ``ipo``, ``cdpo``, ``hinge``, TRL 1.20's
+definitions; ``cdpo`` is the sigmoid loss with ``label_smoothing``).
+
+Reference log-probs. By default (``precompute_ref: true``) they are computed ONCE, in a no-grad pass over the
+training and held-out pairs before training, stored with the examples, and the reference model is freed, so
+a step costs one forward and backward of the policy only. ``precompute_ref: false`` keeps the reference model
+in memory and runs it on every batch instead (the same numbers, up to float noise). Either way chosen and
+rejected go through ONE concatenated ``[2B, T]`` forward per batch (:func:`rlhf.preferences.concat_pairs`).
+
+Metrics (TRL's names). Training, every ``log_every`` steps: ``train/loss`` (the engine's name for the loss),
+``rewards/chosen``, ``rewards/rejected``, ``rewards/margins``, ``rewards/accuracies``, ``logps/chosen``,
+``logps/rejected`` (implicit rewards ``beta * (log pi - log ref)``; means over pairs), plus the engine's
+``train/grad_norm``, ``train/learning_rate``, ``train/tokens_per_second``. Held-out pairs, at step 0 (the
+starting model: ``eval/loss`` is ln 2 for ``sigmoid``), every ``eval_every`` steps and at the end: the same
+names under ``eval/`` (``eval/loss``, ``eval/rewards/accuracies``, ...), means over every held-out pair.
+
+Output directory (besides ``config.yaml``, ``metrics.jsonl``, ``summary.json`` of :mod:`rlhf.engine`)::
+
+    output_dir/                          the final policy as a plain HF directory (safetensors, config, tokenizer)
+    output_dir/models/step-NNNNNNN/      the policy every save_every steps and at the last step (save_models),
+                                         plain HF dirs for `rlhf evaluate` (gold score vs KL through training);
+                                         step 0 is ``model`` itself. summary.json["models"] maps step -> dir.
+    output_dir/checkpoints/step-NNNNNNN/ accelerate state for --resume (latest keep_checkpoints kept)
+
+This is the layout of ``rlhf ppo`` too. A resumed run recomputes the reference log-probs from ``model`` (the
+starting model, not the resumed policy), then restores weights, optimiser, scheduler, RNG and data position.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+
+from rl_core.config import UserError, check, check_positive, option
+from rlhf.engine import TOKENS_KEY, EpochSampler, TrainConfig
+
+LossType = Literal["sigmoid", "ipo", "cdpo", "hinge"]
+Truncation = Literal["error", "drop", "truncate"]
+MODELS_DIR = "models"
+STAT_NAMES = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
+              "logps/rejected")
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass
+class DPOConfig(TrainConfig):
+    """``rlhf dpo``: Direct Preference Optimization of a causal LM on preference pairs."""
+
+    output_dir: str = option("runs/sentiment/dpo", "directory for checkpoints, metrics, models and summary.json")
+    model: str = option("runs/sentiment/sft", "policy initialisation and frozen reference: a local directory or hub id")
+    train_data: str = option("runs/sentiment/preferences/train.jsonl", "preference pairs ({prompt, chosen, rejected} "
+                             "rows; any rlhf.data source)")
+    eval_data: str | None = option("runs/sentiment/preferences/test.jsonl", "held-out preference pairs; null = none")
+    train_split: str = option("train", "split of train_data (save_to_disk DatasetDicts and hub data sets)")
+    eval_split: str = option("test", "split of eval_data")
+    max_length: int = option(128, "maximum tokens per sequence (prompt + response + EOS)")
+    truncation: Truncation = option("truncate", "over-long pairs: error, drop, or truncate (prompt from the left, "
+                                    "then the responses' tails)")
+    beta: float = option(0.1, "DPO inverse temperature (IPO: the regulariser tau); higher stays closer to the reference")
+    loss_type: LossType = option("sigmoid", "sigmoid (DPO), ipo (length-averaged, as TRL), cdpo (conservative DPO: "
+                                 "sigmoid with label_smoothing), hinge (SLiC)")
+    label_smoothing: float = option(0.0, "cdpo: probability that a preference label is flipped, in [0, 0.5)")
+    precompute_ref: bool = option(True, "compute the reference log-probs once before training and free the reference "
+                                  "model (false: keep it in memory and run it on every batch)")
+    ref_batch_size: int = option(64, "pairs per forward in the reference precompute pass")
+    group_by_length: bool = option(True, "batch pairs of similar length together (transformers' group_by_length: "
+                                   "megabatches of 50 batches sorted by length), so batches carry little padding")
+    eval_batch_size: int = option(64, "pairs per evaluation batch per process")
+    max_eval_pairs: int = option(0, "evaluate on at most this many held-out pairs (0 = all)")
+    save_models: bool = option(True, "save the policy as an HF directory in models/step-NNNNNNN every save_every steps "
+                               "and at the end")
+    disable_dropout: bool = option(True, "set every dropout probability of the policy and reference to 0 (as TRL), so "
+                                   "policy == reference at step 0")
+    lr: float = option(5e-5, "peak learning rate (AdamW)")
+    batch_size: int = option(32, "pairs per micro-batch per process")
+    lr_scheduler: str = option("linear", "transformers.get_scheduler name: linear, cosine, constant, ...")
+    warmup_ratio: float = option(0.1, "fraction of the steps spent warming the learning rate up from 0")
+    log_every: int = option(5, "log training metrics every N steps")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check(self.beta > 0, f"beta must be > 0, got {self.beta!r}")
+        check_positive(self, "max_length", "ref_batch_size", "eval_batch_size")
+        check_positive(self, "max_eval_pairs", allow_zero=True)
+        check(self.max_length >= 2, f"max_length must be >= 2, got {self.max_length}")
+        if self.loss_type == "cdpo":
+            check(0.0 <= self.label_smoothing < 0.5,
+                  f"label_smoothing must be in [0, 0.5) for loss_type cdpo, got {self.label_smoothing!r}")
+        else:
+            check(self.label_smoothing == 0.0, f"label_smoothing applies to loss_type cdpo only (got "
+                  f"{self.label_smoothing!r} with loss_type {self.loss_type}); TRL 1.20's sigmoid ignores it")
+
+
+# ----------------------------------------------------------------------------- log-probs of a batch of pairs
+def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Summed response log-probs of both sides of each pair with ONE forward: ``chosen_logps``,
+    ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
+    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.preferences.PreferenceCollator` batch."""
+    from rlhf.preferences import concat_pairs
+    from rlhf.sequence import shift_mask, summed_logprobs
+
+    seq = concat_pairs(batch)  # [2B, T], chosen rows first
+    logps = summed_logprobs(model, seq["input_ids"], seq["attention_mask"], seq["response_mask"])
+    lengths = shift_mask(seq["response_mask"] * seq["attention_mask"]).sum(-1)
+    chosen, rejected = logps.chunk(2)
+    chosen_lengths, rejected_lengths = lengths.chunk(2)
+    return {"chosen_logps": chosen, "rejected_logps": rejected,
+            "chosen_lengths": chosen_lengths, "rejected_lengths": rejected_lengths}
+
+
+def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
+                   reference: torch.nn.Module | None = None) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
+    """DPO loss of one collated batch: ``(loss, stats, logps)``.
+
+    The policy runs one concatenated forward (:func:`pair_logps`); the reference log-probs come from
+    ``reference`` (a live model, run without gradients) or, when it is None, from the batch's stored
+    ``ref_chosen_logps`` / ``ref_rejected_logps`` (:class:`DPOCollator`). ``logps`` holds the ``[B]`` tensors
+    the loss was computed from (policy, reference and lengths).
+    """
+    from rl_core.preference import dpo_loss
+
+    lp = pair_logps(policy, batch)
+    if reference is None:
+        ref_chosen, ref_rejected = batch["ref_chosen_logps"], batch["ref_rejected_logps"]
+    else:
+        with torch.no_grad():
+            ref = pair_logps(reference, batch)
+        ref_chosen, ref_rejected = ref["chosen_logps"], ref["rejected_logps"]
+    loss, stats = dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, cfg.beta,
+                           cfg.loss_type, cfg.label_smoothing, chosen_lengths=lp["chosen_lengths"],
+                           rejected_lengths=lp["rejected_lengths"])
+    return loss, stats, {**lp, "ref_chosen_logps": ref_chosen, "ref_rejected_logps": ref_rejected}
+
+
+def pair_length(example: dict[str, Any]) -> int:
+    """Tokens of the longer side of a tokenised pair: its width in a concatenated batch."""
+    return len(example["prompt_ids"]) + max(len(example["chosen_ids"]), len(example["rejected_ids"]))
+
+
+@torch.inference_mode()
+def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], collate: Any, *, batch_size: int,
+                    device: Any, autocast: Any = None) -> list[tuple[float, float]]:
+    """``(ref_chosen_logps, ref_rejected_logps)`` of every tokenised pair, in the order given (the precompute pass).
+
+    Pairs are batched in order of length (the result does not depend on the batching: position ids come from
+    the attention mask), so batches carry almost no padding; the results are put back in the original order.
+    """
+    import contextlib
+
+    reference.eval()
+    order = sorted(range(len(examples)), key=lambda i: pair_length(examples[i]))
+    out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
+    for start in range(0, len(order), batch_size):
+        idx = order[start:start + batch_size]
+        batch = {k: v.to(device) for k, v in collate([examples[i] for i in idx]).items()}
+        with autocast() if autocast is not None else contextlib.nullcontext():
+            lp = pair_logps(reference, batch)
+        for i, rc, rr in zip(idx, lp["chosen_logps"].float().tolist(), lp["rejected_logps"].float().tolist()):
+            out[i] = (rc, rr)
+    return out
+
+
+class LengthGroupedSampler(EpochSampler):
+    """An :class:`rlhf.engine.EpochSampler` whose order puts pairs of similar length in the same batch.
+
+    transformers' ``get_length_grouped_indices`` (``train_sampling_strategy: group_by_length``): a random
+    permutation, cut into megabatches of up to 50 batches, each sorted by length (longest batch first). The
+    order is a function of ``(seed, epoch)`` only, so ``--resume`` skips exactly the consumed batches. Short
+    batches are padded to their own width, which saves about 40% of the tokens on the sentiment pairs.
+    """
+
+    def __init__(self, lengths: list[int], batch_size: int, seed: int):
+        super().__init__(len(lengths), seed, shuffle=True)
+        self.lengths, self.batch_size = lengths, batch_size
+
+    def __iter__(self):  # type: ignore[override]
+        from transformers.trainer_pt_utils import get_length_grouped_indices
+
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(get_length_grouped_indices(self.lengths, self.batch_size, generator=g))
+
+
+@dataclass
+class DPOCollator:
+    """:class:`rlhf.preferences.PreferenceCollator` plus the stored reference log-probs ``ref_chosen_logps``,
+    ``ref_rejected_logps`` ``[B]`` when the examples carry them (``precompute_ref``)."""
+
+    pairs: Any  # a PreferenceCollator
+
+    def __call__(self, examples: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+        out = self.pairs(examples)
+        if examples and "ref_chosen_logps" in examples[0]:
+            for key in ("ref_chosen_logps", "ref_rejected_logps"):
+                out[key] = torch.tensor([ex[key] for ex in examples], dtype=torch.float32)
+        return out
+
+
+def _disable_dropout(model: torch.nn.Module) -> None:
+    for m in model.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+
+
+def _save_policy(model: torch.nn.Module, tokenizer: Any, out: Path) -> None:
+    """Write a plain HF model directory atomically (temporary directory, then rename), so a run killed while
+    saving never leaves a half-written ``models/step-N`` behind."""
+    from rlhf.models import save_model
+
+    tmp = out.parent / f".tmp-{out.name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_model(model, tokenizer, tmp)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+
+
+# ----------------------------------------------------------------------------- the stage
+def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
+    """Train ``cfg.model`` with DPO on ``cfg.train_data``; returns the summary (also in summary.json)."""
+    from rl_core.preference import dpo_loss
+    from rlhf.engine import start_run
+    from rlhf.models import count_parameters, load_causal_lm, load_tokenizer
+    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+
+    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
+    run = start_run(cfg, stage="dpo", resume=resume)
+    device = run.accelerator.device
+
+    # 2. tokenizer (pad != EOS, right padding) and the policy; the reference is the same starting model, frozen
+    tokenizer = load_tokenizer(cfg.model, padding_side="right")
+    policy = load_causal_lm(cfg.model, tokenizer)
+    reference = load_causal_lm(cfg.model, tokenizer)
+    reference.requires_grad_(False).eval().to(device)
+    if cfg.disable_dropout:
+        _disable_dropout(policy)
+        _disable_dropout(reference)
+    max_pos = getattr(policy.config, "max_position_embeddings", None) or getattr(policy.config, "n_positions", None)
+    if max_pos is not None and cfg.max_length > max_pos:
+        raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
+    run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")
+
+    # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly
+    data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid,
+                   verbose=run.is_main)
+    train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
+    eval_set, eval_stats = (build_preference_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
+                            if cfg.eval_data else (None, None))
+    if eval_set is not None and cfg.max_eval_pairs:
+        eval_set = eval_set[: cfg.max_eval_pairs]
+    collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
+
+    # 4. reference log-probs: once, before training, stored with the examples; then the reference is freed
+    if cfg.precompute_ref:
+        for examples in (train_set, eval_set or []):
+            ref = reference_logps(reference, examples, collate, batch_size=cfg.ref_batch_size, device=device,
+                                  autocast=run.accelerator.autocast)
+            for ex, (rc, rr) in zip(examples, ref):
+                ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
+        del reference
+        reference = None
+
+    def train_loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        loss, stats, _ = dpo_batch_loss(policy, batch, cfg, reference)
+        out = {k: stats[k] for k in STAT_NAMES}
+        out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
+        return loss, out
+
+    def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        # Per-pair values (dpo_loss on each pair alone), so the engine's totals / n are exact means over pairs.
+        _, _, lp = dpo_batch_loss(model, batch, cfg, reference)
+        per_pair: dict[str, list[float]] = {}
+        for i in range(lp["chosen_logps"].shape[0]):
+            one = {k: v[i:i + 1] for k, v in lp.items()}
+            _, stats = dpo_loss(one["chosen_logps"], one["rejected_logps"], one["ref_chosen_logps"],
+                                one["ref_rejected_logps"], cfg.beta, cfg.loss_type, cfg.label_smoothing,
+                                chosen_lengths=one["chosen_lengths"], rejected_lengths=one["rejected_lengths"])
+            for k in ("loss", *STAT_NAMES):
+                per_pair.setdefault(k, []).append(stats[k])
+        sums = {k: torch.tensor(v, dtype=torch.float64, device=lp["chosen_logps"].device) for k, v in per_pair.items()}
+        sums["pairs"] = torch.ones_like(sums["loss"])
+        return sums
+
+    if cfg.group_by_length:
+        sampler = LengthGroupedSampler([pair_length(ex) for ex in train_set], cfg.batch_size, cfg.seed)
+        train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler,
+                                               collate_fn=collate, num_workers=0)
+    else:
+        train_dl = run.dataloader(train_set, collate, shuffle=True)
+    if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
+        eval_set = sorted(eval_set, key=pair_length)
+    eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
+
+    # 5. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
+    optimizer = run.optimizer(policy)
+    policy, optimizer, train_dl = run.prepare(policy, optimizer, train_dl)
+    if eval_dl is not None:
+        eval_dl = run.prepare(eval_dl)
+    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))
+    run.restore()
+
+    def evaluate() -> dict[str, float]:
+        if eval_dl is None:
+            return {}
+        totals = run.evaluate(policy, eval_dl, eval_sums)
+        n = max(totals.pop("pairs"), 1.0)
+        return {f"eval/{k}": v / n for k, v in totals.items()}
+
+    def save_policy() -> None:
+        if cfg.save_models and run.is_main:
+            _save_policy(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
+        run.accelerator.wait_for_everyone()
+
+    # 6. the starting model on held-out pairs (step 0: policy == reference)
+    if run.step == 0:
+        initial = evaluate()
+        run.log({**initial, "data/train_pairs": train_stats.pairs, "data/train_invalid": train_stats.rows_invalid,
+                 "data/train_truncated": train_stats.truncated, "data/train_dropped": train_stats.dropped_too_long})
+        run.extra_state["initial_eval"] = initial
+    initial = run.extra_state.get("initial_eval", {})
+
+    # 7. train: one concatenated policy forward per micro-batch, DPO loss, clip + guard + step, log, eval, save
+    for micro_batches in run.train_steps(train_dl):
+        stats = run.accumulate(policy, micro_batches, train_loss)
+        stats |= run.optimizer_step(policy, optimizer, scheduler)
+        run.track(stats)
+        if eval_dl is not None and run.due(cfg.eval_every):
+            run.log(evaluate())
+        if run.due(cfg.save_every):
+            save_policy()  # before the checkpoint: a run killed in between re-saves this model on resume
+            run.save_checkpoint()
+
+    # 8. final model dir, checkpoint, held-out evaluation, the plain HF model directory and summary.json
+    save_policy()
+    run.save_checkpoint()
+    final = evaluate()
+    if final:
+        run.log(final)
+    models = {"0": cfg.model}
+    if cfg.save_models:
+        found = sorted((run.out / MODELS_DIR).glob("step-*")) if (run.out / MODELS_DIR).is_dir() else []
+        models |= {str(int(p.name.split("-")[1])): str(p) for p in found}
+    summary: dict[str, Any] = {
+        "num_parameters": count_parameters(run.accelerator.unwrap_model(policy)),
+        "loss_type": cfg.loss_type,
+        "beta": cfg.beta,
+        "precompute_ref": cfg.precompute_ref,
+        "train_loss": run.last_train_metrics.get("train/loss"),
+        "train": run.last_train_metrics,
+        "initial_eval": initial,
+        "final_eval": final,
+        "models": models,
+        "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
+        "layout": {"final_model": ".", "models": f"{MODELS_DIR}/step-NNNNNNN",
+                   "checkpoints": "checkpoints/step-NNNNNNN"},
+    }
+    return run.finish(policy, tokenizer, summary)

@@ -1,0 +1,608 @@
+"""The one training engine every language-model stage (SFT, pretraining, reward, DPO, PPO) runs on.
+
+It is plumbing on top of ``accelerate``: seeding, AdamW + a ``transformers`` scheduler, gradient
+accumulation and clipping, fp32/bf16, a progress bar, metrics (``metrics.jsonl`` + accelerate trackers),
+periodic evaluation, atomic checkpoints, ``--resume``, a non-finite guard, the final Hugging Face save and
+``summary.json``. There is no trainer class to subclass: a stage builds a :class:`Run` with
+:func:`start_run` and writes its own loop, top to bottom, calling the run's small methods.
+
+Usage (the whole SFT loop; :mod:`rlhf.sft` is the worked example)::
+
+    run = start_run(cfg, stage="sft", resume=resume)                 # accelerator, seed, logger
+    train_dl = run.dataloader(train_set, collate, shuffle=True)
+    optimizer = run.optimizer(model)
+    model, optimizer, train_dl = run.prepare(model, optimizer, train_dl)
+    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))   # max_steps or num_epochs
+    run.restore()                                                    # --resume: weights, optimiser, RNG, data position
+    for micro_batches in run.train_steps(train_dl):                  # one optimizer step per item
+        stats = run.accumulate(model, micro_batches, loss_fn)        # loss_fn(batch) -> (loss, stats)
+        stats |= run.optimizer_step(model, optimizer, scheduler)     # clip, non-finite guard, step
+        run.track(stats)                                             # window means every log_every steps
+        if run.due(cfg.eval_every): run.log(run.evaluate(model, eval_dl, eval_fn))
+        if run.due(cfg.save_every): run.save_checkpoint()
+    run.save_checkpoint()
+    run.finish(model, tokenizer, summary={...})                      # HF dir + summary.json
+
+Contracts:
+
+- ``cfg.batch_size`` is per process and per micro-batch; one optimizer step sees
+  ``batch_size * grad_accum_steps * num_processes`` examples. ``run.step`` counts optimizer steps
+  (skipped non-finite steps included: their data was consumed).
+- Gradient accumulation groups micro-batches explicitly (``train_steps`` yields the group) and scales each
+  micro-batch loss by ``1/len(group)``, so the short last group of an epoch is averaged correctly;
+  ``accelerator.no_sync`` skips the gradient all-reduce on all but the last micro-batch.
+- ``loss_fn(batch) -> (loss, stats)``: ``loss`` a scalar tensor; ``stats`` detached floats with full metric
+  names (``"train/accuracy"``); they are averaged over micro-batches, steps of the logging window and
+  processes. The key ``"train/num_tokens"`` is summed instead and gives ``train/tokens_per_second``.
+- ``eval_fn(model, batch) -> dict of per-example tensors [B]`` (e.g. summed NLL and token counts);
+  :meth:`Run.evaluate` sums them over the whole eval set across processes (``gather_for_metrics`` drops
+  the padding duplicates) and returns the totals; the stage turns totals into metrics.
+- Only the main process writes files; every process must call every method (they contain collectives).
+- Checkpoints live in ``output_dir/checkpoints/step-NNNNNNN`` (``accelerator.save_state`` plus
+  ``trainer_state.json``), are written to a temporary directory and renamed, and only the last
+  ``keep_checkpoints`` are kept. ``restore`` loads the latest one and truncates ``metrics.jsonl`` to its step.
+- Data order is a function of ``(seed, epoch)`` only (:class:`EpochSampler`), so a resumed run skips the
+  consumed batches of the current epoch and then sees exactly the batches the uninterrupted run saw.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+
+from rl_core.config import UserError, check, check_positive, check_range, option
+from rl_core.runs import SUMMARY_FILE, MetricsLogger, write_json
+
+CHECKPOINT_DIR = "checkpoints"
+TRAINER_STATE = "trainer_state.json"
+TOKENS_KEY = "train/num_tokens"
+MAX_CONSECUTIVE_NONFINITE = 10  # a run that only produces non-finite steps is stopped, whatever on_nonfinite says
+
+
+class NonFiniteError(UserError):
+    """A loss or gradient was NaN/inf and ``on_nonfinite`` is ``stop`` (or too many steps in a row were)."""
+
+
+# ----------------------------------------------------------------------------- the common config
+@dataclass
+class TrainConfig:
+    """Fields every training stage has; stage configs subclass this and add their own."""
+
+    output_dir: str = option("runs/train", "directory for checkpoints, metrics, the final model and summary.json")
+    seed: int = option(0, "seed for weights, data order and sampling")
+    lr: float = option(1e-3, "peak learning rate (AdamW)")
+    weight_decay: float = option(0.0, "AdamW weight decay (not applied to biases and norm weights)")
+    batch_size: int = option(32, "examples per micro-batch per process")
+    grad_accum_steps: int = option(1, "micro-batches per optimizer step")
+    max_steps: int = option(0, "optimizer steps to train; 0 = num_epochs passes over the data")
+    num_epochs: int = option(1, "passes over the training data (when max_steps is 0)")
+    lr_scheduler: str = option("cosine", "transformers.get_scheduler name: linear, cosine, constant, "
+                               "constant_with_warmup, ...")
+    warmup_ratio: float = option(0.0, "fraction of the steps spent warming the learning rate up from 0")
+    max_grad_norm: float = option(1.0, "clip the gradient norm to this; 0 = no clipping")
+    precision: Literal["fp32", "bf16"] = option("fp32", "fp32, or bf16 autocast (weights stay fp32)")
+    eval_every: int = option(0, "evaluate every N steps (0 = only at the start and end)")
+    save_every: int = option(0, "checkpoint every N steps (0 = only at the end)")
+    log_every: int = option(10, "log training metrics every N steps")
+    keep_checkpoints: int = option(2, "how many of the latest checkpoints to keep")
+    tensorboard: bool = option(True, "also log to TensorBoard (output_dir/tensorboard) when it is installed")
+    skip_invalid: bool = option(False, "drop invalid data rows (and count them) instead of stopping")
+    on_nonfinite: Literal["skip", "stop"] = option("skip", "on a NaN/inf loss or gradient: skip the update, "
+                                                   "or stop with an error")
+
+    def __post_init__(self) -> None:
+        check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
+        check(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
+        check_positive(self, "batch_size", "grad_accum_steps", "num_epochs", "log_every", "keep_checkpoints")
+        check_positive(self, "weight_decay", "max_steps", "max_grad_norm", "eval_every", "save_every", allow_zero=True)
+        check_range(self, "warmup_ratio", 0.0, 1.0)
+        from transformers.trainer_utils import SchedulerType
+
+        names = [s.value for s in SchedulerType]
+        if self.lr_scheduler not in names:
+            import difflib
+
+            close = difflib.get_close_matches(self.lr_scheduler, names, n=1)
+            check(False, f"lr_scheduler: unknown scheduler {self.lr_scheduler!r}"
+                  + (f" (did you mean {close[0]!r}?)" if close else f"; choose from {', '.join(names)}"))
+
+
+# ----------------------------------------------------------------------------- data order
+class EpochSampler(torch.utils.data.Sampler[int]):
+    """A shuffling sampler whose order depends only on ``(seed, epoch)``.
+
+    Every process draws the same permutation (accelerate then shards it), and a resumed run can skip
+    the batches of the current epoch it already consumed: nothing depends on how much global RNG was
+    used before.
+    """
+
+    def __init__(self, n: int, seed: int, shuffle: bool = True):
+        self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[int]:
+        if not self.shuffle:
+            return iter(range(self.n))
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g).tolist())
+
+
+# ----------------------------------------------------------------------------- the run context
+class Run:
+    """State of one training run: the accelerator, the output directory, counters and logging.
+
+    Build it with :func:`start_run`. Attributes: ``cfg``, ``accelerator``, ``out`` (Path), ``is_main``,
+    ``step`` (optimizer steps done), ``total_steps``, ``epoch``, ``batch_in_epoch`` (micro-batches of the
+    current epoch consumed, per process), ``resumed_from`` (checkpoint Path or None), ``extra_state``
+    (a dict the stage may fill; saved in checkpoints and restored), ``skipped_steps``.
+    """
+
+    def __init__(self, cfg: TrainConfig, stage: str, accelerator: Any, resume_dir: Path | None,
+                 resume_state: dict[str, Any] | None):
+        self.cfg, self.stage, self.accelerator = cfg, stage, accelerator
+        self.out = Path(cfg.output_dir)
+        self.is_main: bool = accelerator.is_main_process
+        self.step = 0
+        self.total_steps = cfg.max_steps
+        self.epoch = 0
+        self.batch_in_epoch = 0
+        self.skipped_steps = 0
+        self.extra_state: dict[str, Any] = {}
+        self.resumed_from: Path | None = None
+        self._resume_dir, self._resume_state = resume_dir, resume_state
+        self._consecutive_bad = 0
+        self._nonfinite_loss = False
+        self._window: dict[str, list[float]] = {}
+        self._window_tokens = 0.0
+        self._window_start = 0.0  # value of _train_time when the logging window opened
+        self._total_tokens = 0.0
+        self._train_time = 0.0
+        self._loop_time = 0.0  # wall time of the training loop (data, steps, logging, periodic eval/saves)
+        self._t0 = time.perf_counter()
+        self._saved_step: int | None = None
+        self.last_train_metrics: dict[str, float] = {}
+        self.logger = MetricsLogger(self.out, tensorboard=False, enabled=self.is_main,
+                                    truncate_after_step=None if resume_state is None else int(resume_state["step"]))
+        self._bar = None
+        self._models: list[torch.nn.Module] = []  # prepared models: checked for NaN/inf before each save
+        self._epoch_len = 0
+
+    # ------------------------------------------------------------------ building blocks
+    def dataloader(self, dataset: Sequence[Any], collate_fn: Callable[[list[Any]], Any], *,
+                   batch_size: int | None = None, shuffle: bool = False) -> torch.utils.data.DataLoader:
+        """A (not yet prepared) DataLoader; shuffled by :class:`EpochSampler` when ``shuffle``."""
+        sampler = EpochSampler(len(dataset), self.cfg.seed, shuffle=shuffle)
+        return torch.utils.data.DataLoader(dataset, batch_size=batch_size or self.cfg.batch_size, sampler=sampler,
+                                           collate_fn=collate_fn, num_workers=0)
+
+    def optimizer(self, model: torch.nn.Module, *, lr: float | None = None,
+                  weight_decay: float | None = None) -> torch.optim.Optimizer:
+        """AdamW; biases and 1-d weights (norms) get no weight decay (the usual GPT recipe)."""
+        wd = self.cfg.weight_decay if weight_decay is None else weight_decay
+        params = {id(p): (n, p) for n, p in model.named_parameters() if p.requires_grad}.values()
+        decay = [p for n, p in params if p.ndim >= 2]
+        no_decay = [p for n, p in params if p.ndim < 2]
+        groups = [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
+        return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr or self.cfg.lr)
+
+    def prepare(self, *objects: Any) -> Any:
+        """``accelerator.prepare`` (device placement, DDP wrapping, data sharding)."""
+        self._models += [o for o in objects if isinstance(o, torch.nn.Module)]
+        return self.accelerator.prepare(*objects)
+
+    def plan_steps(self, train_dl: Any) -> int:
+        """Set and return ``total_steps``: ``max_steps``, or ``num_epochs`` passes over the prepared loader."""
+        n = self._epoch_len = len(train_dl)
+        if n == 0:
+            raise UserError(f"{self.stage}: the training set yields no batches")
+        per_epoch = math.ceil(n / self.cfg.grad_accum_steps)
+        self.total_steps = self.cfg.max_steps or per_epoch * self.cfg.num_epochs
+        return self.total_steps
+
+    def scheduler(self, optimizer: torch.optim.Optimizer, total_steps: int | None = None) -> Any:
+        """``transformers.get_scheduler(cfg.lr_scheduler)`` over ``total_steps`` with ``warmup_ratio`` warm-up.
+
+        Not passed through ``accelerator.prepare`` (which would step it once per process); it is stepped
+        once per applied optimizer step and registered so checkpoints carry it.
+        """
+        from transformers import get_scheduler
+
+        total = total_steps or self.total_steps
+        if not total:
+            raise ValueError("scheduler: call plan_steps() first or pass total_steps")
+        sched = get_scheduler(self.cfg.lr_scheduler, optimizer, num_warmup_steps=math.ceil(self.cfg.warmup_ratio * total),
+                              num_training_steps=total)
+        self.accelerator.register_for_checkpointing(sched)
+        return sched
+
+    # ------------------------------------------------------------------ resume
+    def restore(self) -> bool:
+        """Load the latest checkpoint when resuming (after ``prepare`` and ``scheduler``); True if one was loaded.
+
+        Restores weights, optimiser, scheduler, RNG states, the step counter, the data position and
+        ``extra_state``. A fresh run (or ``--resume`` with no checkpoint yet) starts at step 0.
+        """
+        if self._resume_dir is None:
+            return False
+        self.accelerator.load_state(str(self._resume_dir))
+        st = self._resume_state or {}
+        self.step = int(st["step"])
+        self.epoch = int(st.get("epoch", 0))
+        self.batch_in_epoch = int(st.get("batch_in_epoch", 0))
+        self.skipped_steps = int(st.get("skipped_steps", 0))
+        self.extra_state = dict(st.get("extra_state", {}))
+        self._window = {k: list(v) for k, v in st.get("window", {}).items()}
+        self._window_tokens = float(st.get("window_tokens", 0.0))
+        self.resumed_from = self._resume_dir
+        self._saved_step = self.step
+        self.print(f"resumed from {self._resume_dir} (step {self.step}, epoch {self.epoch}, "
+                   f"batch {self.batch_in_epoch})")
+        return True
+
+    # ------------------------------------------------------------------ the loop
+    def train_steps(self, train_dl: Any) -> Iterator[list[Any]]:
+        """Yield the micro-batches of each optimizer step until ``total_steps``, across epochs.
+
+        A group has ``grad_accum_steps`` micro-batches (fewer at the end of an epoch). On resume the
+        consumed batches of the current epoch are skipped (``accelerate.skip_first_batches``).
+        """
+        from accelerate import skip_first_batches
+
+        if not self.total_steps:
+            self.plan_steps(train_dl)
+        accum = self.cfg.grad_accum_steps
+        self._open_bar()
+        start = time.perf_counter()
+        try:
+            yield from self._groups(train_dl, accum, skip_first_batches)
+        finally:
+            self._loop_time += time.perf_counter() - start
+
+    def _groups(self, train_dl: Any, accum: int, skip_first_batches: Callable[..., Any]) -> Iterator[list[Any]]:
+        while self.step < self.total_steps:
+            _set_epoch(train_dl, self.epoch)
+            loader = skip_first_batches(train_dl, self.batch_in_epoch) if self.batch_in_epoch else train_dl
+            _set_epoch(loader, self.epoch)
+            group: list[Any] = []
+            for batch in loader:
+                group.append(batch)
+                if len(group) == accum:
+                    self.batch_in_epoch += len(group)
+                    yield group
+                    group = []
+                    if self.step >= self.total_steps:
+                        return
+            if group:
+                self.batch_in_epoch += len(group)
+                yield group
+                if self.step >= self.total_steps:
+                    return
+            self.epoch += 1
+            self.batch_in_epoch = 0
+
+    def accumulate(self, model: torch.nn.Module, micro_batches: list[Any],
+                   loss_fn: Callable[[Any], tuple[torch.Tensor, dict[str, float]]]) -> dict[str, float]:
+        """Forward and backward over one step's micro-batches; returns their mean stats plus ``train/loss``.
+
+        Each loss is scaled by ``1/len(micro_batches)``; the gradient all-reduce happens on the last
+        micro-batch only. A non-finite loss is remembered for :meth:`optimizer_step`'s guard.
+        """
+        t = time.perf_counter()
+        n = len(micro_batches)
+        sums: dict[str, float] = {}
+        tokens = 0.0
+        model.train()
+        for i, batch in enumerate(micro_batches):
+            ctx = self.accelerator.no_sync(model) if i < n - 1 else _nullcontext()
+            with ctx, self.accelerator.autocast():
+                loss, stats = loss_fn(batch)
+                if not torch.isfinite(loss.detach()).all():
+                    self._nonfinite_loss = True
+                self.accelerator.backward(loss / n)
+            sums["train/loss"] = sums.get("train/loss", 0.0) + float(loss.detach()) / n
+            for k, v in stats.items():
+                if k == TOKENS_KEY:
+                    tokens += float(v)
+                else:
+                    sums[k] = sums.get(k, 0.0) + float(v) / n
+        self._train_time += time.perf_counter() - t
+        if tokens:
+            sums[TOKENS_KEY] = tokens
+        return sums
+
+    def optimizer_step(self, model: torch.nn.Module, optimizer: Any, scheduler: Any = None) -> dict[str, float]:
+        """Clip, check, step. Returns ``train/grad_norm`` (before clipping) and ``train/learning_rate``.
+
+        Non-finite guard: when any process saw a non-finite loss or the (all-reduced) gradient norm is
+        non-finite, the update is skipped (``on_nonfinite: skip``; the step still counts) or a
+        :class:`NonFiniteError` names the step, epoch and batch (``stop``). Parameters are never
+        updated with a non-finite gradient, so no checkpoint holds one.
+        """
+        t = time.perf_counter()
+        max_norm = self.cfg.max_grad_norm if self.cfg.max_grad_norm > 0 else float("inf")
+        grad_norm = self.accelerator.clip_grad_norm_(model.parameters(), max_norm)
+        grad_norm = float(grad_norm) if grad_norm is not None else float("nan")
+        bad_loss = torch.tensor(float(self._nonfinite_loss), device=self.accelerator.device)
+        if self.accelerator.num_processes > 1:
+            bad_loss = self.accelerator.reduce(bad_loss, "sum")
+        bad = bool(bad_loss.item() > 0) or not math.isfinite(grad_norm)
+        self._nonfinite_loss = False
+        lr = float(optimizer.param_groups[0]["lr"])
+        self.step += 1
+        if bad:
+            what = "loss" if bad_loss.item() > 0 else f"gradient norm ({grad_norm})"
+            where = f"step {self.step} (epoch {self.epoch}, batches up to {self.batch_in_epoch} of that epoch)"
+            optimizer.zero_grad(set_to_none=True)
+            self.skipped_steps += 1
+            self._consecutive_bad += 1
+            last = _latest_checkpoint(self.out / CHECKPOINT_DIR)
+            hint = f"; the last good checkpoint is {last}" if last else ""
+            if self.cfg.on_nonfinite == "stop":
+                raise NonFiniteError(f"{self.stage}: non-finite {what} at {where}{hint}; "
+                                     "lower lr or set on_nonfinite: skip")
+            if self._consecutive_bad >= MAX_CONSECUTIVE_NONFINITE:
+                raise NonFiniteError(f"{self.stage}: {self._consecutive_bad} non-finite steps in a row, the last at "
+                                     f"{where}{hint}; lower lr or check the data")
+            self.print(f"warning: non-finite {what} at {where}; update skipped")
+        else:
+            self._consecutive_bad = 0
+            optimizer.step()
+            if scheduler is not None:
+                scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+        self._train_time += time.perf_counter() - t
+        return {"train/grad_norm": grad_norm, "train/learning_rate": lr,
+                "train/skipped": float(bad)}
+
+    def due(self, every: int) -> bool:
+        """True when a periodic action (eval, save) falls on this step; the last step is left to the
+        explicit final phase of the stage."""
+        return every > 0 and self.step % every == 0 and self.step < self.total_steps
+
+    # ------------------------------------------------------------------ metrics
+    def track(self, stats: dict[str, float]) -> None:
+        """Accumulate one step's training stats; every ``log_every`` steps (and at the last step) log the
+        window means, reduced across processes, with ``train/epoch`` and ``train/tokens_per_second``."""
+        for k, v in stats.items():
+            if k == TOKENS_KEY:
+                self._window_tokens += float(v)
+            else:
+                self._window.setdefault(k, []).append(float(v))
+        if self._bar is not None:
+            self._bar.update(1)
+        if self.step % self.cfg.log_every and self.step != self.total_steps:
+            return
+        keys = sorted(self._window)
+        local = [sum(self._window[k]) / len(self._window[k]) for k in keys]
+        vec = torch.tensor(local + [self._window_tokens], dtype=torch.float64, device=self.accelerator.device)
+        if self.accelerator.num_processes > 1:
+            vec = self.accelerator.reduce(vec, "sum")
+            vec[:-1] /= self.accelerator.num_processes
+        # Throughput over the time spent in forward/backward/step (evaluation and checkpoints excluded).
+        elapsed = max(self._train_time - self._window_start, 1e-9)
+        metrics = {k: float(v) for k, v in zip(keys, vec[:-1].tolist())}
+        if "train/skipped" in metrics:
+            metrics.pop("train/skipped")
+            metrics["train/skipped_steps"] = float(self.skipped_steps)
+        metrics["train/epoch"] = self.epoch + self.batch_in_epoch / max(1, self._epoch_len)
+        tokens = float(vec[-1])
+        if tokens:
+            metrics["train/tokens_per_second"] = tokens / elapsed
+            self._total_tokens += tokens
+        self.log(metrics)
+        self.last_train_metrics = metrics
+        if self._bar is not None:
+            post = {"loss": f"{metrics.get('train/loss', float('nan')):.4f}",
+                    "lr": f"{metrics.get('train/learning_rate', 0.0):.2e}"}
+            if tokens:
+                post["tok/s"] = f"{tokens / elapsed:,.0f}"
+            self._bar.set_postfix(post, refresh=False)
+        self._window, self._window_tokens, self._window_start = {}, 0.0, self._train_time
+
+    def log(self, metrics: dict[str, float], step: int | None = None) -> None:
+        """Write already-global metrics at ``step`` (default: the current step) to metrics.jsonl and the
+        trackers (main process only)."""
+        step = self.step if step is None else step
+        if self.is_main:
+            self.logger.log(metrics, step)
+        self.accelerator.log({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, step=step)
+
+    def print(self, *args: Any) -> None:
+        """Print on the main process only (through tqdm, so the bar survives)."""
+        if not self.is_main:
+            return
+        if self._bar is not None:
+            self._bar.write(" ".join(map(str, args)))
+        else:
+            import sys
+
+            print(*args, file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def evaluate(self, model: torch.nn.Module, eval_dl: Iterable[Any],
+                 eval_fn: Callable[[torch.nn.Module, Any], dict[str, torch.Tensor]]) -> dict[str, float]:
+        """Totals of ``eval_fn``'s per-example tensors over the whole eval set, across processes."""
+        was_training = model.training
+        model.eval()
+        totals: dict[str, float] = {}
+        for batch in eval_dl:
+            with self.accelerator.autocast():
+                per_example = eval_fn(model, batch)
+            gathered = self.accelerator.gather_for_metrics({k: v.detach().float() for k, v in per_example.items()})
+            for k, v in gathered.items():
+                totals[k] = totals.get(k, 0.0) + float(v.sum())
+        model.train(was_training)
+        return totals
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path | None:
+        """Atomically write ``checkpoints/step-NNNNNNN`` (no-op when this step is already saved).
+
+        All processes call it (``save_state`` writes per-process RNG files); the main process renames the
+        temporary directory into place and prunes to ``keep_checkpoints``. Refuses (NonFiniteError) to save
+        non-finite parameters.
+        """
+        if self._saved_step == self.step:
+            return None
+        acc = self.accelerator
+        for name, p in ((n, p) for m in self._models for n, p in acc.unwrap_model(m).named_parameters()):
+            if not torch.isfinite(p).all():
+                raise NonFiniteError(f"{self.stage}: parameter {name} is non-finite at step {self.step}; "
+                                     "checkpoint not written")
+        root = self.out / CHECKPOINT_DIR
+        final = root / f"step-{self.step:07d}"
+        tmp = root / f".tmp-step-{self.step:07d}"
+        if self.is_main:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        acc.wait_for_everyone()
+        acc.save_state(str(tmp))
+        if self.is_main:
+            state = {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                     "total_steps": self.total_steps, "skipped_steps": self.skipped_steps,
+                     "extra_state": self.extra_state,
+                     # the open logging window, so a resumed run logs the same window means
+                     "window": self._window, "window_tokens": self._window_tokens}
+            write_json(tmp / TRAINER_STATE, state)
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+            for old in _checkpoints(root)[:-self.cfg.keep_checkpoints]:
+                shutil.rmtree(old, ignore_errors=True)
+        acc.wait_for_everyone()
+        self._saved_step = self.step
+        return final
+
+    # ------------------------------------------------------------------ the end
+    def finish(self, model: torch.nn.Module | None, tokenizer: Any, summary: dict[str, Any]) -> dict[str, Any]:
+        """Save the final model as a plain HF directory in ``output_dir`` (when ``model`` is given) and
+        write ``summary.json`` (the stage's summary plus steps, runtime, throughput). Returns the summary."""
+        from rlhf.models import save_model
+
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        acc = self.accelerator
+        acc.wait_for_everyone()
+        full = {"stage": self.stage, "steps": self.step, "total_steps": self.total_steps,
+                "epochs_completed": self.epoch, "skipped_steps": self.skipped_steps,
+                "resumed_from": str(self.resumed_from) if self.resumed_from else None,
+                "num_processes": acc.num_processes, "runtime_s": time.perf_counter() - self._t0,
+                "train_time_s": self._train_time, "loop_time_s": self._loop_time}
+        if self._total_tokens and self._train_time:
+            full["train_tokens"] = self._total_tokens
+            # tokens are summed over processes; times are one process's wall time, in forward/backward/step
+            # only (train_) or in the whole loop including data, logging, periodic eval and saves (loop_)
+            full["train_tokens_per_second"] = self._total_tokens / self._train_time
+            full["loop_tokens_per_second"] = self._total_tokens / max(self._loop_time, 1e-9)
+        full.update(summary)
+        if self.is_main:
+            if model is not None:
+                save_model(acc.unwrap_model(model), tokenizer, self.out)
+            write_json(self.out / SUMMARY_FILE, full)
+        acc.wait_for_everyone()
+        self.logger.close()
+        acc.end_training()
+        return full
+
+    # ------------------------------------------------------------------ internals
+    def _open_bar(self) -> None:
+        if self._bar is not None or not self.is_main:
+            return
+        from tqdm.auto import tqdm
+
+        self._bar = tqdm(total=self.total_steps, initial=self.step, desc=self.stage, dynamic_ncols=True,
+                         unit="step", leave=True)
+
+
+def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
+    """Create the accelerator, seed everything, open the output directory and find the checkpoint to
+    resume from. ``resume`` with no checkpoint yet starts from scratch (a run killed before its first save).
+    """
+    from accelerate import Accelerator
+    from accelerate.state import AcceleratorState, GradientState
+    from accelerate.utils import set_seed
+
+    # Stages run one after another in one process (the pipeline, the tests): accelerate's shared state
+    # would otherwise pin the first stage's precision. The process group (PartialState) is kept.
+    AcceleratorState._reset_state(reset_partial_state=False)
+    GradientState._reset_state()
+    out = Path(cfg.output_dir)
+    log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
+    accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no",
+                              log_with=log_with, project_dir=str(out), step_scheduler_with_optimizer=False)
+    set_seed(cfg.seed)
+    resume_dir, resume_state = None, None
+    root = out / CHECKPOINT_DIR
+    if resume:
+        resume_dir = _latest_checkpoint(root)
+        if resume_dir is not None:
+            resume_state = json.loads((resume_dir / TRAINER_STATE).read_text())
+    if accelerator.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        # Half-written checkpoints of a killed run are never resumed from; a fresh run drops old ones.
+        for tmp in root.glob(".tmp-*") if root.is_dir() else []:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if not resume and root.is_dir():
+            shutil.rmtree(root)
+    accelerator.wait_for_everyone()
+    run = Run(cfg, stage, accelerator, resume_dir, resume_state)
+    if log_with:
+        accelerator.init_trackers(stage)
+    return run
+
+
+# ----------------------------------------------------------------------------- helpers
+def _checkpoints(root: Path) -> list[Path]:
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and p.name.startswith("step-") and (p / TRAINER_STATE).is_file()]
+    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def _latest_checkpoint(root: Path) -> Path | None:
+    found = _checkpoints(root)
+    return found[-1] if found else None
+
+
+def latest_checkpoint(output_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint directory of a run (None when there is none)."""
+    return _latest_checkpoint(Path(output_dir) / CHECKPOINT_DIR)
+
+
+def _set_epoch(loader: Any, epoch: int) -> None:
+    if hasattr(loader, "set_epoch"):
+        loader.set_epoch(epoch)
+    sampler = getattr(loader, "sampler", None)
+    for obj in (sampler, getattr(getattr(loader, "batch_sampler", None), "sampler", None)):
+        if isinstance(obj, EpochSampler):
+            obj.set_epoch(epoch)
+
+
+def _has_tensorboard() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+class _nullcontext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: Any) -> None:
+        return None

@@ -1,0 +1,236 @@
+"""Loading, building and saving language models: a hub id or a local directory in, a plain HF directory out.
+
+Every model this project trains is saved as an ordinary Hugging Face directory (safetensors weights,
+``config.json``, ``generation_config.json`` with the pad/eos/bos ids, the tokenizer), so plain
+``transformers`` (and TRL) load it with ``AutoModelForCausalLM.from_pretrained(dir)``.
+
+- :func:`resolve_model_source` turns ``--model`` (a local directory or a hub id) into something
+  ``from_pretrained`` can open, failing fast with a :class:`UserError` on a missing path or an unreachable
+  hub id (no long network hang: offline mode, the local cache and a short probe are tried in that order).
+- :func:`load_tokenizer` guarantees a pad token distinct from EOS (padding with EOS makes the model unlearn
+  stopping: the collator's masks could not tell a real EOS from padding); the padding side is set
+  explicitly by the caller (right for training, left for generation).
+- :func:`load_causal_lm` loads the weights and resizes the embeddings when the tokenizer grew.
+- :func:`build_tiny_lm` builds a small random Llama or GPT-2 for the embedded task's base model.
+- :func:`save_model` writes the plain HF directory.
+
+New model kinds (reward models as ``AutoModelForSequenceClassification(num_labels=1)``, value heads) are
+added as further ``load_*`` functions that reuse :func:`resolve_model_source` and :func:`load_tokenizer`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from rl_core.config import UserError
+
+PAD_TOKEN = "<pad>"
+PaddingSide = Literal["left", "right"]
+
+
+# ----------------------------------------------------------------------------- where a model lives
+def _looks_like_path(name: str) -> bool:
+    """A hub id is ``name`` or ``owner/name``; anything else (``./x``, ``/x``, ``a/b/c``, ``~``) is a path."""
+    return (name.startswith((".", "/", "~")) or name.count("/") > 1 or os.sep != "/" and os.sep in name)
+
+
+def resolve_model_source(name: str, *, probe_timeout: float = 5.0, need: str = "config.json") -> tuple[str, bool]:
+    """``(path_or_id, local_files_only)`` for ``from_pretrained``, or a UserError saying why not.
+
+    Order: an existing local directory; a path-like name that does not exist (error); a hub id that is
+    in the local cache (used offline); offline mode (``HF_HUB_OFFLINE=1``: error, nothing cached); a
+    short probe of the hub (``probe_timeout`` seconds) so an unreachable hub fails in seconds, not after
+    the client's retries. ``need`` is the file a local directory must hold (``config.json`` for a model;
+    tokenizers pass ``tokenizer_config.json``).
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise UserError("model: expected a local directory or a hub id, got an empty value")
+    p = Path(name).expanduser()
+    if p.exists():
+        if not p.is_dir():
+            raise UserError(f"model {name}: not a directory (expected a Hugging Face model directory)")
+        if not (p / need).is_file():
+            raise UserError(f"{name}: no {need} in this directory (is it a saved model or tokenizer?)")
+        return str(p), True
+    if _looks_like_path(name):
+        raise UserError(f"model {name}: no such directory")
+    from huggingface_hub import constants, try_to_load_from_cache
+
+    cached = try_to_load_from_cache(name, need)
+    if isinstance(cached, str):
+        return name, True
+    if constants.HF_HUB_OFFLINE:
+        raise UserError(f"model {name}: not a local directory, and not in the hub cache "
+                        "(HF_HUB_OFFLINE=1, so the hub is not contacted)")
+    from huggingface_hub import HfApi
+
+    try:
+        HfApi().model_info(name, timeout=probe_timeout)
+    except Exception as e:  # network error, 404, gated repo: all are the user's to fix
+        raise UserError(f"model {name}: not a local directory, and the hub could not provide it "
+                        f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'})") from None
+    return name, False
+
+
+# ----------------------------------------------------------------------------- tokenizers
+def load_tokenizer(name: str, *, padding_side: PaddingSide = "right") -> Any:
+    """AutoTokenizer with a pad token distinct from EOS and an explicit padding side.
+
+    When the tokenizer has no pad token, or its pad token is the EOS token, ``"<pad>"`` is added as a new
+    special token; the model's embeddings must then be resized (:func:`load_causal_lm` does it).
+    """
+    from transformers import AutoTokenizer
+
+    source, local_only = resolve_model_source(name, need="tokenizer_config.json")
+    try:
+        tok = AutoTokenizer.from_pretrained(source, local_files_only=local_only)
+    except (OSError, ValueError) as e:
+        raise UserError(f"tokenizer {name}: could not be loaded ({str(e).splitlines()[0]})") from None
+    ensure_pad_token(tok)
+    tok.padding_side = padding_side
+    return tok
+
+
+def ensure_pad_token(tokenizer: Any) -> bool:
+    """Give ``tokenizer`` a pad token distinct from EOS; True when one was added (resize embeddings)."""
+    if tokenizer.eos_token_id is None:
+        raise UserError("tokenizer has no EOS token; completions could never end")
+    if tokenizer.pad_token_id is not None and tokenizer.pad_token_id != tokenizer.eos_token_id:
+        return False
+    before = len(tokenizer)
+    tokenizer.add_special_tokens({"pad_token": PAD_TOKEN})
+    return len(tokenizer) != before
+
+
+# ----------------------------------------------------------------------------- causal LMs
+def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None) -> Any:
+    """AutoModelForCausalLM from a local directory or hub id, matched to ``tokenizer``.
+
+    Embeddings are resized when the tokenizer has more tokens than the model (e.g. a pad token was
+    added), and the config/generation config get the tokenizer's pad/eos/bos ids.
+    """
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    source, local_only = resolve_model_source(name)
+    try:
+        model = AutoModelForCausalLM.from_pretrained(source, local_files_only=local_only,
+                                                     dtype=dtype or torch.float32)
+    except (OSError, ValueError) as e:
+        raise UserError(f"model {name}: could not be loaded as a causal LM ({str(e).splitlines()[0]})") from None
+    if tokenizer is not None:
+        match_tokenizer(model, tokenizer)
+    return model
+
+
+def match_tokenizer(model: Any, tokenizer: Any) -> None:
+    """Resize embeddings to cover the tokenizer and record its special-token ids in the configs."""
+    if len(tokenizer) > model.get_input_embeddings().weight.shape[0]:
+        # mean_resizing: new rows start at the mean embedding, not at random (HF's default, kept explicit)
+        model.resize_token_embeddings(len(tokenizer), mean_resizing=True)
+    for cfg in (model.config, getattr(model, "generation_config", None)):
+        if cfg is None:
+            continue
+        cfg.pad_token_id = tokenizer.pad_token_id
+        cfg.eos_token_id = tokenizer.eos_token_id
+        if tokenizer.bos_token_id is not None:
+            cfg.bos_token_id = tokenizer.bos_token_id
+
+
+def build_tiny_lm(tokenizer: Any, arch: Literal["llama", "gpt2"] = "llama", *, hidden_size: int = 128,
+                  num_layers: int = 4, num_heads: int = 4, intermediate_size: int = 512,
+                  max_position_embeddings: int = 128, seed: int | None = None) -> Any:
+    """A small randomly initialised causal LM sized to ``tokenizer`` (about 1-5M parameters at the defaults
+    for a vocabulary of a few thousand words). Dropout is off (tiny models on tiny data need none, and it
+    keeps resume bit-exact). Input and output embeddings are tied.
+    """
+    import torch
+    from transformers import AutoModelForCausalLM, GenerationConfig, GPT2Config, LlamaConfig
+
+    if hidden_size % num_heads:
+        raise UserError(f"hidden_size {hidden_size} must be divisible by num_heads {num_heads}")
+    ids = dict(pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id,
+               bos_token_id=tokenizer.bos_token_id if tokenizer.bos_token_id is not None else tokenizer.eos_token_id)
+    if arch == "llama":
+        config = LlamaConfig(vocab_size=len(tokenizer), hidden_size=hidden_size, intermediate_size=intermediate_size,
+                             num_hidden_layers=num_layers, num_attention_heads=num_heads, num_key_value_heads=num_heads,
+                             max_position_embeddings=max_position_embeddings, tie_word_embeddings=True,
+                             attention_dropout=0.0, **ids)
+    elif arch == "gpt2":
+        config = GPT2Config(vocab_size=len(tokenizer), n_embd=hidden_size, n_inner=intermediate_size, n_layer=num_layers,
+                            n_head=num_heads, n_positions=max_position_embeddings, resid_pdrop=0.0, embd_pdrop=0.0,
+                            attn_pdrop=0.0, tie_word_embeddings=True, **ids)
+    else:
+        raise UserError(f"arch: expected llama or gpt2, got {arch!r}")
+    if seed is not None:
+        torch.manual_seed(seed)
+    model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)
+    model.generation_config = GenerationConfig(**ids)
+    return model
+
+
+def count_parameters(model: Any) -> int:
+    """Number of distinct parameters (tied embeddings counted once)."""
+    return sum(p.numel() for p in {id(p): p for p in model.parameters()}.values())
+
+
+# ----------------------------------------------------------------------------- saving
+def save_model(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
+    """Write a plain Hugging Face directory: safetensors weights, config, generation config (pad/eos/bos
+    ids), tokenizer. Call on the main process only, with the unwrapped model."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    match_tokenizer(model, tokenizer)
+    gen = getattr(model, "generation_config", None)
+    if gen is not None:
+        # Sampling defaults stay the caller's choice; only the token ids are recorded.
+        gen.pad_token_id, gen.eos_token_id = tokenizer.pad_token_id, tokenizer.eos_token_id
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    return out
+
+
+# ----------------------------------------------------------------------------- reward models
+def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = None) -> Any:
+    """``AutoModelForSequenceClassification`` with ``num_labels=1`` (a scalar reward model).
+
+    ``name`` is a saved reward model, or a causal-LM directory / hub id to initialise one from (the
+    transformer is kept, the LM head dropped and a new linear head ``score`` created; transformers' load
+    report about those two expected differences is silenced). The score is read at the last non-pad
+    token, so ``config.pad_token_id`` is set from ``tokenizer`` (see :func:`rlhf.reward_model.reward_scores`).
+    """
+    import logging
+
+    import torch
+    from transformers import AutoModelForSequenceClassification
+
+    class HeadSwapReport(logging.Filter):
+        """Drops transformers' load report when it only lists the expected head swap (score.* missing,
+        lm_head.* unexpected); any other difference is still reported."""
+
+        def filter(self, record: logging.LogRecord) -> bool:
+            msg = record.getMessage()
+            if "LOAD REPORT" not in msg:
+                return True
+            keys = [ln.split("|")[0].strip() for ln in msg.splitlines()
+                    if "|" in ln and ("MISSING" in ln or "UNEXPECTED" in ln)]
+            return not keys or not all(k.startswith(("score.", "lm_head.")) for k in keys)
+
+    source, local_only = resolve_model_source(name)
+    log = logging.getLogger("transformers.modeling_utils")
+    quiet = HeadSwapReport()
+    log.addFilter(quiet)
+    try:
+        model = AutoModelForSequenceClassification.from_pretrained(source, num_labels=1, local_files_only=local_only,
+                                                                   dtype=dtype or torch.float32)
+    except (OSError, ValueError, KeyError, RuntimeError) as e:
+        raise UserError(f"model {name}: could not be loaded as a reward model ({str(e).splitlines()[0]})") from None
+    finally:
+        log.removeFilter(quiet)
+    if model.config.num_labels != 1:
+        raise UserError(f"model {name}: a reward model needs num_labels=1, this one has {model.config.num_labels}")
+    if tokenizer is not None:
+        match_tokenizer(model, tokenizer)
+    return model

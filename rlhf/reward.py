@@ -1,0 +1,267 @@
+"""``rlhf reward``: train a Bradley-Terry reward model on preference pairs, on :mod:`rlhf.engine`.
+
+The model is the transformer of a given LM (typically the SFT model) with a new linear head read at the last
+real token: ``AutoModelForSequenceClassification(num_labels=1)`` (:func:`rlhf.models.load_reward_model`),
+saved as such, so plain transformers and TRL load the result. The loss
+(:func:`rl_core.preference.bradley_terry_loss`, seed notes sec. 6.1.1) is
+
+    -log sigmoid(r(x, y_chosen) - r(x, y_rejected) - margin) + center_coef * (r_chosen + r_rejected)^2
+
+Each micro-batch is ONE forward pass over ``[chosen; rejected]`` stacked to ``[2B, T]``
+(:func:`rlhf.preferences.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
+``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
+held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
+``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
+``eval/gold_pearson`` is the Pearson correlation of the reward model's scores with the gold scores. When the
+held-out pairs carry ``p_chosen`` (simulated annotators), ``eval/bayes_accuracy`` = mean(max(p, 1 - p)) is the
+accuracy ceiling of any reward model on them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+
+from rl_core.config import UserError, check, check_positive, option
+from rlhf.engine import TOKENS_KEY, TrainConfig
+
+Truncation = Literal["error", "drop", "truncate"]
+
+
+@dataclass
+class RewardConfig(TrainConfig):
+    """``rlhf reward``: fit a scalar reward model to preference pairs."""
+
+    output_dir: str = option("runs/sentiment/reward", "directory for checkpoints, metrics, the final model, summary")
+    model: str = option("runs/sentiment/sft", "LM to initialise from (local dir or hub id; its LM head is replaced "
+                        "by a scalar head), or a reward model to continue training")
+    train_data: str = option("runs/sentiment/preferences/train.jsonl",
+                             "preference pairs (prompt/chosen/rejected or implicit-prompt chosen/rejected): a "
+                             ".jsonl/.json/.csv/.parquet file, a save_to_disk dir or a hub name")
+    eval_data: str | None = option("runs/sentiment/preferences/test.jsonl", "held-out pairs (same kinds); null = none")
+    gold_eval_data: str | None = option(None, "rows {prompt, response, score} of fresh samples with gold scores: "
+                                        "reports eval/gold_pearson; null = none")
+    train_split: str = option("train", "split of train_data (save_to_disk DatasetDicts and hub data sets)")
+    eval_split: str = option("test", "split of eval_data (save_to_disk DatasetDicts and hub data sets)")
+    lr: float = option(1e-4, "peak learning rate (AdamW)")
+    num_epochs: int = option(2, "passes over the training pairs (when max_steps is 0)")
+    margin: float = option(0.0, "margin m in -log sigmoid(r_c - r_r - m); a 'margin' column in the data wins")
+    center_coef: float = option(0.0, "reward-centring coefficient: + center_coef * mean((r_c + r_r)^2) "
+                                "(Eisenstein et al. 2023; e.g. 0.01)")
+    max_length: int = option(128, "maximum tokens of prompt + response + EOS")
+    truncation: Truncation = option("truncate", "over-long pairs: error, drop, or truncate (prompt from the left "
+                                    "first, then the responses' tails)")
+    padding_side: Literal["left", "right"] = option("right", "padding side of training batches (scores do not "
+                                                    "depend on it: position ids come from the attention mask)")
+    eval_batch_size: int = option(64, "pairs per evaluation batch per process")
+    max_eval_pairs: int = option(0, "evaluate on at most this many held-out pairs (0 = all)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check(bool(str(self.model).strip()), "model must not be empty")
+        check_positive(self, "max_length", "eval_batch_size")
+        check_positive(self, "max_eval_pairs", "center_coef", allow_zero=True)
+        check(self.max_length >= 2, f"max_length must be >= 2, got {self.max_length}")
+        check(math.isfinite(self.margin), f"margin must be finite, got {self.margin!r}")
+
+
+# ----------------------------------------------------------------------------- loss and evaluation
+def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward over the stacked ``[2B, T]``."""
+    from rlhf.preferences import concat_pairs
+    from rlhf.reward_model import reward_scores
+
+    both = concat_pairs(batch)
+    rewards = reward_scores(model, both["input_ids"], both["attention_mask"])
+    chosen, rejected = rewards.chunk(2)
+    return chosen, rejected
+
+
+def _margin(batch: dict[str, torch.Tensor], default: float) -> torch.Tensor | float | None:
+    if "margin" in batch:
+        return batch["margin"]
+    return default or None
+
+
+def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: RewardConfig
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The Bradley-Terry loss of a micro-batch and its stats as ``train/...`` metrics (plus the token count)."""
+    from rl_core.preference import bradley_terry_loss
+
+    chosen, rejected = pair_rewards(model, batch)
+    loss, stats = bradley_terry_loss(chosen, rejected, margin=_margin(batch, cfg.margin), center_coef=cfg.center_coef)
+    out = {f"train/{k}": v for k, v in stats.items() if k != "loss"}  # the engine logs train/loss itself
+    out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
+    return loss, out
+
+
+def reward_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], margin: float = 0.0
+                     ) -> dict[str, torch.Tensor]:
+    """Per-pair sums for held-out metrics (``[B]`` each): BT loss, correct, margin, reward sum and square."""
+    chosen, rejected = pair_rewards(model, batch)
+    m = _margin(batch, margin)
+    diff = chosen - rejected
+    nll = -torch.nn.functional.logsigmoid(diff - (m if m is not None else 0.0))
+    return {"pairs": torch.ones_like(diff), "nll": nll,
+            "correct": (diff > 0).float(), "margin": diff, "reward": chosen + rejected,
+            "reward_sq": chosen ** 2 + rejected ** 2}
+
+
+def eval_metrics(totals: dict[str, float]) -> dict[str, float]:
+    """``eval/loss``, ``eval/accuracy``, ``eval/margin``, ``eval/mean_reward``, ``eval/reward_std``."""
+    n = max(totals["pairs"], 1.0)
+    mean = totals["reward"] / (2 * n)
+    var = max(totals["reward_sq"] / (2 * n) - mean ** 2, 0.0)
+    return {"eval/loss": totals["nll"] / n, "eval/accuracy": totals["correct"] / n, "eval/margin": totals["margin"] / n,
+            "eval/mean_reward": mean, "eval/reward_std": math.sqrt(var), "eval/pairs": totals["pairs"]}
+
+
+def pearson(x: list[float], y: list[float]) -> float:
+    """Pearson correlation of two equal-length lists (0.0 when either is constant)."""
+    n = len(x)
+    mx, my = sum(x) / n, sum(y) / n
+    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y))
+    sxx = sum((a - mx) ** 2 for a in x)
+    syy = sum((b - my) ** 2 for b in y)
+    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else 0.0
+
+
+def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
+                   ) -> tuple[list[list[int]], list[float]]:
+    """Encoded ``prompt + response`` sequences and gold scores of ``{prompt, response, score}`` rows."""
+    from rlhf.data import load_rows
+    from rlhf.preferences import encode_prompt_response, fit_to_length
+
+    rows = load_rows(source, fields={"prompt": "text_or_messages", "response": "any", "score": "float"},
+                     skip_invalid=skip_invalid)
+    seqs, gold = [], []
+    for row in rows.rows:
+        if not isinstance(row["response"], (str, list)):
+            raise UserError(f"{source}: field 'response' must be a string or a message list")
+        p, r = encode_prompt_response(tokenizer, row["prompt"], row["response"])
+        p, (r,) = fit_to_length(p, [r], max_length)
+        seqs.append(p + r)
+        gold.append(float(row["score"]))
+    return seqs, gold
+
+
+def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], gold: list[float],
+                 batch_size: int) -> float:
+    """Pearson correlation of the model's rewards on ``seqs`` with ``gold`` (model mode restored)."""
+    from rlhf.reward_model import score_sequences
+
+    was_training = model.training
+    model.eval()
+    try:
+        scores = score_sequences(model, seqs, pad_token_id=tokenizer.pad_token_id, batch_size=batch_size)
+    finally:
+        model.train(was_training)
+    return pearson(scores, gold)
+
+
+# ----------------------------------------------------------------------------- the stage
+def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
+    """Train a reward model on ``cfg.train_data``; returns the summary (also in summary.json)."""
+    from rlhf.data import DataError
+    from rlhf.engine import start_run
+    from rlhf.models import count_parameters, load_reward_model, load_tokenizer
+    from rlhf.preferences import PreferenceCollator, build_preference_dataset, load_preference_rows
+    from rlhf.reward_model import model_max_length
+
+    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
+    run = start_run(cfg, stage="reward", resume=resume)
+
+    # 2. tokenizer (pad != EOS) and model: the LM's transformer with a new scalar head read at the last real token
+    tokenizer = load_tokenizer(cfg.model, padding_side=cfg.padding_side)
+    model = load_reward_model(cfg.model, tokenizer)
+    positions = model_max_length(model, tokenizer)
+    if cfg.max_length > positions:
+        raise UserError(f"max_length {cfg.max_length} exceeds the model's {positions} positions")
+    run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
+
+    # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly
+    data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
+    train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
+    eval_set, eval_stats, bayes = None, None, None
+    if cfg.eval_data:
+        eval_rows = load_preference_rows(cfg.eval_data, split=cfg.eval_split, skip_invalid=cfg.skip_invalid,
+                                         keep={"p_chosen": "float"})
+        if cfg.max_eval_pairs:
+            n = cfg.max_eval_pairs
+            eval_rows.pairs, eval_rows.where = eval_rows.pairs[:n], eval_rows.where[:n]
+        ps = [p["p_chosen"] for p in eval_rows.pairs if "p_chosen" in p]
+        if ps and len(ps) == len(eval_rows.pairs):
+            bayes = sum(max(p, 1.0 - p) for p in ps) / len(ps)
+        eval_set, eval_stats = build_preference_dataset(eval_rows, tokenizer, **data_kw)
+    gold_seqs, gold = (load_gold_eval(cfg.gold_eval_data, tokenizer, cfg.max_length, cfg.skip_invalid)
+                       if cfg.gold_eval_data else ([], []))
+    if cfg.gold_eval_data and len(gold) < 3:
+        raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold)}")
+    collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
+    train_dl = run.dataloader(train_set, collate, shuffle=True)
+    eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
+
+    # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
+    optimizer = run.optimizer(model)
+    model, optimizer, train_dl = run.prepare(model, optimizer, train_dl)
+    if eval_dl is not None:
+        eval_dl = run.prepare(eval_dl)
+    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))
+    run.restore()
+
+    def evaluate() -> dict[str, float]:
+        out = {}
+        if eval_dl is not None:
+            out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
+            if bayes is not None:
+                out["eval/bayes_accuracy"] = bayes
+        if gold and run.is_main:
+            out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs, gold,
+                                                    cfg.eval_batch_size)
+        return out
+
+    # 5. the starting model on held-out pairs (step 0: an untrained head ranks at chance)
+    if run.step == 0:
+        initial = evaluate()
+        run.log({**initial, "data/train_pairs": train_stats.pairs, "data/train_invalid": train_stats.rows_invalid,
+                 "data/train_truncated": train_stats.truncated, "data/train_dropped": train_stats.dropped_too_long})
+        run.extra_state["initial_eval"] = initial
+    initial = run.extra_state.get("initial_eval", {})
+
+    # 6. train: one forward over [chosen; rejected] per micro-batch, BT loss, clip + guard + step, log, eval, save
+    pairs_seen, t_start, t_other = 0, time.perf_counter(), 0.0  # throughput excludes evaluation and saving
+    for micro_batches in run.train_steps(train_dl):
+        stats = run.accumulate(model, micro_batches, lambda batch: reward_loss(model, batch, cfg))
+        stats |= run.optimizer_step(model, optimizer, scheduler)
+        pairs_seen += sum(len(b["chosen_input_ids"]) for b in micro_batches)
+        run.track(stats)
+        t = time.perf_counter()
+        if run.due(cfg.eval_every):
+            run.log(evaluate())
+        if run.due(cfg.save_every):
+            run.save_checkpoint()
+        t_other += time.perf_counter() - t
+    t_train = time.perf_counter() - t_start - t_other
+
+    # 7. final checkpoint, held-out evaluation, the plain HF directory (AutoModelForSequenceClassification) and summary
+    run.save_checkpoint()
+    final = evaluate()
+    if final:
+        run.log(final)
+    summary: dict[str, Any] = {
+        "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
+        "train_loss": run.last_train_metrics.get("train/loss"),
+        "train_accuracy": run.last_train_metrics.get("train/accuracy"),
+        "train_pairs_per_second": pairs_seen * run.accelerator.num_processes / t_train if t_train > 0 else None,
+        "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
+    }
+    for key in ("loss", "accuracy", "margin", "mean_reward", "reward_std", "bayes_accuracy", "gold_pearson"):
+        if f"eval/{key}" in final:
+            summary[f"eval_{key}"] = final[f"eval/{key}"]
+            if f"eval/{key}" in initial:
+                summary[f"initial_eval_{key}"] = initial[f"eval/{key}"]
+    return run.finish(model, tokenizer, summary)

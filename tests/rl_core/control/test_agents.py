@@ -1,0 +1,76 @@
+"""The hand-written log-probs and entropies of the actor-critics against torch.distributions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from rl_core.config import UserError
+from rl_core.control.agents import ActorCritic, action_spec, observation_dim
+
+
+def test_categorical_logprobs_entropy_and_modes():
+    torch.manual_seed(0)
+    agent = ActorCritic(3, {"kind": "discrete", "n": 4}, [8, 8], ortho_init=False)
+    obs = torch.randn(32, 3)
+    actions, logprobs, values = agent.act(obs, torch.Generator().manual_seed(0))
+    dist = torch.distributions.Categorical(logits=agent.actor(obs))
+    torch.testing.assert_close(logprobs, dist.log_prob(actions))
+    lp, ent, v = agent.evaluate(obs, actions)
+    torch.testing.assert_close(lp, dist.log_prob(actions))
+    torch.testing.assert_close(ent, dist.entropy())
+    torch.testing.assert_close(v, values)
+    greedy, _, _ = agent.act(obs, deterministic=True)
+    assert torch.equal(greedy, dist.probs.argmax(-1))
+
+
+def test_gaussian_logprobs_entropy_and_modes():
+    torch.manual_seed(0)
+    agent = ActorCritic(3, {"kind": "box", "dim": 2, "low": -np.ones(2), "high": np.ones(2)}, [8],
+                        log_std_init=-0.3)
+    obs = torch.randn(16, 3)
+    actions, logprobs, _ = agent.act(obs, torch.Generator().manual_seed(0))
+    mean = agent.actor(obs)
+    dist = torch.distributions.Normal(mean, agent.log_std.exp())
+    torch.testing.assert_close(logprobs, dist.log_prob(actions).sum(-1))
+    lp, ent, _ = agent.evaluate(obs, actions * 5)  # far outside any bound: still the Gaussian density
+    torch.testing.assert_close(lp, dist.log_prob(actions * 5).sum(-1))
+    torch.testing.assert_close(ent, dist.entropy().sum(-1))
+    mode, _, _ = agent.act(obs, deterministic=True)
+    torch.testing.assert_close(mode, mean)
+
+
+def test_orthogonal_init_and_policy_only_agent():
+    agent = ActorCritic(4, {"kind": "discrete", "n": 2}, [64, 64], critic=False)
+    assert agent.critic is None and agent.value(torch.zeros(1, 4)) is None
+    w = agent.actor[0].weight  # [64, 4]: orthogonal columns, gain sqrt 2
+    torch.testing.assert_close(w.T @ w, 2.0 * torch.eye(4), atol=1e-4, rtol=0)
+    w = agent.actor[2].weight  # [64, 64]: orthogonal
+    torch.testing.assert_close(w @ w.T, 2.0 * torch.eye(64), atol=1e-4, rtol=0)
+    assert agent.actor[-1].weight.norm() < 0.05 and not agent.actor[0].bias.any()
+
+
+def test_unsupported_spaces():
+    with pytest.raises(UserError, match="unsupported action space"):
+        action_spec(spaces.Tuple([spaces.Discrete(2), spaces.Discrete(2)]))
+    with pytest.raises(UserError, match="unsupported action space"):
+        action_spec(spaces.Box(-1, 1, (2, 2)))
+    with pytest.raises(UserError, match="unsupported observation space"):
+        observation_dim(spaces.Discrete(3))
+    assert action_spec(spaces.Discrete(3)) == {"kind": "discrete", "n": 3}
+    assert math.isclose(action_spec(spaces.Box(-2, 2, (1,)))["high"][0], 2.0)
+
+
+def test_categorical_sampling_follows_the_policy():
+    torch.manual_seed(0)
+    agent = ActorCritic(3, {"kind": "discrete", "n": 3}, [8])
+    torch.nn.init.normal_(agent.actor[-1].weight, std=1.0)
+    obs = torch.randn(4, 3)
+    actions, _, _ = agent.act(obs.repeat(5000, 1), torch.Generator().manual_seed(0))
+    probs = torch.softmax(agent.actor(obs), -1).detach()
+    freq = torch.stack([torch.bincount(actions[i::4], minlength=3) / 5000.0 for i in range(4)])
+    assert (freq - probs).abs().max() < 0.03

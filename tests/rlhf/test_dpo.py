@@ -1,0 +1,305 @@
+"""rlhf.dpo: parity with TRL's DPOTrainer, padding-side independence, precompute == live reference, and a
+smoke run (finite loss, ln 2 at the start, parameters changed, checkpoints and model dirs, reload, resume)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import random
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from rl_core.runs import read_metrics
+from rlhf.dpo import DPOCollator, DPOConfig, dpo_batch_loss, pair_logps, train_dpo
+from rlhf.preferences import PreferenceCollator, build_preference_dataset
+
+TRL_METRICS = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
+               "logps/rejected")
+
+
+# ----------------------------------------------------------------------------- fixtures
+def _pairs(n: int, seed: int) -> list[dict[str, str]]:
+    """Preference pairs from the sentiment grammar: the more positive completion (VADER) is chosen.
+    Responses carry a leading space, so TRL's string concatenation prompt + response tokenises like ours."""
+    from rlhf.tasks.sentiment import gold_score, sample_review
+
+    rng = random.Random(seed)
+    rows: list[dict[str, str]] = []
+    while len(rows) < n:
+        prompt, a = sample_review(rng)
+        for _ in range(50):  # a second completion of the same opening
+            p2, b = sample_review(rng)
+            if p2 == prompt and b != a:
+                break
+        else:
+            continue
+        ga, gb = gold_score([a, b])
+        if ga == gb:
+            continue
+        chosen, rejected = (a, b) if ga > gb else (b, a)
+        rows.append({"prompt": prompt, "chosen": " " + chosen, "rejected": " " + rejected})
+    return rows
+
+
+def _write_jsonl(path: Path, rows: list[dict]) -> Path:
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny Llama on the sentiment tokenizer saved as an HF dir, and train/test preference files."""
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import build_tokenizer
+
+    root = tmp_path_factory.mktemp("dpo")
+    tok = build_tokenizer()
+    model = build_tiny_lm(tok, hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64, seed=0)
+    save_model(model, tok, root / "model")
+    train = _write_jsonl(root / "train.jsonl", _pairs(24, seed=1))
+    test = _write_jsonl(root / "test.jsonl", _pairs(8, seed=2))
+    return {"root": root, "model": str(root / "model"), "train": str(train), "test": str(test), "tokenizer": tok}
+
+
+def _cfg(tiny, out: Path, **kw) -> DPOConfig:
+    base = dict(output_dir=str(out), model=tiny["model"], train_data=tiny["train"], eval_data=tiny["test"],
+                batch_size=4, max_steps=4, log_every=1, eval_every=2, save_every=2, lr=5e-3, warmup_ratio=0.0,
+                lr_scheduler="constant", tensorboard=False, max_length=64)
+    base.update(kw)
+    return DPOConfig(**base)
+
+
+def _load(path):
+    from rlhf.models import load_causal_lm, load_tokenizer
+
+    tok = load_tokenizer(path, padding_side="right")
+    return load_causal_lm(path, tok), tok
+
+
+def _perturbed(model, seed=0, scale=0.05):
+    """A copy of ``model`` with noise on every weight, so policy != reference and the loss is not trivial."""
+    pol = copy.deepcopy(model)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in pol.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+    return pol
+
+
+# ----------------------------------------------------------------------------- TRL parity
+def _trl_trainer(policy, reference, tok, rows, loss_type, beta, label_smoothing, out):
+    from datasets import Dataset
+    from trl import DPOConfig as TRLDPOConfig
+    from trl import DPOTrainer
+
+    args = TRLDPOConfig(output_dir=str(out), per_device_train_batch_size=len(rows), bf16=False,
+                        activation_checkpointing=False, report_to=[], use_cpu=True, max_length=64, beta=beta,
+                        loss_type=[loss_type], label_smoothing=label_smoothing, save_strategy="no",
+                        logging_steps=1, disable_tqdm=True)
+    return DPOTrainer(model=policy, ref_model=reference, args=args, train_dataset=Dataset.from_list(rows),
+                      processing_class=tok)
+
+
+# (our loss_type, TRL's loss_type, label_smoothing, pairs). TRL 1.20 has no cDPO loss_type: its "aot" loss
+# is -(1-eps) log sigmoid(beta d) - eps log sigmoid(-beta d) on the SORTED batch, which for one pair is cDPO.
+PARITY_CASES = [("sigmoid", "sigmoid", 0.0, 6), ("hinge", "hinge", 0.0, 6), ("ipo", "ipo", 0.0, 6),
+                ("cdpo", "aot", 0.2, 1)]
+
+
+@pytest.mark.parametrize("ours,theirs,eps,n", PARITY_CASES)
+def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n):
+    rows = _pairs(n, seed=5)
+    data = _write_jsonl(tmp_path / "pairs.jsonl", rows)
+    reference, tok = _load(tiny["model"])
+    policy = _perturbed(reference)
+    trl_policy, trl_ref = copy.deepcopy(policy), copy.deepcopy(reference)
+    beta = 0.5
+    trainer = _trl_trainer(trl_policy, trl_ref, tok, rows, theirs, beta, eps, tmp_path / "trl")
+
+    # the same token ids: TRL's tokenisation of the text pairs equals rlhf.preferences'
+    examples, _ = build_preference_dataset(str(data), tok, max_length=64)
+    for ex, trl_ex in zip(examples, trainer.train_dataset):
+        for k in ("prompt_ids", "chosen_ids", "rejected_ids"):
+            assert ex[k] == trl_ex[k], k
+
+    # TRL: its collator and compute_loss on the whole set as one batch; metrics from trainer._metrics
+    trl_batch = trainer.data_collator([trainer.train_dataset[i] for i in range(n)])
+    trainer.model.train()
+    trl_loss = trainer.compute_loss(trainer.model, trl_batch)
+    trl_loss.backward()
+    trl_metrics = {k: v[-1] for k, v in trainer._metrics["train"].items()}
+
+    # ours: the same pairs through PreferenceCollator + one concatenated forward + dpo_loss, live reference
+    cfg = DPOConfig(output_dir=str(tmp_path / "ours"), beta=beta, loss_type=ours, label_smoothing=eps)
+    batch = DPOCollator(PreferenceCollator(tok.pad_token_id, padding_side="right"))(examples)
+    policy.train()
+    loss, stats, _ = dpo_batch_loss(policy, batch, cfg, reference)
+    loss.backward()
+
+    assert loss.item() == pytest.approx(trl_loss.item(), abs=1e-5)
+    for k in TRL_METRICS:
+        assert stats[k] == pytest.approx(trl_metrics[k], abs=1e-5), k
+    ours_grads = dict(policy.named_parameters())
+    for name, p in trainer.model.named_parameters():
+        torch.testing.assert_close(ours_grads[name].grad, p.grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_trl_parity_precomputed_reference(tiny, tmp_path):
+    """TRL's precompute_ref_log_probs path and ours agree on the stored reference log-probs."""
+    from rlhf.dpo import reference_logps
+
+    rows = _pairs(5, seed=6)
+    data = _write_jsonl(tmp_path / "pairs.jsonl", rows)
+    reference, tok = _load(tiny["model"])
+    from datasets import Dataset
+    from trl import DPOConfig as TRLDPOConfig
+    from trl import DPOTrainer
+
+    args = TRLDPOConfig(output_dir=str(tmp_path / "trl"), per_device_train_batch_size=2, bf16=False,
+                        activation_checkpointing=False, report_to=[], use_cpu=True, max_length=64,
+                        precompute_ref_log_probs=True, save_strategy="no", disable_tqdm=True)
+    trainer = DPOTrainer(model=copy.deepcopy(reference), args=args, train_dataset=Dataset.from_list(rows),
+                         processing_class=tok)
+    examples, _ = build_preference_dataset(str(data), tok, max_length=64)
+    ours = reference_logps(reference, examples, DPOCollator(PreferenceCollator(tok.pad_token_id)), batch_size=3,
+                           device="cpu")
+    for (rc, rr), trl_ex in zip(ours, trainer.train_dataset):
+        assert rc == pytest.approx(trl_ex["ref_chosen_logps"], abs=1e-5)
+        assert rr == pytest.approx(trl_ex["ref_rejected_logps"], abs=1e-5)
+
+
+# ----------------------------------------------------------------------------- log-probs
+def test_padding_side_gives_same_logps(tiny):
+    model, tok = _load(tiny["model"])
+    model = _perturbed(model, seed=1).eval()
+    examples, _ = build_preference_dataset(tiny["train"], tok, max_length=64)
+    examples = examples[:6]
+    out = {}
+    for side in ("left", "right"):
+        batch = PreferenceCollator(tok.pad_token_id, padding_side=side)(examples)
+        with torch.no_grad():
+            out[side] = pair_logps(model, batch)
+    for k in out["left"]:
+        torch.testing.assert_close(out["left"][k], out["right"][k], atol=1e-5, rtol=1e-5, msg=k)
+    # and each pair alone (no padding at all) gives the same sums as inside the padded batch
+    for i, ex in enumerate(examples[:3]):
+        with torch.no_grad():
+            alone = pair_logps(model, PreferenceCollator(tok.pad_token_id)([ex]))
+        assert alone["chosen_logps"].item() == pytest.approx(out["right"]["chosen_logps"][i].item(), abs=1e-5)
+        assert alone["rejected_logps"].item() == pytest.approx(out["right"]["rejected_logps"][i].item(), abs=1e-5)
+    # lengths count the response tokens (EOS included), nothing of the prompt
+    assert out["right"]["chosen_lengths"].tolist() == [float(len(ex["chosen_ids"])) for ex in examples]
+
+
+# ----------------------------------------------------------------------------- the stage
+def _weights(path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(Path(path) / "model.safetensors"))
+
+
+def test_smoke_run_checkpoints_models_and_reload(tiny, tmp_path):
+    out = tmp_path / "run"
+    summary = train_dpo(_cfg(tiny, out))
+    rows = read_metrics(out)
+    train_rows = [r for r in rows if "train/loss" in r]
+    assert [r["step"] for r in train_rows] == [1, 2, 3, 4]
+    assert all(math.isfinite(r["train/loss"]) for r in train_rows)
+    # step 1's forward is the starting model against itself: ln 2 (sigmoid), as is the step-0 evaluation
+    assert train_rows[0]["train/loss"] == pytest.approx(math.log(2), abs=1e-5)
+    assert train_rows[0]["rewards/margins"] == pytest.approx(0.0, abs=1e-5)
+    eval_rows = [r for r in rows if "eval/loss" in r]
+    assert [r["step"] for r in eval_rows] == [0, 2, 4]
+    assert eval_rows[0]["eval/loss"] == pytest.approx(math.log(2), abs=1e-5)
+    for k in TRL_METRICS:
+        assert k in train_rows[-1] and f"eval/{k}" in eval_rows[-1]
+    assert eval_rows[-1]["eval/loss"] != pytest.approx(math.log(2), abs=1e-4)
+
+    # checkpoints, intermediate models, summary
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-0000002", "step-0000004"]
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["step-0000002", "step-0000004"]
+    assert summary["models"]["0"] == tiny["model"] and set(summary["models"]) == {"0", "2", "4"}
+    assert json.loads((out / "summary.json").read_text())["final_eval"] == summary["final_eval"]
+
+    # parameters changed; the final dir equals models/step-4 and the last checkpoint's weights
+    start, final = _weights(tiny["model"]), _weights(out)
+    assert any(not torch.equal(start[k], final[k]) for k in final)
+    step4 = _weights(out / "models" / "step-0000004")
+    ckpt = _weights(out / "checkpoints" / "step-0000004")
+    for k in final:
+        assert torch.equal(final[k], step4[k]), k
+        assert torch.equal(final[k], ckpt[k]), k
+    assert not any(torch.equal(final[k], _weights(out / "models" / "step-0000002")[k]) for k in final
+                   if final[k].dtype.is_floating_point)
+
+    # the saved dir reloads as a plain HF model with the same outputs
+    from transformers import AutoModelForCausalLM
+
+    reloaded = AutoModelForCausalLM.from_pretrained(str(out)).eval()
+    again, tok = _load(str(out))
+    examples, _ = build_preference_dataset(tiny["test"], tok, max_length=64)
+    batch = PreferenceCollator(tok.pad_token_id)(examples)
+    with torch.no_grad():
+        a, b = pair_logps(reloaded, batch), pair_logps(again.eval(), batch)
+    torch.testing.assert_close(a["chosen_logps"], b["chosen_logps"], atol=0, rtol=0)
+
+    # training fitted the training pairs: their DPO loss against the starting model fell below ln 2
+    start_model, _ = _load(tiny["model"])
+    train_examples, _ = build_preference_dataset(tiny["train"], tok, max_length=64)
+    with torch.no_grad():
+        loss, stats, _ = dpo_batch_loss(again.eval(), PreferenceCollator(tok.pad_token_id)(train_examples),
+                                        _cfg(tiny, out), start_model.eval())
+    assert loss.item() < math.log(2) and stats["rewards/margins"] > 0
+
+
+def test_resume_reproduces_the_uninterrupted_run(tiny, tmp_path):
+    full = tmp_path / "full"
+    train_dpo(_cfg(tiny, full))
+    # simulate a run killed after its step-2 checkpoint: drop everything written later
+    cut = tmp_path / "cut"
+    shutil.copytree(full, cut)
+    shutil.rmtree(cut / "checkpoints" / "step-0000004")
+    shutil.rmtree(cut / "models" / "step-0000004")
+    for f in ("model.safetensors", "summary.json"):
+        (cut / f).unlink()
+    summary = train_dpo(_cfg(tiny, cut), resume=True)
+    assert summary["resumed_from"].endswith("step-0000002")
+    a, b = _weights(full), _weights(cut)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-6, msg=k)
+    ra = [r for r in read_metrics(full) if "train/loss" in r]
+    rb = [r for r in read_metrics(cut) if "train/loss" in r]
+    assert [r["step"] for r in rb] == [1, 2, 3, 4]
+    for x, y in zip(ra, rb):
+        assert x["train/loss"] == pytest.approx(y["train/loss"], abs=1e-6)
+
+
+@pytest.mark.parametrize("loss_type,eps", [("ipo", 0.0), ("cdpo", 0.1), ("hinge", 0.0)])
+def test_live_reference_matches_precomputed(tiny, tmp_path, loss_type, eps):
+    kw = dict(max_steps=3, eval_every=0, save_every=0, save_models=False, loss_type=loss_type, label_smoothing=eps)
+    train_dpo(_cfg(tiny, tmp_path / "pre", precompute_ref=True, **kw))
+    train_dpo(_cfg(tiny, tmp_path / "live", precompute_ref=False, **kw))
+    pre, live = read_metrics(tmp_path / "pre"), read_metrics(tmp_path / "live")
+    keys = ["train/loss", *TRL_METRICS]
+    pre_train, live_train = [r for r in pre if "train/loss" in r], [r for r in live if "train/loss" in r]
+    assert len(pre_train) == len(live_train) == 3
+    for a, b in zip(pre_train, live_train):
+        for k in keys:
+            assert a[k] == pytest.approx(b[k], abs=1e-4), k
+    assert not (tmp_path / "pre" / "models").exists()
+
+
+def test_config_checks():
+    from rl_core.config import ConfigError
+
+    with pytest.raises(ConfigError, match="label_smoothing"):
+        DPOConfig(loss_type="sigmoid", label_smoothing=0.1)
+    with pytest.raises(ConfigError, match="label_smoothing"):
+        DPOConfig(loss_type="cdpo", label_smoothing=0.5)
+    with pytest.raises(ConfigError, match="beta"):
+        DPOConfig(beta=0.0)
+    DPOConfig(loss_type="cdpo", label_smoothing=0.1)

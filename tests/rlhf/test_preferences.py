@@ -1,0 +1,289 @@
+"""Preference data: row formats, every kind of bad row, tokenisation, truncation, collation, simulated annotators,
+and the `make_preferences` stage on a tiny random model."""
+
+import json
+import math
+import random
+
+import pytest
+import torch
+
+from rlhf.data import DataError
+from rlhf.preferences import (
+    PreferenceCollator,
+    PreferencesConfig,
+    annotator_probability,
+    build_preference_dataset,
+    concat_pairs,
+    label_pairs,
+    load_preference_rows,
+    make_preferences,
+    split_implicit_prompt,
+    tokenize_pair,
+)
+from rlhf.tasks.sentiment import build_tokenizer
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return build_tokenizer()
+
+
+def _write(path, rows):
+    path.write_text("".join((r if isinstance(r, str) else json.dumps(r)) + "\n" for r in rows))
+    return path
+
+
+def _ids(tok, text):
+    return tok(text, add_special_tokens=False)["input_ids"]
+
+
+GOOD = {"prompt": "the movie was", "chosen": "great .", "rejected": "awful ."}
+CONV = {"prompt": [{"role": "user", "content": "the movie was"}],
+        "chosen": [{"role": "assistant", "content": "great ."}],
+        "rejected": [{"role": "assistant", "content": "awful ."}]}
+
+
+# ----------------------------------------------------------------------------- formats
+def test_explicit_text_pair_tokenises_prompt_and_responses_with_eos(tmp_path, tok):
+    src = _write(tmp_path / "p.jsonl", [GOOD])
+    examples, stats = build_preference_dataset(src, tok)
+    (ex,) = examples
+    assert ex["prompt_ids"] == _ids(tok, "the movie was")
+    assert ex["chosen_ids"] == _ids(tok, "great .") + [tok.eos_token_id]
+    assert ex["rejected_ids"] == _ids(tok, "awful .") + [tok.eos_token_id]
+    assert stats.pairs == 1 and stats.format == "text" and stats.rows_invalid == 0 and stats.implicit_prompt == 0
+
+
+def test_conversational_pair_uses_the_chat_template(tmp_path, tok):
+    src = _write(tmp_path / "c.jsonl", [CONV])
+    (ex,), stats = build_preference_dataset(src, tok)
+    assert stats.format == "conversational"
+    prompt_text = tok.apply_chat_template(CONV["prompt"], tokenize=False, add_generation_prompt=True)
+    assert ex["prompt_ids"] == _ids(tok, prompt_text)
+    assert tok.convert_ids_to_tokens(ex["chosen_ids"]) == ["great", ".", "<eos>"]  # the template's end of turn
+    assert ex["chosen_ids"].count(tok.eos_token_id) == 1
+
+
+def test_implicit_prompt_is_extracted_at_a_word_boundary(tmp_path, tok):
+    rows = [{"chosen": "the movie was great .", "rejected": "the movie was good ."},  # TRL alone: "... was g"
+            {"chosen": "the movie was great .", "rejected": "the movie was awful ."},
+            {"chosen": "i loved it .", "rejected": "we hated it ."}]
+    pairs = load_preference_rows(_write(tmp_path / "i.jsonl", rows)).pairs
+    assert pairs[0]["prompt"] == pairs[1]["prompt"] == "the movie was"
+    assert pairs[0]["chosen"].strip() == "great ." and pairs[0]["rejected"].strip() == "good ."
+    assert pairs[2]["prompt"] == "" and pairs[2]["chosen"] == "i loved it ."
+    examples, stats = build_preference_dataset(_write(tmp_path / "i2.jsonl", rows), tok)
+    assert stats.implicit_prompt == 3
+    assert tok.unk_token_id not in sum((e["prompt_ids"] + e["chosen_ids"] + e["rejected_ids"] for e in examples), [])
+
+
+def test_implicit_conversational_prompt_uses_trl_extraction():
+    user = {"role": "user", "content": "the movie was"}
+    prompt, c, r = split_implicit_prompt([user, {"role": "assistant", "content": "great ."}],
+                                         [user, {"role": "assistant", "content": "bad ."}])
+    assert prompt == [user] and c == [{"role": "assistant", "content": "great ."}]
+    # trl mis-indexes when the first character differs and the chosen text ends with a space: guarded
+    assert split_implicit_prompt("ab ", "cd") == ("", "ab ", "cd")
+
+
+def test_margin_column_is_carried(tmp_path, tok):
+    src = _write(tmp_path / "m.jsonl", [{**GOOD, "margin": 0.5}, {**GOOD, "chosen": "good .", "margin": 1}])
+    examples, _ = build_preference_dataset(src, tok)
+    batch = PreferenceCollator(tok.pad_token_id)(examples)
+    assert batch["margin"].tolist() == [0.5, 1.0]
+
+
+# ----------------------------------------------------------------------------- bad rows
+BAD_ROWS = [
+    ({"prompt": "the movie was", "rejected": "awful ."}, "field 'chosen' is missing"),
+    ({"prompt": "the movie was", "chosen": "great ."}, "field 'rejected' is missing"),
+    ({**GOOD, "chosen": ""}, "field 'chosen' is empty"),
+    ({**GOOD, "rejected": "   "}, "field 'rejected' is empty"),
+    ({**GOOD, "chosen": 3}, "field 'chosen' must be a string"),
+    ({**GOOD, "rejected": None}, "field 'rejected' is missing (null)"),
+    ({**GOOD, "prompt": ""}, "field 'prompt' is empty"),
+    ({**GOOD, "prompt": 7}, "field 'prompt' must be a string"),
+    ({**GOOD, "rejected": "great ."}, "field 'rejected' is identical to 'chosen'"),
+    ({**GOOD, "rejected": [{"role": "assistant", "content": "awful ."}]}, "field 'rejected' must be of the same kind"),
+    ({**CONV, "chosen": "great .", "rejected": "awful ."}, "field 'chosen' must be a message list"),
+    ({**CONV, "chosen": [{"role": "robot", "content": "x"}]}, "field 'chosen' message 1 has role 'robot'"),
+    ({**CONV, "rejected": [{"content": "x"}]}, "field 'rejected' message 1 must be an object"),
+    ({**CONV, "rejected": []}, "field 'rejected' is empty (no messages)"),
+    ({**GOOD, "margin": "big"}, "field 'margin' must be a finite number"),
+    ('{"prompt": "the movie was", "chosen": "great .",', "malformed JSON"),
+    ("[1, 2]", "expected a JSON object"),
+]
+
+
+@pytest.mark.parametrize("bad,message", BAD_ROWS, ids=[m for _, m in BAD_ROWS])
+def test_every_bad_row_names_file_line_and_field(tmp_path, tok, bad, message):
+    src = _write(tmp_path / "bad.jsonl", [GOOD, bad, GOOD])
+    with pytest.raises(DataError) as e:
+        build_preference_dataset(src, tok)
+    assert f"{src} line 2" in str(e.value) and message in str(e.value)
+
+
+def test_skip_invalid_drops_and_counts(tmp_path, tok):
+    rows = [GOOD] + [bad for bad, _ in BAD_ROWS] + [{**GOOD, "chosen": "good ."}]
+    src = _write(tmp_path / "mixed.jsonl", rows)
+    examples, stats = build_preference_dataset(src, tok, skip_invalid=True, verbose=False)
+    assert stats.rows_read == len(rows)
+    assert stats.rows_invalid == len(BAD_ROWS) and stats.pairs == len(examples) == 2
+
+
+def test_mixed_text_and_conversational_rows_are_an_error(tmp_path, tok):
+    with pytest.raises(DataError, match="line 2.*all text or all conversational"):
+        load_preference_rows(_write(tmp_path / "x.jsonl", [GOOD, CONV]))
+
+
+def test_no_valid_rows_and_missing_file(tmp_path, tok):
+    with pytest.raises(DataError, match="no valid rows"):
+        build_preference_dataset(_write(tmp_path / "e.jsonl", [{**GOOD, "chosen": ""}]), tok, skip_invalid=True,
+                                 verbose=False)
+    with pytest.raises(DataError, match="no such data file"):
+        build_preference_dataset(str(tmp_path / "missing.jsonl"), tok)
+
+
+def test_csv_source(tmp_path, tok):
+    src = tmp_path / "p.csv"
+    src.write_text("prompt,chosen,rejected\nthe movie was,great .,awful .\n")
+    examples, stats = build_preference_dataset(src, tok)
+    assert stats.pairs == 1 and examples[0]["prompt_ids"] == _ids(tok, "the movie was")
+
+
+# ----------------------------------------------------------------------------- truncation
+LONG = {"prompt": "honestly , i thought the movie", "chosen": "was great and the plot was very good .",
+        "rejected": "was awful ."}
+
+
+def test_truncation_error_drop_truncate(tmp_path, tok):
+    src = _write(tmp_path / "t.jsonl", [LONG, GOOD])
+    full = tokenize_pair(tok, LONG)
+    limit = len(full["prompt_ids"]) + len(full["chosen_ids"]) - 3
+    with pytest.raises(DataError, match=f"line 1: .* longer than max_length {limit}"):
+        build_preference_dataset(src, tok, max_length=limit, truncation="error")
+    examples, stats = build_preference_dataset(src, tok, max_length=limit, truncation="drop", verbose=False)
+    assert stats.dropped_too_long == 1 and stats.pairs == 1
+    examples, stats = build_preference_dataset(src, tok, max_length=limit, truncation="truncate", verbose=False)
+    ex = examples[0]
+    assert stats.truncated == 1 and stats.pairs == 2
+    # the prompt loses its FIRST tokens; both responses (and their EOS) stay whole
+    assert ex["prompt_ids"] == full["prompt_ids"][3:]
+    assert ex["chosen_ids"] == full["chosen_ids"] and ex["rejected_ids"] == full["rejected_ids"]
+    assert len(ex["prompt_ids"]) + len(ex["chosen_ids"]) == limit
+    # a response longer than max_length loses its tail
+    examples, _ = build_preference_dataset(src, tok, max_length=4, truncation="truncate", verbose=False)
+    assert examples[0]["prompt_ids"] == [] and examples[0]["chosen_ids"] == full["chosen_ids"][:4]
+
+
+# ----------------------------------------------------------------------------- collation
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_collator_pads_both_sides_to_one_width_with_response_masks(tmp_path, tok, side):
+    examples, _ = build_preference_dataset(_write(tmp_path / "p.jsonl", [LONG, GOOD]), tok)
+    b = PreferenceCollator(tok.pad_token_id, padding_side=side)(examples)
+    T = max(len(e["prompt_ids"]) + max(len(e["chosen_ids"]), len(e["rejected_ids"])) for e in examples)
+    for w in ("chosen", "rejected"):
+        assert b[f"{w}_input_ids"].shape == b[f"{w}_attention_mask"].shape == b[f"{w}_response_mask"].shape == (2, T)
+        for i, e in enumerate(examples):
+            ids, attn, resp = b[f"{w}_input_ids"][i], b[f"{w}_attention_mask"][i], b[f"{w}_response_mask"][i]
+            real = ids[attn.bool()].tolist()
+            assert real == e["prompt_ids"] + e[f"{w}_ids"]
+            assert ids[~attn.bool()].eq(tok.pad_token_id).all()
+            assert ids[resp.bool()].tolist() == e[f"{w}_ids"]  # mask: the response tokens, EOS included
+            assert not (resp.bool() & ~attn.bool()).any()
+            pad_at = slice(0, T - len(real)) if side == "left" else slice(len(real), T)
+            assert attn[pad_at].sum() == 0
+    both = concat_pairs(b)
+    assert both["input_ids"].shape == (4, T)
+    assert torch.equal(both["input_ids"][:2], b["chosen_input_ids"])
+    assert torch.equal(both["response_mask"][2:], b["rejected_response_mask"])
+
+
+def test_collator_pad_to_multiple_of(tmp_path, tok):
+    examples, _ = build_preference_dataset(_write(tmp_path / "p.jsonl", [GOOD]), tok)
+    b = PreferenceCollator(tok.pad_token_id, padding_side="left", pad_to_multiple_of=8)(examples)
+    assert b["chosen_input_ids"].shape == (1, 8) and b["chosen_attention_mask"][0, :2].sum() == 0
+
+
+# ----------------------------------------------------------------------------- simulated annotators
+@pytest.mark.parametrize("tau", [0.05, 0.15, 1.0])
+def test_annotator_probability_is_a_sigmoid_of_the_gold_gap(tau):
+    for ga, gb in [(0.9, -0.5), (-0.2, 0.3), (0.1, 0.1), (1.0, -1.0)]:
+        assert annotator_probability(ga, gb, tau) == pytest.approx(1 / (1 + math.exp(-(ga - gb) / tau)))
+    assert annotator_probability(1.0, -1.0, 1e-4) == 1.0 and annotator_probability(-1.0, 1.0, 1e-4) == 0.0
+
+
+def test_label_pairs_draws_labels_with_the_annotator_probability():
+    prompts = ["p"] * 4000
+    comps = [["a", "b"]] * 4000
+    scores = [[0.3, 0.0]] * 4000
+    rows, counts = label_pairs(prompts, comps, scores, tau=0.3, rng=random.Random(0))
+    p = 1 / (1 + math.exp(-1.0))
+    frac_a = sum(r["chosen"] == "a" for r in rows) / len(rows)
+    assert abs(frac_a - p) < 0.03
+    for r in rows:
+        assert r["p_chosen"] == pytest.approx(p if r["chosen"] == "a" else 1 - p)
+        assert (r["chosen_score"], r["rejected_score"]) == ((0.3, 0.0) if r["chosen"] == "a" else (0.0, 0.3))
+    again, _ = label_pairs(prompts, comps, scores, tau=0.3, rng=random.Random(0))
+    assert again == rows  # seeded
+
+
+def test_label_pairs_pairing_and_skips():
+    rows, counts = label_pairs(["p"], [["a", "b", "c", "d"]], [[0.1, 0.2, 0.3, 0.4]], tau=0.1, rng=random.Random(0))
+    assert len(rows) == 2
+    assert {frozenset((r["chosen"], r["rejected"])) for r in rows} == {frozenset("ab"), frozenset("cd")}
+    rows, _ = label_pairs(["p"], [["a", "b", "c"]], [[0.1, 0.2, 0.3]], tau=0.1, rng=random.Random(0), pairing="all")
+    assert len(rows) == 3
+    rows, counts = label_pairs(["p", "q"], [["a", "a"], ["", "b"]], [[0.1, 0.1], [0.0, 0.2]], tau=0.1,
+                               rng=random.Random(0))
+    assert rows == [] and counts == {"identical_skipped": 1, "empty_skipped": 1}
+
+
+def test_config_validation():
+    from rl_core.config import ConfigError
+
+    with pytest.raises(ConfigError, match="completions_per_prompt"):
+        PreferencesConfig(completions_per_prompt=1)
+    with pytest.raises(ConfigError, match="tau"):
+        PreferencesConfig(tau=0.0)
+
+
+# ----------------------------------------------------------------------------- the stage on a tiny model
+def test_make_preferences_on_a_tiny_model(tmp_path, tok):
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import gold_score, sample_review
+
+    lm = build_tiny_lm(tok, "llama", hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, seed=0)
+    save_model(lm, tok, tmp_path / "lm")
+    rng = random.Random(1)
+    train_p = [sample_review(rng)[0] for _ in range(12)]
+    test_p = [f"{p} ," for p in (sample_review(rng)[0] for _ in range(6))]  # disjoint from the train prompts
+    _write(tmp_path / "train_prompts.jsonl", [{"prompt": p} for p in train_p])
+    _write(tmp_path / "test_prompts.jsonl", [{"prompt": p} for p in test_p])
+    _write(tmp_path / "gold_prompts.jsonl", [{"prompt": p} for p in test_p[:4]])
+    cfg = PreferencesConfig(output_dir=str(tmp_path / "prefs"), model=str(tmp_path / "lm"),
+                            train_prompts=str(tmp_path / "train_prompts.jsonl"),
+                            test_prompts=str(tmp_path / "test_prompts.jsonl"),
+                            gold_eval_prompts=str(tmp_path / "gold_prompts.jsonl"), completions_per_prompt=4,
+                            max_new_tokens=6, tau=0.2, seed=3)
+    stats = make_preferences(cfg)
+    out = tmp_path / "prefs"
+    train = [json.loads(x) for x in (out / "train.jsonl").read_text().splitlines()]
+    test = [json.loads(x) for x in (out / "test.jsonl").read_text().splitlines()]
+    assert {r["prompt"] for r in train} <= set(train_p) and {r["prompt"] for r in test} <= set(test_p)
+    for r in train + test:
+        assert set(r) == {"prompt", "chosen", "rejected", "chosen_score", "rejected_score", "p_chosen"}
+        assert r["chosen"] != r["rejected"]
+        assert gold_score([r["chosen"], r["rejected"]]) == [r["chosen_score"], r["rejected_score"]]
+        assert r["p_chosen"] == pytest.approx(annotator_probability(r["chosen_score"], r["rejected_score"], 0.2))
+    ps = [r["p_chosen"] for r in test]
+    assert stats["test"]["bayes_optimal_accuracy"] == pytest.approx(sum(max(p, 1 - p) for p in ps) / len(ps))
+    assert json.loads((out / "stats.json").read_text())["test"]["pairs"] == len(test)
+    gold_rows = [json.loads(x) for x in (out / "gold_eval.jsonl").read_text().splitlines()]
+    assert all(set(r) == {"prompt", "response", "score"} for r in gold_rows) and len(gold_rows) <= 4
+    # the written pairs are valid preference data, and the run is a function of the config
+    build_preference_dataset(out / "train.jsonl", tok)
+    before = (out / "train.jsonl").read_text()
+    make_preferences(cfg)
+    assert (out / "train.jsonl").read_text() == before

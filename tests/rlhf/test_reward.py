@@ -1,0 +1,151 @@
+"""Tier (b): `train_reward` for a few steps on a tiny model: finite loss, parameters changed, checkpoint written,
+reload identical, resume exact; plus the one-forward contract and the loss wiring."""
+
+import json
+import random
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from rlhf.models import build_tiny_lm, load_reward_model, save_model
+from rlhf.reward import RewardConfig, pair_rewards, pearson, reward_loss, train_reward
+from rlhf.tasks.sentiment import build_tokenizer, gold_score, sample_review
+
+TINY = dict(hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """A tiny LM directory and preference files labelled by the gold judge (chosen = higher VADER score)."""
+    root = tmp_path_factory.mktemp("reward")
+    tok = build_tokenizer()
+    save_model(build_tiny_lm(tok, "llama", seed=0, **TINY), tok, root / "lm")
+    rng = random.Random(0)
+
+    def pairs(n):
+        rows = []
+        while len(rows) < n:
+            p, a = sample_review(rng)
+            _, b = sample_review(rng)
+            ga, gb = gold_score([a, b])
+            if a == b or ga == gb:
+                continue
+            if ga < gb:
+                a, b, ga, gb = b, a, gb, ga
+            rows.append({"prompt": p, "chosen": a, "rejected": b, "p_chosen": 0.8})
+        return rows
+
+    for name, n in (("train", 96), ("test", 32)):
+        (root / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in pairs(n)))
+    gold = [sample_review(rng) for _ in range(20)]
+    (root / "gold.jsonl").write_text("".join(
+        json.dumps({"prompt": p, "response": c, "score": gold_score([c])[0]}) + "\n" for p, c in gold))
+    return root, tok
+
+
+def _cfg(root, out, **kw):
+    base = dict(output_dir=str(root / out), model=str(root / "lm"), train_data=str(root / "train.jsonl"),
+                eval_data=str(root / "test.jsonl"), gold_eval_data=str(root / "gold.jsonl"), batch_size=16,
+                max_steps=6, lr=3e-3, log_every=1, eval_every=3, tensorboard=False)
+    return RewardConfig(**{**base, **kw})
+
+
+def _metrics(path):
+    return [json.loads(x) for x in (path / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_smoke_run_trains_saves_and_reloads_identically(setup):
+    root, tok = setup
+    cfg = _cfg(root, "run", center_coef=0.01)
+    summary = train_reward(cfg)
+    out = root / "run"
+    # finite loss and the metrics TRL users know, train and held-out
+    rows = _metrics(out)
+    train_rows = [r for r in rows if "train/loss" in r]
+    assert len(train_rows) == 6 and all(torch.isfinite(torch.tensor(r["train/loss"])) for r in train_rows)
+    for key in ("train/accuracy", "train/margin", "train/mean_reward", "train/min_reward", "train/max_reward",
+                "train/center_loss", "train/grad_norm"):
+        assert key in train_rows[-1]
+    evals = [r for r in rows if "eval/accuracy" in r]
+    assert [r["step"] for r in evals] == [0, 3, 6]
+    assert {"eval/loss", "eval/margin", "eval/gold_pearson", "eval/bayes_accuracy"} <= set(evals[-1])
+    assert evals[-1]["eval/bayes_accuracy"] == pytest.approx(0.8)
+    assert summary["steps"] == 6 and summary["data"]["train"]["pairs"] == 96 and summary["train_pairs_per_second"] > 0
+    assert {"eval_accuracy", "initial_eval_accuracy", "eval_gold_pearson"} <= set(summary)
+    # parameters changed: the transformer and the new head
+    init = load_reward_model(str(root / "lm"), tok)
+    final = load_file(str(out / "model.safetensors"))
+    init_sd = init.state_dict()
+    q = "model.layers.0.self_attn.q_proj.weight"
+    assert not torch.equal(final[q], init_sd[q])
+    assert "score.weight" in final and "lm_head.weight" not in final
+    # checkpoint written, holding the same weights as the final HF directory
+    ckpt = out / "checkpoints" / "step-0000006"
+    assert (ckpt / "trainer_state.json").is_file()
+    ck = load_file(str(ckpt / "model.safetensors"))
+    assert all(torch.equal(ck[k], final[k]) for k in ck if k in final)
+    # reload identical: the saved directory scores exactly like the trained in-memory weights
+    from transformers import AutoModelForSequenceClassification
+
+    plain = AutoModelForSequenceClassification.from_pretrained(str(out)).eval()
+    init.load_state_dict(final, strict=False)
+    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+
+    examples, _ = build_preference_dataset(root / "test.jsonl", tok)
+    batch = PreferenceCollator(tok.pad_token_id)(examples[:8])
+    with torch.no_grad():
+        a = torch.cat(pair_rewards(init.eval(), batch))
+        b = torch.cat(pair_rewards(plain, batch))
+    assert torch.equal(a, b)
+
+
+def test_one_forward_per_micro_batch_and_margin_column(setup):
+    root, tok = setup
+    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+
+    model = load_reward_model(str(root / "lm"), tok)
+    calls = []
+    model.register_forward_hook(lambda m, args, kwargs_out: calls.append(1))
+    examples, _ = build_preference_dataset(root / "train.jsonl", tok)
+    batch = PreferenceCollator(tok.pad_token_id)(examples[:4])
+    cfg = _cfg(root, "unused")
+    loss, stats = reward_loss(model, batch, cfg)
+    assert len(calls) == 1 and "train/loss" not in stats and stats["train/num_tokens"] > 0
+    with torch.no_grad():
+        c, r = pair_rewards(model, batch)
+    expect = -torch.nn.functional.logsigmoid(c - r - 0.7).mean()
+    batch["margin"] = torch.full((4,), 0.7)
+    loss_m, _ = reward_loss(model, batch, cfg)
+    assert float(loss_m.detach()) == pytest.approx(float(expect), rel=1e-5)
+
+
+def test_resume_continues_exactly(setup):
+    root, tok = setup
+    full = train_reward(_cfg(root, "full", save_every=3, eval_every=0, gold_eval_data=None))
+    cfg = _cfg(root, "cut", save_every=3, eval_every=0, gold_eval_data=None)
+    train_reward(cfg)
+    # simulate a run killed after its step-3 checkpoint
+    import shutil
+
+    shutil.rmtree(root / "cut" / "checkpoints" / "step-0000006")
+    (root / "cut" / "model.safetensors").unlink()
+    resumed = train_reward(cfg, resume=True)
+    assert resumed["resumed_from"].endswith("step-0000003") and resumed["steps"] == full["steps"] == 6
+    a, b = load_file(str(root / "full" / "model.safetensors")), load_file(str(root / "cut" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed["initial_eval_accuracy"] == full["initial_eval_accuracy"]
+
+
+def test_pearson_and_config_checks():
+    import numpy as np
+
+    x, y = [1.0, 2.0, 3.0, -1.0], [2.0, 4.0, 6.5, 0.3]
+    assert pearson(x, y) == pytest.approx(float(np.corrcoef(x, y)[0, 1]), rel=1e-12)
+    assert pearson([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) == 0.0
+    from rl_core.config import ConfigError
+
+    with pytest.raises(ConfigError, match="center_coef"):
+        RewardConfig(center_coef=-1.0)
+    with pytest.raises(ConfigError, match="model"):
+        RewardConfig(model=" ")
