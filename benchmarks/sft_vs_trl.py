@@ -59,7 +59,7 @@ def _worker(name: str, args: argparse.Namespace) -> dict:
         cfg = SFTConfig(output_dir=str(out), model=args.model, train_data=args.data, eval_data=None,
                         batch_size=args.batch_size, max_length=args.max_length, max_steps=args.steps, lr=1e-3,
                         lr_scheduler="constant", max_grad_norm=1.0, log_every=args.log_every, save_every=0,
-                        tensorboard=False, seed=0)
+                        tensorboard=False, seed=0, group_by_length=args.group_by_length)
         s = train_sft(cfg)
         return {"tokens": s["train_tokens"], "seconds": s["loop_time_s"], "loss": s["train_loss"]}
     # ---- TRL
@@ -77,7 +77,8 @@ def _worker(name: str, args: argparse.Namespace) -> dict:
                     weight_decay=0.0, warmup_steps=0, logging_steps=args.log_every, save_strategy="no",
                     report_to="none", max_length=args.max_length, completion_only_loss=True, packing=False,
                     use_cpu=True, bf16=False, fp16=False, dataloader_num_workers=0, seed=0, disable_tqdm=True,
-                    include_num_input_tokens_seen="non_padding")
+                    include_num_input_tokens_seen="non_padding",
+                    train_sampling_strategy="group_by_length" if args.group_by_length else "random")
     trainer = SFTTrainer(model=model, args=cfg, train_dataset=ds, processing_class=tok)
     # Same token sequences and loss masks as ours (checked on the first rows).
     ours, _ = build_lm_dataset(args.data, tok, max_length=args.max_length)
@@ -104,6 +105,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--log_every", type=int, default=10)
+    ap.add_argument("--group_by_length", action="store_true",
+                    help="length-grouped batches on both sides (our group_by_length, TRL's train_sampling_strategy)")
     ap.add_argument("--worker", choices=CONTENDERS)
     ap.add_argument("--model")
     ap.add_argument("--data")
@@ -123,13 +126,15 @@ def main() -> None:
                 cmd = [sys.executable, __file__, "--worker", name, "--model", model, "--data", data, "--work", tmp,
                        "--steps", str(args.steps), "--batch_size", str(args.batch_size), "--max_length",
                        str(args.max_length), "--threads", str(args.threads), "--log_every", str(args.log_every)]
+                cmd += ["--group_by_length"] if args.group_by_length else []
                 proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
                 line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
                 if proc.returncode or not line:
                     sys.exit(f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
                 results[name].append(json.loads(line[0][len("RESULT "):]))
     print(f"\nSFT, tiny Llama (4x128), batch {args.batch_size}, max_length {args.max_length}, {args.steps} steps, "
-          f"{args.threads} threads, median of {args.repeats}\n")
+          f"{args.threads} threads, {'length-grouped' if args.group_by_length else 'random'} batches, "
+          f"median of {args.repeats}\n")
     print("| implementation | tokens | loop seconds | tokens/s | last logged loss |")
     print("|---|---:|---:|---:|---:|")
     rate = {}

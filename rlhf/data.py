@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -125,7 +126,10 @@ def _records_from_jsonl(p: Path) -> list[Record]:
 
 
 def _records_from_json(p: Path) -> list[Record]:
-    text = p.read_text(encoding="utf-8")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise DataError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
@@ -473,7 +477,7 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
     stats = DataStats(source=str(source), format=fmt, rows_read=rows.n_read, rows_invalid=rows.n_invalid)
     if rows.n_invalid:
         print(f"warning: {source}: dropped {rows.n_invalid} invalid rows of {rows.n_read}, e.g. "
-              + "; ".join(rows.invalid_examples), flush=True)
+              + "; ".join(rows.invalid_examples), file=sys.stderr, flush=True)
     conversational_pc = fmt == "prompt_completion" and is_conversational_value(rows.rows[0]["prompt"])
     if conversational_pc:
         from trl.data_utils import apply_chat_template  # heavy import: only for chat-formatted pairs
@@ -511,7 +515,7 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
     stats.examples = len(examples)
     if stats.dropped_too_long or stats.truncated:
         print(f"note: {source}: {stats.truncated} examples truncated and {stats.dropped_too_long} dropped "
-              f"at max_length {max_length} (truncation: {truncation})", flush=True)
+              f"at max_length {max_length} (truncation: {truncation})", file=sys.stderr, flush=True)
     if not examples:
         raise DataError(f"{source}: no examples left after truncation at max_length {max_length}")
     return examples, stats

@@ -107,11 +107,12 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
     ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
     ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.preferences.PreferenceCollator` batch."""
     from rlhf.preferences import concat_pairs
-    from rlhf.sequence import shift_mask, summed_logprobs
+    from rlhf.sequence import summed_logprobs
 
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
     logps = summed_logprobs(model, seq["input_ids"], seq["attention_mask"], seq["response_mask"])
-    lengths = shift_mask(seq["response_mask"] * seq["attention_mask"]).sum(-1)
+    # response tokens per row (TRL's IPO normaliser: the unshifted completion mask)
+    lengths = (seq["response_mask"] * seq["attention_mask"]).sum(-1).to(logps.dtype)
     chosen, rejected = logps.chunk(2)
     chosen_lengths, rejected_lengths = lengths.chunk(2)
     return {"chosen_logps": chosen, "rejected_logps": rejected,

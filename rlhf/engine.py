@@ -96,6 +96,8 @@ class TrainConfig:
     keep_checkpoints: int = option(2, "how many of the latest checkpoints to keep")
     tensorboard: bool = option(True, "also log to TensorBoard (output_dir/tensorboard) when it is installed")
     skip_invalid: bool = option(False, "drop invalid data rows (and count them) instead of stopping")
+    group_by_length: bool = option(False, "batch examples of similar length together (less padding compute; "
+                                   "the order stays a function of seed and epoch)")
     on_nonfinite: Literal["skip", "stop"] = option("skip", "on a NaN/inf loss or gradient: skip the update, "
                                                    "or stop with an error")
 
@@ -123,10 +125,18 @@ class EpochSampler(torch.utils.data.Sampler[int]):
     Every process draws the same permutation (accelerate then shards it), and a resumed run can skip
     the batches of the current epoch it already consumed: nothing depends on how much global RNG was
     used before.
+
+    With ``lengths`` and ``batch_size`` the order is transformers' ``get_length_grouped_indices``
+    (``group_by_length``): the permutation is cut into megabatches of up to 50 batches, each sorted by
+    decreasing length, so a batch holds examples of similar length and little compute goes to padding.
     """
 
-    def __init__(self, n: int, seed: int, shuffle: bool = True):
+    def __init__(self, n: int, seed: int, shuffle: bool = True, lengths: Sequence[int] | None = None,
+                 batch_size: int | None = None):
         self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+        if lengths is not None and len(lengths) != n:
+            raise ValueError(f"lengths has {len(lengths)} entries for {n} examples")
+        self.lengths, self.batch_size = lengths, batch_size
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -138,6 +148,10 @@ class EpochSampler(torch.utils.data.Sampler[int]):
         if not self.shuffle:
             return iter(range(self.n))
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        if self.lengths is not None and self.batch_size:
+            from transformers.trainer_pt_utils import get_length_grouped_indices
+
+            return iter(get_length_grouped_indices(list(self.lengths), self.batch_size, generator=g))
         return iter(torch.randperm(self.n, generator=g).tolist())
 
 
@@ -183,11 +197,16 @@ class Run:
 
     # ------------------------------------------------------------------ building blocks
     def dataloader(self, dataset: Sequence[Any], collate_fn: Callable[[list[Any]], Any], *,
-                   batch_size: int | None = None, shuffle: bool = False) -> torch.utils.data.DataLoader:
-        """A (not yet prepared) DataLoader; shuffled by :class:`EpochSampler` when ``shuffle``."""
-        sampler = EpochSampler(len(dataset), self.cfg.seed, shuffle=shuffle)
-        return torch.utils.data.DataLoader(dataset, batch_size=batch_size or self.cfg.batch_size, sampler=sampler,
-                                           collate_fn=collate_fn, num_workers=0)
+                   batch_size: int | None = None, shuffle: bool = False,
+                   lengths: Sequence[int] | None = None) -> torch.utils.data.DataLoader:
+        """A (not yet prepared) DataLoader; shuffled by :class:`EpochSampler` when ``shuffle``, and grouped
+        by length when ``cfg.group_by_length`` and the examples' ``lengths`` are given."""
+        bs = batch_size or self.cfg.batch_size
+        grouped = shuffle and lengths is not None and self.cfg.group_by_length
+        sampler = EpochSampler(len(dataset), self.cfg.seed, shuffle=shuffle, lengths=lengths if grouped else None,
+                               batch_size=bs if grouped else None)
+        return torch.utils.data.DataLoader(dataset, batch_size=bs, sampler=sampler, collate_fn=collate_fn,
+                                           num_workers=0)
 
     def optimizer(self, model: torch.nn.Module, *, lr: float | None = None,
                   weight_decay: float | None = None) -> torch.optim.Optimizer:
@@ -536,7 +555,7 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     """
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState, GradientState
-    from accelerate.utils import set_seed
+    from accelerate.utils import ProjectConfiguration, set_seed
 
     # Stages run one after another in one process (the pipeline, the tests): accelerate's shared state
     # would otherwise pin the first stage's precision. The process group (PartialState) is kept.
@@ -544,8 +563,13 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     GradientState._reset_state()
     out = Path(cfg.output_dir)
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
-    accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no",
-                              log_with=log_with, project_dir=str(out), step_scheduler_with_optimizer=False)
+    # cpu=True on machines without an accelerator, so that `accelerate launch --num_processes 2` (torchrun
+    # env vars) gives a gloo MULTI_CPU group rather than independent single processes.
+    no_accelerator = not (torch.accelerator.is_available() if hasattr(torch, "accelerator") else torch.cuda.is_available())
+    accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no", cpu=no_accelerator,
+                              log_with=log_with, step_scheduler_with_optimizer=False,
+                              project_config=ProjectConfiguration(project_dir=str(out),
+                                                                  logging_dir=str(out / "tensorboard")))
     set_seed(cfg.seed)
     resume_dir, resume_state = None, None
     root = out / CHECKPOINT_DIR

@@ -11,6 +11,8 @@ Every model is sampled with the SAME settings and the SAME seed (the project's K
                      the log-probs from :func:`rlhf.sequence.sequence_logprobs` (the one shift and mask).
                      With ``temperature=1, top_k=0, top_p=1`` the samples come from pi itself and the estimate is
                      unbiased for the KL of the response distributions cut at ``max_new_tokens`` tokens
+``*_score_delta``    mean paired difference to the reference's response for the same prompt and sample index,
+                     with its (paired) stderr: the statistic that says whether a model beats the reference
 ``win_rate_gold``    P(judge(policy response) > judge(reference response)) for the same prompt and sample index,
                      ties counted 1/2; the reference's own samples come from the same sampler and seed
 ``win_rate_reward``  the same with the reward model as the judge
@@ -48,6 +50,7 @@ TABLE_FILE = "eval.md"
 # (key, column header, format) of the table; a key absent from every row is left out.
 COLUMNS = [
     ("gold_score", "gold", "{:+.3f}"),
+    ("gold_score_delta", "Δgold vs ref", "{:+.3f}"),
     ("reward_score", "reward", "{:+.3f}"),
     ("kl", "KL", "{:.3f}"),
     ("win_rate_gold", "win(gold)", "{:.2f}"),
@@ -212,6 +215,10 @@ def _model_metrics(samples: Samples, scores: dict[str, list[float]], ref_scores:
     for key in ("gold", "reward"):
         if key in scores:
             m[f"{key}_score"], m[f"{key}_score_stderr"] = mean_stderr(scores[key])
+            # paired with the reference's response to the same prompt and sample index: the difference's
+            # stderr is what says whether a model beats the reference
+            m[f"{key}_score_delta"], m[f"{key}_score_delta_stderr"] = mean_stderr(
+                [a - b for a, b in zip(scores[key], ref_scores[key])])
             m[f"win_rate_{key}"] = win_rate(scores[key], ref_scores[key])
     if kl is not None:
         m["kl"], m["kl_stderr"] = mean_stderr(kl)

@@ -228,7 +228,8 @@ def decide(stage: Stage, stage_cfg: Any, inputs: dict[str, str], resume: bool) -
         return "run", "no record of an earlier run"
     diff = config_diff(load_config_dict(saved), to_dict(stage_cfg))
     if diff:
-        return "run", "config changed: " + ", ".join(diff[:3]) + (" ..." if len(diff) > 3 else "")
+        shown = [d if len(d) <= 80 else d[:77] + "..." for d in diff[:3]]
+        return "run", "config changed: " + ", ".join(shown) + (f" (+{len(diff) - 3} more)" if len(diff) > 3 else "")
     if marker.get("inputs") != inputs:
         changed = sorted(k for k in set(inputs) | set(marker.get("inputs", {}))
                          if inputs.get(k) != marker.get("inputs", {}).get(k))

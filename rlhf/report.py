@@ -285,6 +285,24 @@ def samples_table(eval_data: dict[str, Any], names: list[str], num: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def verdicts(finals: list[dict[str, Any]]) -> list[str]:
+    """One line per final policy: its gold score against SFT's, with the paired difference and its stderr."""
+    sft = next((m for m in finals if m["name"] == "sft"), None)
+    if sft is None or "gold_score" not in sft["metrics"]:
+        return []
+    lines = []
+    for m in finals:
+        x = m["metrics"]
+        if m["name"] == "sft" or "gold_score_delta" not in x:
+            continue
+        d, se = x["gold_score_delta"], x.get("gold_score_delta_stderr", 0.0)
+        word = "above" if d > 2 * se else "below" if d < -2 * se else "not distinguishable from"
+        lines.append(f"- **{m['name']}**: mean gold {x['gold_score']:+.3f}, {word} SFT ({sft['metrics']['gold_score']:+.3f}): "
+                     f"paired difference {d:+.3f} ± {se:.3f}, gold win rate {x.get('win_rate_gold', float('nan')):.2f}, "
+                     f"KL {x.get('kl', float('nan')):.2f} nats.")
+    return lines + [""] if lines else []
+
+
 def stages_table(pipeline: dict[str, Any]) -> str:
     lines = ["| # | stage | status | wall s | CPU s |", "|---|---|---|---|---|"]
     for i, s in enumerate(pipeline.get("stages", []), 1):
@@ -327,6 +345,7 @@ def write_report(run_dir: str | Path, *, num_samples: int = 6) -> Path:
                f"KL and win rates are against `{Path(str(eval_data.get('reference', ''))).name}`; "
                "± is one standard error.", "",
                metrics_table(finals, columns=COLUMNS)]
+        md += verdicts(finals)
         points = frontier_points(eval_data, root)
         if points:
             plot_frontier(points, figs / "frontier.png")

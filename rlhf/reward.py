@@ -55,6 +55,8 @@ class RewardConfig(TrainConfig):
     max_length: int = option(128, "maximum tokens of prompt + response + EOS")
     truncation: Truncation = option("truncate", "over-long pairs: error, drop, or truncate (prompt from the left "
                                     "first, then the responses' tails)")
+    group_by_length: bool = option(True, "batch pairs of similar length together (less padding, ~1.5x faster on "
+                                   "the sentiment pairs); the order is still a seeded shuffle per epoch")
     padding_side: Literal["left", "right"] = option("right", "padding side of training batches (scores do not "
                                                     "depend on it: position ids come from the attention mask)")
     eval_batch_size: int = option(64, "pairs per evaluation batch per process")
@@ -169,7 +171,13 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     from rlhf.data import DataError
     from rlhf.engine import start_run
     from rlhf.models import count_parameters, load_reward_model, load_tokenizer
-    from rlhf.preferences import PreferenceCollator, build_preference_dataset, load_preference_rows
+    from rlhf.preferences import (
+        PreferenceCollator,
+        build_preference_dataset,
+        length_grouped_sampler,
+        load_preference_rows,
+        pair_length,
+    )
     from rlhf.reward_model import model_max_length
 
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
@@ -202,7 +210,12 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     if cfg.gold_eval_data and len(gold) < 3:
         raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold)}")
     collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
-    train_dl = run.dataloader(train_set, collate, shuffle=True)
+    if cfg.group_by_length:
+        sampler = length_grouped_sampler([pair_length(e) for e in train_set], cfg.batch_size, cfg.seed)
+        train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler,
+                                               collate_fn=collate, num_workers=0)
+    else:
+        train_dl = run.dataloader(train_set, collate, shuffle=True)
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

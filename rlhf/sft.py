@@ -41,6 +41,8 @@ class LMDataConfig(TrainConfig):
     max_length: int = option(128, "maximum tokens per example (prompt + completion + EOS)")
     truncation: Truncation = option("truncate", "over-long examples: error, drop, or truncate (cut the completion; "
                                     "an example whose prompt leaves no room is dropped)")
+    group_by_length: bool = option(True, "batch examples of similar length together (transformers' "
+                                   "group_by_length; ~1.6x less padding compute on the sentiment data)")
     eval_batch_size: int = option(64, "examples per evaluation batch per process")
     max_eval_examples: int = option(0, "evaluate on at most this many held-out examples (0 = all)")
 
@@ -149,10 +151,11 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     train_set, train_stats = build_lm_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = (build_lm_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
                             if cfg.eval_data else (None, None))
-    if eval_set is not None and cfg.max_eval_examples:
-        eval_set = eval_set[: cfg.max_eval_examples]
+    if eval_set is not None:
+        # evaluation sums over every example, so its order is free: by length, for little padding
+        eval_set = sorted(eval_set[: cfg.max_eval_examples or None], key=lambda x: len(x["input_ids"]))
     collate = LMCollator(tokenizer.pad_token_id, padding_side="right")
-    train_dl = run.dataloader(train_set, collate, shuffle=True)
+    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[len(x["input_ids"]) for x in train_set])
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

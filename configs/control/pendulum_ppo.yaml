@@ -1,5 +1,6 @@
 # PPO on Pendulum-v1 (Box actions, diagonal Gaussian): observation and reward normalisation,
-# 4 envs x 1024 steps, gamma 0.9, GAE 0.95, 10 epochs, lr 1e-3.
+# 4 envs x 1024 steps, gamma 0.9, GAE 0.95, 10 epochs of minibatches of 256, lr 1e-3 annealed
+# linearly (constant lr with minibatches of 64 solved early, then collapsed its entropy and regressed).
 # Target: deterministic eval mean >= -250 within 300k env steps.
 env_id: Pendulum-v1
 algo: ppo
@@ -11,8 +12,9 @@ norm_reward: true
 gamma: 0.9
 lam: 0.95
 lr: 0.001
+lr_schedule: linear
 n_epochs: 10
-minibatch_size: 64
+minibatch_size: 256
 clip_eps: 0.2
 ent_coef: 0.0
 log_std_init: 0.0

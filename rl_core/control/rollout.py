@@ -69,10 +69,11 @@ def autoreset_mode(envs: Any) -> str:
 
 
 def _tensor(x: np.ndarray) -> torch.Tensor:
-    """A copy in torch-allocated (64-byte aligned) memory. Not ``from_numpy``: numpy aligns to 16
-    bytes, and the BLAS kernels' last bits depend on the input's alignment, which would make a
-    resumed run differ from an uninterrupted one."""
-    return torch.tensor(x)
+    """A C-contiguous copy in torch memory. The same observation must reach the network with the
+    same memory layout every time: native vector envs return Fortran-ordered arrays (CartPole's
+    ``state.T``) while a checkpointed copy is C-ordered, and BLAS rounds a transposed input
+    differently in the last bit -- enough to make a resumed run differ from an uninterrupted one."""
+    return torch.tensor(np.ascontiguousarray(x))
 
 
 # ---------------------------------------------------------------------------- normalisation
@@ -163,7 +164,7 @@ class RolloutCollector:
         self.mode = autoreset_mode(envs)
         self.num_envs = envs.num_envs
         obs, _ = envs.reset(seed=seed)
-        self.obs = np.asarray(obs)
+        self.obs = np.ascontiguousarray(obs)
         normalizer.update_obs(self.obs)
         self.autoreset = np.zeros(self.num_envs, bool)  # NEXT_STEP: the next step of env i is a reset
         self.episode_return = np.zeros(self.num_envs, np.float64)
@@ -227,7 +228,7 @@ class RolloutCollector:
             trunc_buf.append(torch.from_numpy(truncated & mask))
             mask_buf.append(torch.from_numpy(mask))
 
-            self.obs = np.asarray(next_obs)
+            self.obs = np.ascontiguousarray(next_obs)
             self.normalizer.update_obs(self.obs)
             self.autoreset = done if self.mode == "next_step" else np.zeros(N, bool)
 

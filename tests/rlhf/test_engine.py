@@ -91,6 +91,18 @@ def test_epoch_sampler_depends_only_on_seed_and_epoch():
     assert list(EpochSampler(5, seed=0, shuffle=False)) == [0, 1, 2, 3, 4]
 
 
+def test_length_grouped_order_is_seeded_and_cuts_padding():
+    g = torch.Generator().manual_seed(0)
+    lengths = torch.randint(1, 40, (800,), generator=g).tolist()
+    a = list(EpochSampler(800, seed=2, lengths=lengths, batch_size=8))
+    assert a == list(EpochSampler(800, seed=2, lengths=lengths, batch_size=8)) and sorted(a) == list(range(800))
+
+    def padded(order):
+        return sum(max(lengths[j] for j in order[i:i + 8]) * 8 for i in range(0, 800, 8))
+
+    assert padded(a) < 0.75 * padded(list(EpochSampler(800, seed=2)))
+
+
 def test_training_runs_logs_checkpoints_and_summarises(tmp_path):
     cfg = _cfg(tmp_path)
     _, run = _train(cfg)

@@ -287,3 +287,24 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
     before = (out / "train.jsonl").read_text()
     make_preferences(cfg)
     assert (out / "train.jsonl").read_text() == before
+
+
+def test_length_grouped_sampler_is_a_seeded_permutation_with_less_padding():
+    from rlhf.preferences import length_grouped_sampler
+
+    rng = random.Random(0)
+    lengths = [rng.randint(3, 45) for _ in range(1000)]
+    sampler = length_grouped_sampler(lengths, batch_size=32, seed=0, mega_batch_mult=4)
+    order = list(sampler)
+    assert sorted(order) == list(range(1000)) and len(sampler) == 1000
+    assert list(sampler) == order  # a function of (seed, epoch)
+    sampler.set_epoch(1)
+    assert list(sampler) != order
+    batches = [order[i:i + 32] for i in range(0, 1000, 32)]
+    shuffled = list(range(1000))
+    rng.shuffle(shuffled)
+
+    def padding(bs):
+        return sum(max(lengths[j] for j in b) * len(b) - sum(lengths[j] for j in b) for b in bs)
+
+    assert padding(batches) < 0.4 * padding([shuffled[i:i + 32] for i in range(0, 1000, 32)])

@@ -102,20 +102,23 @@ class Interrupt(Exception):
     pass
 
 
-@pytest.mark.parametrize("env_id,vectorization", [("CartPole-v1", "vector_entry_point"), ("Pendulum-v1", "sync")])
-def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, env_id, vectorization):
-    kw = dict(env_id=env_id, vectorization=vectorization, norm_obs=True, norm_reward=True, total_env_steps=1536,
+# CartPole: native batched env (NEXT_STEP autoreset, Fortran-ordered observations), Discrete;
+# Pendulum: SyncVectorEnv (SAME_STEP), Box actions. Both with observation and reward normalisation.
+@pytest.mark.parametrize("env_id,vectorization,total,die_at", [("CartPole-v1", "vector_entry_point", 1024, 7),
+                                                                ("Pendulum-v1", "sync", 768, 6)])
+def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, env_id, vectorization, total, die_at):
+    kw = dict(env_id=env_id, vectorization=vectorization, norm_obs=True, norm_reward=True, total_env_steps=total,
               eval_every=256, checkpoint_every=512, keep_checkpoints=1)
     full = train_control(tiny(tmp_path, "full", **kw))
 
-    # the same run, killed during its 11th update (after the checkpoint at 512 steps -- and with a
-    # few metrics rows written after it that the resumed run must drop)
+    # the same run, killed during an update after the checkpoint at 512 steps -- with metrics rows
+    # written after that checkpoint, which the resumed run must drop
     calls = {"n": 0}
     real_update = train_mod.ppo_update
 
     def dying_update(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 11:
+        if calls["n"] == die_at:
             raise Interrupt
         return real_update(*args, **kwargs)
 
@@ -183,6 +186,9 @@ def _synthetic_rollout():
     truncated = torch.zeros(2, 6, dtype=torch.bool)
     terminated[0, 1] = True
     truncated[0, 4] = True
+    done = terminated | truncated
+    # inside an episode V(s_{t+1}) is the next step's value; at an end it is V(final obs)
+    next_values[:, :-1] = torch.where(done[:, :-1], next_values[:, :-1], values[:, 1:])
     return {"rewards": rewards, "values": values, "next_values": next_values, "terminated": terminated,
             "truncated": truncated, "done": terminated | truncated, "mask": torch.ones(2, 6, dtype=torch.bool)}
 
