@@ -1,7 +1,7 @@
 """Benchmark (not a test): `rlhf dpo` against TRL's DPOTrainer, same model, pairs, batch size and max length.
 
     .venv/bin/python benchmarks/dpo_vs_trl.py                       # sentiment SFT model + prefs if they exist
-    .venv/bin/python benchmarks/dpo_vs_trl.py --steps 40 --batch_size 32 --repeats 3 --threads 2
+    .venv/bin/python benchmarks/dpo_vs_trl.py --steps 40 --batch_size 32 --repeats 3 --threads 1
 
 Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs (one epoch over exactly
 ``steps * batch_size`` pairs, so our reference pre-pass covers exactly the pairs trained on) in a FRESH
@@ -23,9 +23,10 @@ Contenders:
 
 ``pairs/s`` is end to end: ``steps * batch_size`` over the wall time from the call that loads the model from
 its directory to the end of training (tokenisation, the reference pass, the training loop and our final save
-included). ``loop pairs/s`` is over the training loop alone as each library reports it (our summary's
-``train_time_s``, which counts forward/backward/step only; TRL's ``train_runtime``, which also counts its data
-loading and callbacks), so it is indicative only.
+included; the libraries are imported before the clock starts on both sides). ``loop pairs/s`` is over the
+training loop alone as each library reports it (our summary's ``train_time_s``, which counts
+forward/backward/step only; TRL's ``train_runtime``, which also counts its data loading and callbacks), so it
+is indicative only.
 """
 
 from __future__ import annotations
@@ -99,6 +100,15 @@ def _worker(args: argparse.Namespace) -> dict:
     n_pairs = args.steps * args.batch_size
     common = dict(lr=args.lr, warmup_ratio=0.1, max_grad_norm=1.0, seed=0)
     if args.worker.startswith("rlhf"):
+        # Import what train_dpo imports lazily, so that neither side's wall time counts library imports (the TRL
+        # worker imports trl, and with it transformers, accelerate and datasets, before its clock starts).
+        import accelerate  # noqa: F401
+        import transformers.trainer_pt_utils  # noqa: F401
+        from transformers import AutoModelForCausalLM, AutoTokenizer, LlamaForCausalLM  # noqa: F401
+
+        import rlhf.engine  # noqa: F401
+        import rlhf.models  # noqa: F401
+        import rlhf.preferences  # noqa: F401
         from rlhf.dpo import DPOConfig, train_dpo
 
         base_rss = _maxrss_mib()
@@ -116,6 +126,7 @@ def _worker(args: argparse.Namespace) -> dict:
         import transformers
         from datasets import load_dataset
         from transformers import AutoTokenizer
+        from transformers import LlamaForCausalLM  # noqa: F401  (as on our side)
         from trl import DPOConfig, DPOTrainer
 
         transformers.logging.set_verbosity_error()
@@ -163,7 +174,7 @@ def main() -> None:
     p.add_argument("--max_length", type=int, default=64)
     p.add_argument("--beta", type=float, default=0.1)
     p.add_argument("--lr", type=float, default=5e-5)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads per contender (1: robust on a shared machine)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--contenders", default=",".join(CONTENDERS))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "dpo_vs_trl.json"))

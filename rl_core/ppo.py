@@ -79,6 +79,7 @@ def ppo_update(
     generator: torch.Generator | None = None,
     backward: Callable[[torch.Tensor], None] | None = None,
     clip_grad_norm: Callable[[list[torch.nn.Parameter], float], torch.Tensor | float] | None = None,
+    reduce_stat: Callable[[float], float] | None = None,
 ) -> dict[str, float]:
     """Run ``n_epochs`` of minibatch gradient steps on a rollout batch; return mean diagnostics.
 
@@ -126,6 +127,10 @@ def ppo_update(
         backward: ``backward(loss)``; default ``loss.backward()`` (pass ``accelerator.backward``).
         clip_grad_norm: ``clip_grad_norm(params, max_norm) -> total_norm``; default
             ``torch.nn.utils.clip_grad_norm_`` (pass ``accelerator.clip_grad_norm_``).
+        reduce_stat: ``reduce_stat(x) -> mean of x over data-parallel workers``; applied to each
+            minibatch's ``approx_kl`` before the target-KL test, so that every worker stops at the same
+            minibatch (a worker that stopped alone would leave the others waiting in the gradient
+            all-reduce). Default: the local value (one worker).
 
     Returns:
         Means over the performed minibatches (those that took an optimizer step):
@@ -224,7 +229,8 @@ def ppo_update(
                     acc[k] = acc.get(k, 0.0) + weight * v
 
             # SB3's target-KL rule: stop before stepping on a minibatch that drifted too far.
-            if target_kl is not None and acc["approx_kl"] > 1.5 * target_kl:
+            if target_kl is not None and (acc["approx_kl"] if reduce_stat is None
+                                          else reduce_stat(acc["approx_kl"])) > 1.5 * target_kl:
                 optimizer.zero_grad(set_to_none=True)
                 stopped = acc
                 break

@@ -260,11 +260,13 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         eval_set = eval_set[: cfg.max_eval_pairs]
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 
-    # 4. reference log-probs: once, before training, stored with the examples; then the reference is freed
+    # 4. reference log-probs: once, before training, stored with the examples; then the reference is freed.
+    #    Each process computes a 1/num_processes share; the shares are gathered so every process has them all.
     if cfg.precompute_ref:
         for examples in (train_set, eval_set or []):
-            ref = reference_logps(reference, examples, collate, batch_size=cfg.ref_batch_size, device=device,
-                                  autocast=run.accelerator.autocast)
+            ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
+                                                               device=device, autocast=run.accelerator.autocast),
+                                  examples)
             for ex, (rc, rr) in zip(examples, ref):
                 ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
         del reference

@@ -38,6 +38,11 @@ Contracts:
   :meth:`Run.evaluate` sums them over the whole eval set across processes (``gather_for_metrics`` drops
   the padding duplicates) and returns the totals; the stage turns totals into metrics.
 - Only the main process writes files; every process must call every method (they contain collectives).
+- Data parallel (``accelerate launch``, docs/distributed.md): the prepared loaders shard each batch list
+  (batch ``j`` to process ``j % num_processes``), DDP averages gradients, ``accumulate(count_fn=...)``
+  makes per-token losses exact under any split, :meth:`Run.map_sharded` splits a no-grad pass over a data
+  set, and :meth:`Run.restore` resumes on another process count where the data position carries over
+  (:func:`resume_position`; otherwise a one-line UserError).
 - Checkpoints live in ``output_dir/checkpoints/step-NNNNNNN`` (``accelerator.save_state`` plus
   ``trainer_state.json``), are written to a temporary directory and renamed, and only the last
   ``keep_checkpoints`` are kept. ``restore`` loads the latest one and truncates ``metrics.jsonl`` to its step.
@@ -257,11 +262,19 @@ class Run:
         """
         if self._resume_dir is None:
             return False
-        self.accelerator.load_state(str(self._resume_dir))
         st = self._resume_state or {}
+        acc = self.accelerator
+        saved_n = int(st.get("num_processes", acc.num_processes))
+        # checked before load_state, so a refused resume changes nothing
+        self.epoch, self.batch_in_epoch = resume_position(
+            int(st.get("epoch", 0)), int(st.get("batch_in_epoch", 0)), int(st.get("epoch_batches", 0)),
+            saved_n, acc.num_processes, max_steps=self.cfg.max_steps,
+            saved_type=str(st.get("distributed_type", acc.distributed_type)), now_type=str(acc.distributed_type))
+        acc.load_state(str(self._resume_dir))
         self.step = int(st["step"])
-        self.epoch = int(st.get("epoch", 0))
-        self.batch_in_epoch = int(st.get("batch_in_epoch", 0))
+        if saved_n != acc.num_processes:
+            self.print(f"resuming a checkpoint of {saved_n} process(es) on {acc.num_processes}: the global batch "
+                       f"changes from {saved_n} to {acc.num_processes} x the per-process batch")
         self.skipped_steps = int(st.get("skipped_steps", 0))
         self.extra_state = dict(st.get("extra_state", {}))
         self._window = {k: list(v) for k, v in st.get("window", {}).items()}
@@ -314,14 +327,30 @@ class Run:
             self.batch_in_epoch = 0
 
     def accumulate(self, model: torch.nn.Module, micro_batches: list[Any],
-                   loss_fn: Callable[[Any], tuple[torch.Tensor, dict[str, float]]]) -> dict[str, float]:
+                   loss_fn: Callable[[Any], tuple[torch.Tensor, dict[str, float]]], *,
+                   count_fn: Callable[[Any], float] | None = None) -> dict[str, float]:
         """Forward and backward over one step's micro-batches; returns their mean stats plus ``train/loss``.
 
-        Each loss is scaled by ``1/len(micro_batches)``; the gradient all-reduce happens on the last
-        micro-batch only. A non-finite loss is remembered for :meth:`optimizer_step`'s guard.
+        Without ``count_fn`` each loss is a mean, scaled by ``1/len(micro_batches)``, and DDP averages the
+        gradients over processes: exact for losses that are means over equally many terms per micro-batch
+        (sequence-level losses on full batches: DPO, reward). With ``count_fn(batch) -> float`` (the number
+        of loss terms of a micro-batch, e.g. its target tokens) ``loss_fn`` returns the SUM of its terms;
+        the counts are all-reduced once per step and each sum is scaled by ``num_processes / global_count``
+        (DDP's gradient average divides by ``num_processes`` again), so the step optimises the mean over
+        every term of the global batch -- the same gradient whatever the split into micro-batches and
+        processes (per-token losses: SFT). ``train/loss`` is then that global mean (after :meth:`track`'s
+        mean over processes). The gradient all-reduce happens on the last micro-batch only. A non-finite
+        loss is remembered for :meth:`optimizer_step`'s guard.
         """
         t = time.perf_counter()
         n = len(micro_batches)
+        scale = 1.0 / n
+        if count_fn is not None:
+            count = torch.tensor(sum(float(count_fn(b)) for b in micro_batches), dtype=torch.float64,
+                                 device=self.accelerator.device)
+            if self.accelerator.num_processes > 1:
+                count = self.accelerator.reduce(count, "sum")
+            scale = self.accelerator.num_processes / max(float(count), 1.0)
         sums: dict[str, float] = {}
         tokens = 0.0
         model.train()
@@ -331,8 +360,8 @@ class Run:
                 loss, stats = loss_fn(batch)
                 if not torch.isfinite(loss.detach()).all():
                     self._nonfinite_loss = True
-                self.accelerator.backward(loss / n)
-            sums["train/loss"] = sums.get("train/loss", 0.0) + float(loss.detach()) / n
+                self.accelerator.backward(loss * scale)
+            sums["train/loss"] = sums.get("train/loss", 0.0) + float(loss.detach()) * scale
             for k, v in stats.items():
                 if k == TOKENS_KEY:
                     tokens += float(v)
@@ -451,6 +480,26 @@ class Run:
 
             print(*args, file=sys.stderr, flush=True)
 
+    # ------------------------------------------------------------------ data-parallel helpers
+    def map_sharded(self, fn: Callable[[list[Any]], list[Any]], items: Sequence[Any]) -> list[Any]:
+        """``fn`` applied to this process's contiguous ``1/num_processes`` share of ``items``, the results of
+        every process gathered in order on every process: a no-grad pass over a data set (DPO's reference
+        log-probs) split across processes. ``fn(part)`` returns one result per item of ``part``."""
+        k, i, n = self.accelerator.num_processes, self.accelerator.process_index, len(items)
+        if k == 1:
+            return list(fn(list(items)))
+        from accelerate.utils import gather_object
+
+        part = list(fn(list(items[n * i // k: n * (i + 1) // k])))
+        return list(gather_object(part))
+
+    def mean_over_processes(self, value: float) -> float:
+        """The mean of a per-process scalar over all processes (every process must call it)."""
+        if self.accelerator.num_processes == 1:
+            return float(value)
+        t = torch.tensor(float(value), dtype=torch.float64, device=self.accelerator.device)
+        return float(self.accelerator.reduce(t, "mean"))
+
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()
     def evaluate(self, model: torch.nn.Module, eval_dl: Iterable[Any],
@@ -495,6 +544,9 @@ class Run:
             state = {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                      "total_steps": self.total_steps, "skipped_steps": self.skipped_steps,
                      "extra_state": self.extra_state,
+                     # the process layout, so a resume on another number of processes can carry the position over
+                     "num_processes": acc.num_processes, "distributed_type": str(acc.distributed_type),
+                     "epoch_batches": self._epoch_len,
                      # the open logging window, so a resumed run logs the same window means
                      "window": self._window, "window_tokens": self._window_tokens}
             write_json(tmp / TRAINER_STATE, state)
@@ -549,6 +601,52 @@ class Run:
                          unit="step", leave=True)
 
 
+def use_cpu() -> bool:
+    """True on a machine without an accelerator: the engine then runs on CPU, gloo between processes."""
+    return not (torch.accelerator.is_available() if hasattr(torch, "accelerator") else torch.cuda.is_available())
+
+
+def num_launched_processes() -> int:
+    """How many processes `accelerate launch` / torchrun started for this run (1 when not launched)."""
+    return int(os.environ.get("WORLD_SIZE", "1") or 1)
+
+
+def run_on_main(fn: Callable[[], Any]) -> Any:
+    """``fn()`` on the main process only, when this is one of several launched processes; its result is
+    shared with every process, and so is a :class:`UserError` (each process raises the same one-line error,
+    rather than the others waiting for a main process that has gone). Without a launch it is ``fn()``.
+
+    For the work a run does once, outside the training loop: preparing the output directory (the CLI) and
+    the pipeline's bookkeeping and single-process stages. The result must be picklable.
+    """
+    if num_launched_processes() <= 1:
+        return fn()
+    from accelerate import PartialState
+    from accelerate.utils import broadcast_object_list
+
+    state = PartialState(cpu=use_cpu())  # initialises the process group, as the Accelerator would
+    if state.num_processes <= 1:
+        return fn()
+    box: list[Any] = [None]
+    error: BaseException | None = None
+    if state.is_main_process:
+        try:
+            box = [("ok", fn())]
+        except UserError as e:
+            box, error = [("user", str(e))], e
+        except BaseException as e:  # noqa: BLE001 -- told to the other processes, then re-raised here
+            box, error = [("error", f"{type(e).__name__}: {e}")], e
+    broadcast_object_list(box, from_process=0)
+    if error is not None:
+        raise error
+    kind, value = box[0]
+    if kind == "user":
+        raise UserError(value)
+    if kind == "error":
+        raise RuntimeError(f"the main process failed: {value}")
+    return value
+
+
 def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     """Create the accelerator, seed everything, open the output directory and find the checkpoint to
     resume from. ``resume`` with no checkpoint yet starts from scratch (a run killed before its first save).
@@ -563,10 +661,9 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     GradientState._reset_state()
     out = Path(cfg.output_dir)
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
-    # cpu=True on machines without an accelerator, so that `accelerate launch --num_processes 2` (torchrun
-    # env vars) gives a gloo MULTI_CPU group rather than independent single processes.
-    no_accelerator = not (torch.accelerator.is_available() if hasattr(torch, "accelerator") else torch.cuda.is_available())
-    accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no", cpu=no_accelerator,
+    # cpu=True on machines without an accelerator, so that `accelerate launch --multi_gpu --num_processes 2`
+    # (torchrun env vars) gives a gloo MULTI_CPU group rather than independent single processes.
+    accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no", cpu=use_cpu(),
                               log_with=log_with, step_scheduler_with_optimizer=False,
                               project_config=ProjectConfiguration(project_dir=str(out),
                                                                   logging_dir=str(out / "tensorboard")))
@@ -592,6 +689,40 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
 
 
 # ----------------------------------------------------------------------------- helpers
+def resume_position(epoch: int, batch_in_epoch: int, epoch_batches: int, saved_processes: int, processes: int, *,
+                    max_steps: int, saved_type: str = "", now_type: str = "") -> tuple[int, int]:
+    """``(epoch, batch_in_epoch)`` to resume from on ``processes`` processes, for a checkpoint written by
+    ``saved_processes`` that had consumed ``batch_in_epoch`` of its ``epoch_batches`` per-process batches of
+    ``epoch``. Raises :class:`UserError` (one line) when the run cannot continue on the new count.
+
+    The data order does not depend on the process count (:class:`EpochSampler`: a function of seed and
+    epoch; accelerate deals batch ``j`` of it to process ``j % processes``), so after ``b`` batches on each
+    of ``n`` processes the first ``b * n`` batches of the epoch are consumed, whatever the layout. That
+    carries over when ``b * n`` is a multiple of the new count. It does not when the checkpoint is a
+    DeepSpeed one (its optimizer state is partitioned per process), or when the run's length is
+    ``num_epochs`` rather than ``max_steps`` (the number of steps, and so the learning-rate schedule, would
+    change mid-run).
+    """
+    if saved_processes == processes:
+        return epoch, batch_in_epoch
+    where = f"the checkpoint was written by {saved_processes} process(es), this run has {processes}"
+    if "DEEPSPEED" in saved_type.upper() or "DEEPSPEED" in now_type.upper():
+        raise UserError(f"cannot resume: {where}, and DeepSpeed checkpoints are partitioned per process; "
+                        f"resume with {saved_processes} processes")
+    if not max_steps:
+        raise UserError(f"cannot resume: {where}, and the run is planned in num_epochs, so its number of steps "
+                        f"(and learning-rate schedule) depends on the process count; resume with "
+                        f"{saved_processes} processes (or start a run with max_steps)")
+    if epoch_batches and batch_in_epoch >= epoch_batches:  # the checkpoint closed its epoch
+        return epoch + 1, 0
+    consumed = batch_in_epoch * saved_processes
+    if consumed % processes:
+        raise UserError(f"cannot resume: {where}, and the {consumed} batches it consumed of epoch {epoch} do not "
+                        f"split evenly over {processes} processes; resume with a process count that divides "
+                        f"{consumed}")
+    return epoch, consumed // processes
+
+
 def _checkpoints(root: Path) -> list[Path]:
     if not root.is_dir():
         return []

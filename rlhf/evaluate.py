@@ -38,7 +38,7 @@ import statistics
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -243,6 +243,8 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
     from rlhf.scorers import load_function, load_scorer
 
     cached = cached or {}
+    if all(name in cached for name in names):
+        return [cached[name] for name in names]
     prompt_list = [p for p in prompts for _ in range(cfg.samples_per_prompt)]
     scorers: dict[str, Any] = {}
     if cfg.gold_judge:
@@ -300,8 +302,6 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
         results.append(result)
         print(f"evaluate: {name}: " + ", ".join(f"{k} {metrics[k]:.3f}" for k, _, _ in COLUMNS if k in metrics)
               + f" ({result['seconds']:.1f}s)", file=sys.stderr, flush=True)
-        if model is not ref_model:
-            del model
     return results
 
 

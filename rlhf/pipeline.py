@@ -275,9 +275,12 @@ def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
         inputs = {d: versions[d] for d in stage.deps if d in versions}
         action, why = decide(stage, stage_cfg, inputs, resume)
         if action == "skip":
-            versions[stage.name] = _marker(out)["version"]
+            marker = _marker(out)
+            versions[stage.name] = marker["version"]
             say(i, stage.name, f"skipped ({why})")
-            state["stages"].append({"name": stage.name, "status": "skipped", "seconds": 0.0})
+            # the times of the run that made the outputs, so the report still shows what each stage costs
+            state["stages"].append({"name": stage.name, "status": "skipped", "seconds": marker.get("seconds"),
+                                    "cpu_seconds": marker.get("cpu_seconds")})
             continue
         # 2. a fresh stage starts from an empty directory; a resumed one keeps its checkpoints
         if action == "run" and out.exists():
@@ -292,7 +295,8 @@ def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
         seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - cpu0
         versions[stage.name] = uuid.uuid4().hex
         write_json(out / MARKER, {"stage": stage.name, "status": "done", "inputs": inputs,
-                                  "version": versions[stage.name], "seconds": round(seconds, 2)})
+                                  "version": versions[stage.name], "seconds": round(seconds, 2),
+                                  "cpu_seconds": round(cpu_seconds, 2)})
         state["stages"].append({"name": stage.name, "status": "resumed" if action == "resume" else "ran",
                                 "seconds": round(seconds, 2), "cpu_seconds": round(cpu_seconds, 2)})
         say(i, stage.name, f"done in {seconds:.1f}s (CPU {cpu_seconds:.1f}s)")

@@ -264,10 +264,12 @@ def load_prompts(source: str, tokenizer: Any, *, split: str, skip_invalid: bool)
     return prompts
 
 
-def _step_generator(seed: int, step: int, stream: int) -> torch.Generator:
+def _step_generator(seed: int, step: int, stream: int, rank: int = 0) -> torch.Generator:
     """RNG for one step's sampling (stream 0), minibatch order (1) or evaluation (2): a function of
-    (seed, step) only, so a resumed run draws exactly what the uninterrupted run drew."""
-    return torch.Generator().manual_seed((seed * STEP_SEED + step) * 3 + stream)
+    (seed, step) only, so a resumed run draws exactly what the uninterrupted run drew. ``rank`` (the
+    process index under data parallelism) gives each process its own sampling noise for its own prompts;
+    process 0 draws what a single process draws."""
+    return torch.Generator().manual_seed((seed * STEP_SEED + step) * 3 + stream + rank * 2 ** 40)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -317,6 +319,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
               else FixedKLController(cfg.kl_coef))
     kl_ctl.value = float(run.extra_state.get("kl_coef", kl_ctl.value))
     k, T = cfg.num_samples_per_prompt, cfg.temperature
+    rank = run.accelerator.process_index  # data parallel: each process rolls out its own share of the prompts
     sampling = dict(max_new_tokens=cfg.max_new_tokens, eos_token_id=eos_id, pad_token_id=pad_id, temperature=T,
                     top_k=cfg.top_k, top_p=cfg.top_p)
 
@@ -355,7 +358,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
 
         # 1. generate: KV-cache sampling from the current policy; masks end at each row's first EOS
         ids, attn, _ = encode_prompts(tokenizer, prompts, max_prompt_length=cfg.max_prompt_length, device=device)
-        rollout = sample(trained.policy, ids, attn, generator=_step_generator(cfg.seed, step, 0), **sampling)
+        rollout = sample(trained.policy, ids, attn, generator=_step_generator(cfg.seed, step, 0, rank), **sampling)
         P, input_ids, attention_mask = rollout.prompt_length, rollout.input_ids, rollout.attention_mask
         mask = rollout.token_mask  # [N, L], 1 on response tokens up to and including the first EOS
         responses = decode_responses(tokenizer, rollout)
@@ -402,7 +405,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
                 batch["ref_logprobs"] = ref_logprobs
         else:  # reinforce: G_t - b, with G_t the reward-to-go and b a baseline on the sequence return G_0
             returns = reward_to_go(rewards, cfg.gamma) * mask
-            batch_return = float(returns[:, 0].mean())
+            batch_return = run.mean_over_processes(float(returns[:, 0].mean()))  # over every process's rollout
             if cfg.reinforce_baseline == "batch_mean":
                 baseline = batch_return
             else:  # moving average of past batches' mean return (this batch enters after use: no self-bias)
@@ -426,9 +429,10 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
             loss_kind=cfg.loss_kind, ref_kl_coef=kl_ctl.value if cfg.algo == "grpo" and cfg.grpo_kl == "loss" else 0.0,
             generator=_step_generator(cfg.seed, step, 1), backward=run.accelerator.backward,
-            clip_grad_norm=clip_grad_norm)
+            clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes)
         scheduler.step()
-        kl_ctl.update(shaped["kl"], len(prompts))
+        # the controller sees the KL of the whole (all-process) rollout, so every process keeps one kl_coef
+        kl_ctl.update(run.mean_over_processes(shaped["kl"]), len(prompts) * run.accelerator.num_processes)
         run.step = step  # one rollout step done (ppo_update took the optimizer steps)
         run.extra_state["kl_coef"] = kl_ctl.value
 

@@ -21,7 +21,7 @@ Tokenisation (:func:`tokenize_pair`, :func:`build_preference_dataset`) follows :
 tokens are added; prompt and response are encoded separately and concatenated (conversational rows are
 rendered with trl's ``apply_chat_template`` first), and EOS is appended to each response. An example is::
 
-    {"prompt_ids": [int], "chosen_ids": [int], "rejected_ids": [int]}   (+ "margin": float when given)
+    {"prompt_ids": [int], "chosen_ids": [int], "rejected_ids": [int]}   (+ "margin", "p_chosen" when given)
 
 where the response ids end with EOS. Truncation at ``max_length`` tokens per sequence (prompt + response):
 ``error`` stops, ``drop`` drops the pair, ``truncate`` first cuts the prompt from the LEFT (so both responses
@@ -31,7 +31,7 @@ and their final EOS, where a reward model reads its score, stay whole), then the
 :class:`PreferenceCollator` pads a batch to ``[B, T]`` tensors (padding side explicit)::
 
     chosen_input_ids, chosen_attention_mask, chosen_response_mask,
-    rejected_input_ids, rejected_attention_mask, rejected_response_mask   (+ margin [B])
+    rejected_input_ids, rejected_attention_mask, rejected_response_mask   (+ margin, p_chosen [B])
 
 ``*_response_mask`` is 1 on the response tokens (EOS included), 0 on prompt and padding: DPO sums log-probs
 with it through :func:`rlhf.sequence.summed_logprobs`; a reward model reads its score at the last real token.
@@ -68,6 +68,9 @@ from rlhf.data import (
 
 PAIR_FIELDS: dict[str, FieldKind] = {"chosen": "text_or_messages", "rejected": "text_or_messages"}
 OPTIONAL_FIELDS: dict[str, FieldKind] = {"prompt": "text_or_messages", "margin": "float"}
+# Per-pair numbers carried from rows to examples to batches ([B] float tensors): the Bradley-Terry margin, and the
+# annotator's probability of the drawn label (simulated preferences), which evaluation uses.
+PAIR_SCALARS = ("margin", "p_chosen")
 SEQUENCE_KEYS = ("input_ids", "attention_mask", "response_mask")
 
 
@@ -223,14 +226,16 @@ class PreferenceStats:
 
 
 def tokenize_pair(tokenizer: Any, pair: Mapping[str, Any]) -> dict[str, Any]:
-    """``{"prompt_ids", "chosen_ids", "rejected_ids"}`` (+ ``margin``) of one normalised pair, untruncated."""
+    """``{"prompt_ids", "chosen_ids", "rejected_ids"}`` (+ ``margin``, ``p_chosen``) of one normalised pair,
+    untruncated."""
     prompt_ids, chosen_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["chosen"])
     prompt_ids_r, rejected_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["rejected"])
     if prompt_ids_r != prompt_ids:  # a chat template that renders the prompt differently per response
         raise DataError("the prompt tokenises differently with the chosen and the rejected response")
     out: dict[str, Any] = {"prompt_ids": prompt_ids, "chosen_ids": chosen_ids, "rejected_ids": rejected_ids}
-    if "margin" in pair:
-        out["margin"] = float(pair["margin"])
+    for key in PAIR_SCALARS:
+        if key in pair:
+            out[key] = float(pair[key])
     return out
 
 
@@ -294,7 +299,7 @@ def pair_sequences(example: Mapping[str, Any], which: Literal["chosen", "rejecte
 @dataclass
 class PreferenceCollator:
     """Pads tokenised pairs into ``chosen_*`` and ``rejected_*`` ``[B, T]`` tensors (``input_ids``,
-    ``attention_mask``, ``response_mask``), plus ``margin`` ``[B]`` when the examples have one.
+    ``attention_mask``, ``response_mask``), plus ``margin`` / ``p_chosen`` ``[B]`` when the examples have them.
 
     Both sides are padded to one common width, so a trainer can stack them into one ``[2B, T]`` batch for a
     single forward pass (:func:`concat_pairs`). The padding side is explicit: position ids are always
@@ -318,8 +323,9 @@ class PreferenceCollator:
             out[f"{w}_input_ids"] = self._pad(ids, self.pad_token_id, width)
             out[f"{w}_attention_mask"] = self._pad([[1] * len(s) for s in ids], 0, width)
             out[f"{w}_response_mask"] = self._pad(masks, 0, width)
-        if examples and "margin" in examples[0]:
-            out["margin"] = torch.tensor([float(ex["margin"]) for ex in examples], dtype=torch.float32)
+        for key in PAIR_SCALARS:
+            if examples and all(key in ex for ex in examples):
+                out[key] = torch.tensor([float(ex[key]) for ex in examples], dtype=torch.float32)
         return out
 
     def _pad(self, seqs: list[list[int]], value: int, width: int) -> torch.Tensor:

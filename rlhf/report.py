@@ -308,11 +308,15 @@ def stages_table(pipeline: dict[str, Any]) -> str:
     for i, s in enumerate(pipeline.get("stages", []), 1):
         lines.append(f"| {i} | {s['name']} | {s.get('status', '-')} | {_fmt(s.get('seconds'), '{:.1f}')} | "
                      f"{_fmt(s.get('cpu_seconds'), '{:.1f}')} |")
-    total = pipeline.get("seconds")
-    if total is not None:
-        cpu = sum(s.get("cpu_seconds") or 0.0 for s in pipeline.get("stages", []))
-        lines.append(f"| | total | | {total:.1f} | {cpu:.1f} |")
-    return "\n".join(lines) + "\n"
+    stages = pipeline.get("stages", [])
+    wall = sum(s.get("seconds") or 0.0 for s in stages)
+    cpu = sum(s.get("cpu_seconds") or 0.0 for s in stages)
+    lines.append(f"| | all stages | | {wall:.1f} | {cpu:.1f} |")
+    note = ("\nA skipped stage shows the times of the run that made its outputs. CPU s is this process's CPU time "
+            "(on a machine shared with other jobs, wall time can be several times larger).")
+    if pipeline.get("seconds") is not None:
+        note += f" The last `rlhf pipeline` call took {pipeline['seconds']:.1f} s."
+    return "\n".join(lines) + "\n" + note + "\n"
 
 
 # ----------------------------------------------------------------------------- the command

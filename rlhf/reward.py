@@ -14,7 +14,9 @@ held-out pairs every ``eval_every`` steps, at the start and at the end). When ``
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
 ``eval/gold_pearson`` is the Pearson correlation of the reward model's scores with the gold scores. When the
 held-out pairs carry ``p_chosen`` (simulated annotators), ``eval/bayes_accuracy`` = mean(max(p, 1 - p)) is the
-accuracy ceiling of any reward model on them.
+accuracy ceiling of any reward model on them (in expectation over the annotators' draws), and
+``eval/expected_accuracy`` = mean(p if the model prefers the chosen response else 1 - p) is the model's accuracy in
+the same expectation: the like-for-like comparison (``eval/accuracy`` counts this one draw of labels).
 """
 
 from __future__ import annotations
@@ -103,23 +105,34 @@ def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Rew
 
 def reward_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], margin: float = 0.0
                      ) -> dict[str, torch.Tensor]:
-    """Per-pair sums for held-out metrics (``[B]`` each): BT loss, correct, margin, reward sum and square."""
+    """Per-pair sums for held-out metrics (``[B]`` each): BT loss, correct, margin, reward sum and square; with
+    the annotators' ``p_chosen``: the ceiling max(p, 1 - p) and the expected correctness of the model's pick."""
     chosen, rejected = pair_rewards(model, batch)
     m = _margin(batch, margin)
     diff = chosen - rejected
     nll = -torch.nn.functional.logsigmoid(diff - (m if m is not None else 0.0))
-    return {"pairs": torch.ones_like(diff), "nll": nll,
-            "correct": (diff > 0).float(), "margin": diff, "reward": chosen + rejected,
-            "reward_sq": chosen ** 2 + rejected ** 2}
+    sums = {"pairs": torch.ones_like(diff), "nll": nll, "correct": (diff > 0).float(), "margin": diff,
+            "reward": chosen + rejected, "reward_sq": chosen ** 2 + rejected ** 2}
+    if "p_chosen" in batch:
+        p = batch["p_chosen"].to(diff.dtype)
+        sums["bayes"] = torch.maximum(p, 1.0 - p)
+        # P(the model's pick is the label an annotator draws): the label noise integrated out
+        sums["expected_correct"] = torch.where(diff > 0, p, 1.0 - p)
+    return sums
 
 
 def eval_metrics(totals: dict[str, float]) -> dict[str, float]:
-    """``eval/loss``, ``eval/accuracy``, ``eval/margin``, ``eval/mean_reward``, ``eval/reward_std``."""
+    """``eval/loss``, ``eval/accuracy``, ``eval/margin``, ``eval/mean_reward``, ``eval/reward_std`` (and
+    ``eval/bayes_accuracy``, ``eval/expected_accuracy`` when the pairs carry ``p_chosen``)."""
     n = max(totals["pairs"], 1.0)
     mean = totals["reward"] / (2 * n)
     var = max(totals["reward_sq"] / (2 * n) - mean ** 2, 0.0)
-    return {"eval/loss": totals["nll"] / n, "eval/accuracy": totals["correct"] / n, "eval/margin": totals["margin"] / n,
-            "eval/mean_reward": mean, "eval/reward_std": math.sqrt(var), "eval/pairs": totals["pairs"]}
+    out = {"eval/loss": totals["nll"] / n, "eval/accuracy": totals["correct"] / n, "eval/margin": totals["margin"] / n,
+           "eval/mean_reward": mean, "eval/reward_std": math.sqrt(var), "eval/pairs": totals["pairs"]}
+    if "bayes" in totals:
+        out["eval/bayes_accuracy"] = totals["bayes"] / n
+        out["eval/expected_accuracy"] = totals["expected_correct"] / n
+    return out
 
 
 def pearson(x: list[float], y: list[float]) -> float:
@@ -194,16 +207,13 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
-    eval_set, eval_stats, bayes = None, None, None
+    eval_set, eval_stats = None, None
     if cfg.eval_data:
         eval_rows = load_preference_rows(cfg.eval_data, split=cfg.eval_split, skip_invalid=cfg.skip_invalid,
                                          keep={"p_chosen": "float"})
         if cfg.max_eval_pairs:
             n = cfg.max_eval_pairs
             eval_rows.pairs, eval_rows.where = eval_rows.pairs[:n], eval_rows.where[:n]
-        ps = [p["p_chosen"] for p in eval_rows.pairs if "p_chosen" in p]
-        if ps and len(ps) == len(eval_rows.pairs):
-            bayes = sum(max(p, 1.0 - p) for p in ps) / len(ps)
         eval_set, eval_stats = build_preference_dataset(eval_rows, tokenizer, **data_kw)
     gold_seqs, gold = (load_gold_eval(cfg.gold_eval_data, tokenizer, cfg.max_length, cfg.skip_invalid)
                        if cfg.gold_eval_data else ([], []))
@@ -230,8 +240,6 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
         out = {}
         if eval_dl is not None:
             out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
-            if bayes is not None:
-                out["eval/bayes_accuracy"] = bayes
         if gold and run.is_main:
             out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs, gold,
                                                     cfg.eval_batch_size)
@@ -272,7 +280,8 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
         "train_pairs_per_second": pairs_seen * run.accelerator.num_processes / t_train if t_train > 0 else None,
         "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
     }
-    for key in ("loss", "accuracy", "margin", "mean_reward", "reward_std", "bayes_accuracy", "gold_pearson"):
+    for key in ("loss", "accuracy", "expected_accuracy", "bayes_accuracy", "margin", "mean_reward", "reward_std",
+                "gold_pearson"):
         if f"eval/{key}" in final:
             summary[f"eval_{key}"] = final[f"eval/{key}"]
             if f"eval/{key}" in initial:

@@ -6,9 +6,11 @@
 - ``rlhf pretrain``: a tiny Llama/GPT-2 built from a tokenizer directory and trained on a text corpus with
   the full LM loss. Reports held-out perplexity (``eval/perplexity``).
 
-The loss is the mean negative log-likelihood of the target tokens of a micro-batch:
-``-masked_mean(log p(x_{t+1} | x_{<=t}), response_mask[:, 1:])``; the shift and the mask alignment happen
-in :func:`rlhf.sequence.sequence_logprobs`, nowhere else.
+The loss is the mean negative log-likelihood of the target tokens of an optimizer step's global batch:
+``-sum(log p(x_{t+1} | x_{<=t}) * response_mask[:, 1:]) / (target tokens of every micro-batch of every
+process)`` (:meth:`rlhf.engine.Run.accumulate` with ``count_fn``), so gradient accumulation and data
+parallelism give the same update as one big batch; the shift and the mask alignment happen in
+:func:`rlhf.sequence.sequence_logprobs`, nowhere else.
 """
 
 from __future__ import annotations
@@ -88,13 +90,22 @@ class PretrainConfig(LMDataConfig):
 
 
 # ----------------------------------------------------------------------------- loss and evaluation
-def lm_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-    """Mean NLL over the batch's target tokens, and the token count for throughput."""
-    from rl_core.masked import masked_mean
+def lm_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], reduction: Literal["mean", "sum"] = "mean"
+            ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean (or summed) NLL over the batch's target tokens, and the token count for throughput."""
+    from rl_core.masked import masked_mean, masked_sum
     from rlhf.sequence import sequence_logprobs
 
     logprobs, mask = sequence_logprobs(model, batch["input_ids"], batch["attention_mask"], batch["response_mask"])
-    return -masked_mean(logprobs, mask), {TOKENS_KEY: float(batch["attention_mask"].sum())}
+    nll = -(masked_sum(logprobs, mask) if reduction == "sum" else masked_mean(logprobs, mask))
+    return nll, {TOKENS_KEY: float(batch["attention_mask"].sum())}
+
+
+def target_tokens(batch: dict[str, torch.Tensor]) -> float:
+    """The number of loss tokens of a batch (the targets of :func:`lm_loss`, after the shift)."""
+    from rlhf.sequence import shift_mask
+
+    return float(shift_mask(batch["response_mask"] * batch["attention_mask"]).sum())
 
 
 def lm_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -179,7 +190,10 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
 
     # 6. train: accumulate micro-batches, clip + guard + step, log, evaluate and checkpoint periodically
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(model, micro_batches, lambda batch: lm_loss(model, batch))
+        # summed NLL / the step's global target-token count: the same mean over every target token of the
+        # global batch whatever its split into micro-batches and processes (exact under data parallelism)
+        stats = run.accumulate(model, micro_batches, lambda batch: lm_loss(model, batch, "sum"),
+                               count_fn=target_tokens)
         stats |= run.optimizer_step(model, optimizer, scheduler)
         run.track(stats)
         if eval_dl is not None and run.due(cfg.eval_every):

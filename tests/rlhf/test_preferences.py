@@ -87,11 +87,16 @@ def test_implicit_conversational_prompt_uses_trl_extraction():
     assert split_implicit_prompt("ab ", "cd") == ("", "ab ", "cd")
 
 
-def test_margin_column_is_carried(tmp_path, tok):
-    src = _write(tmp_path / "m.jsonl", [{**GOOD, "margin": 0.5}, {**GOOD, "chosen": "good .", "margin": 1}])
+def test_margin_and_annotator_probability_are_carried(tmp_path, tok):
+    src = _write(tmp_path / "m.jsonl", [{**GOOD, "margin": 0.5, "p_chosen": 0.9},
+                                        {**GOOD, "chosen": "good .", "margin": 1, "p_chosen": 0.75}])
     examples, _ = build_preference_dataset(src, tok)
     batch = PreferenceCollator(tok.pad_token_id)(examples)
-    assert batch["margin"].tolist() == [0.5, 1.0]
+    assert batch["margin"].tolist() == [0.5, 1.0] and "p_chosen" not in batch  # p_chosen only when kept
+    rows = load_preference_rows(src, keep={"p_chosen": "float"})
+    examples, _ = build_preference_dataset(rows, tok)
+    batch = PreferenceCollator(tok.pad_token_id)(examples)
+    assert batch["p_chosen"].tolist() == pytest.approx([0.9, 0.75])
 
 
 # ----------------------------------------------------------------------------- bad rows

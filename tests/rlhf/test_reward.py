@@ -71,6 +71,8 @@ def test_smoke_run_trains_saves_and_reloads_identically(setup):
     assert [r["step"] for r in evals] == [0, 3, 6]
     assert {"eval/loss", "eval/margin", "eval/gold_pearson", "eval/bayes_accuracy"} <= set(evals[-1])
     assert evals[-1]["eval/bayes_accuracy"] == pytest.approx(0.8)
+    acc = evals[-1]["eval/accuracy"]  # every p_chosen is 0.8: expected accuracy = 0.8 acc + 0.2 (1 - acc)
+    assert evals[-1]["eval/expected_accuracy"] == pytest.approx(0.8 * acc + 0.2 * (1 - acc))
     assert summary["steps"] == 6 and summary["data"]["train"]["pairs"] == 96 and summary["train_pairs_per_second"] > 0
     assert {"eval_accuracy", "initial_eval_accuracy", "eval_gold_pearson"} <= set(summary)
     # parameters changed: the transformer and the new head
