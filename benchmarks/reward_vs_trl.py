@@ -10,6 +10,14 @@ pre-tokenised (``chosen_ids`` / ``rejected_ids`` = prompt ids + response ids + E
 inputs. Both do one forward over ``[chosen; rejected]`` per batch, fp32, AdamW, cosine schedule, no warm-up,
 grad clipping 1.0, no evaluation, no checkpointing during the loop, seed 0.
 
+Contenders (each library's defaults otherwise):
+
+* ``rlhf`` -- :func:`rlhf.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``);
+* ``trl`` -- ``trl.RewardTrainer``: random batches (its default);
+* ``rlhf (no grouping)`` -- ``group_by_length: false``: random batches, like TRL's default (the loop alone);
+* ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"`` with a precomputed ``length`` column
+  (and ``remove_unused_columns=False`` so the sampler can see it): transformers' ``LengthGroupedSampler``.
+
 TRL settings that differ from its defaults (to match ours): ``bf16=False`` (we train in fp32),
 ``gradient_checkpointing=False`` (TRL's RewardConfig turns it on by default; neither side checkpoints
 activations), ``save_strategy="no"``, ``report_to=[]``, ``disable_tqdm=True``, ``logging_steps=10`` (ours logs
@@ -37,7 +45,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CONTENDERS = ["rlhf", "trl"]
+CONTENDERS = ["rlhf", "trl", "rlhf (no grouping)", "trl (group_by_length)"]
 
 
 def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
@@ -81,13 +89,13 @@ def _worker(args: argparse.Namespace) -> dict:
     out = tempfile.mkdtemp(prefix="reward_bench_")
     n_pairs = args.steps * args.batch_size
     t0 = time.perf_counter()
-    if args.worker == "rlhf":
+    if args.worker.startswith("rlhf"):
         from rlhf.reward import RewardConfig, train_reward
 
         cfg = RewardConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
                            batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
                            lr_scheduler="cosine", warmup_ratio=0.0, max_grad_norm=1.0, seed=0, log_every=10,
-                           save_every=0, tensorboard=False)
+                           save_every=0, tensorboard=False, group_by_length=args.worker == "rlhf")
         summary = train_reward(cfg)
         wall = time.perf_counter() - t0
         loop_pps = summary["train_pairs_per_second"]
@@ -98,15 +106,19 @@ def _worker(args: argparse.Namespace) -> dict:
         from trl import RewardConfig, RewardTrainer
 
         from rlhf.models import load_reward_model, load_tokenizer
-        from rlhf.preferences import build_preference_dataset
+        from rlhf.preferences import build_preference_dataset, pair_length
 
         transformers.logging.set_verbosity_error()
         tok = load_tokenizer(args.model_dir, padding_side="right")
         model = load_reward_model(args.model_dir, tok)
         examples, _ = build_preference_dataset(args.data_file, tok, max_length=args.max_length, verbose=False)
         dataset = Dataset.from_list([{"chosen_ids": e["prompt_ids"] + e["chosen_ids"],
-                                      "rejected_ids": e["prompt_ids"] + e["rejected_ids"]} for e in examples])
-        targs = RewardConfig(output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
+                                      "rejected_ids": e["prompt_ids"] + e["rejected_ids"],
+                                      "length": pair_length(e)} for e in examples])
+        grouped = args.worker == "trl (group_by_length)"
+        extra = dict(train_sampling_strategy="group_by_length", length_column_name="length",
+                     remove_unused_columns=False) if grouped else {}
+        targs = RewardConfig(**extra, output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
                              max_length=args.max_length, learning_rate=args.lr, lr_scheduler_type="cosine",
                              warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, seed=0, bf16=False,
                              gradient_checkpointing=False, use_cpu=not torch.cuda.is_available(), report_to=[],
@@ -133,6 +145,8 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--contenders", default=",".join(CONTENDERS),
+                   help="comma-separated subset of " + ", ".join(CONTENDERS))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "reward_vs_trl.json"))
     p.add_argument("--worker", default="", help=argparse.SUPPRESS)
     p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
@@ -148,9 +162,13 @@ def main() -> None:
         model, data = _prepare(args, Path(tmp))
         print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
               f"{args.threads} threads, {args.repeats} repeat(s)", flush=True)
-        runs: dict[str, list[dict]] = {c: [] for c in CONTENDERS}
+        contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
+        unknown = [c for c in contenders if c not in CONTENDERS] + [c for c in ("rlhf", "trl") if c not in contenders]
+        if unknown:
+            sys.exit(f"--contenders: unknown or missing (rlhf and trl are required): {unknown}")
+        runs: dict[str, list[dict]] = {c: [] for c in contenders}
         for r in range(args.repeats):
-            for c in CONTENDERS:  # interleaved, so a busy machine slows both alike
+            for c in contenders:  # interleaved, so a busy machine slows all alike
                 cmd = [sys.executable, __file__, "--worker", c, "--model_dir", model, "--data_file", data,
                        *sum(([f"--{k}", str(getattr(args, k))] for k in
                              ("steps", "batch_size", "max_length", "lr", "threads")), [])]
@@ -160,7 +178,7 @@ def main() -> None:
                     sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
                 res = json.loads(line[len("RESULT "):])
                 runs[c].append(res)
-                print(f"  repeat {r + 1} {c:5s} loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to end "
+                print(f"  repeat {r + 1} {c:22s} loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to end "
                       f"{res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}", flush=True)
 
     med = {c: {k: statistics.median(x[k] for x in rs) for k in ("loop_pairs_per_s", "pairs_per_s", "final_loss")}

@@ -2,6 +2,11 @@
 
 Each command names its typed config class and its entry function as "module:attr"
 strings, imported only when that command runs, so `rlhf --help` stays instant.
+
+Training commands run unchanged under `accelerate launch ... -m cli.main <command>`; there the main process
+alone checks and writes the output directory. `--accelerate_config FILE` does the launch itself: the command
+re-runs as `accelerate launch --config_file FILE -m cli.main <command> ...` without that flag
+(docs/distributed.md).
 """
 
 from __future__ import annotations
@@ -60,6 +65,56 @@ COMMANDS: dict[str, Command] = {
 }
 
 
+# Commands that train on rlhf.engine and so run under `accelerate launch` (one process per device): they take
+# --accelerate_config. The others (task, generate, score, evaluate, report, control) run in one process.
+DISTRIBUTED = ("pretrain", "sft", "reward", "dpo", "ppo", "pipeline")
+
+
+@dataclass(frozen=True)
+class Relaunched:
+    """The command ran in child processes under `accelerate launch`; their exit status."""
+
+    returncode: int
+
+
+def _launched() -> bool:
+    """True inside a process that `accelerate launch` (any launcher) or torchrun started."""
+    return "ACCELERATE_MIXED_PRECISION" in os.environ or "LOCAL_RANK" in os.environ
+
+
+def _without_flag(argv: list[str], flag: str) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == flag:
+            skip = True
+        elif not a.startswith(flag + "="):
+            out.append(a)
+    return out
+
+
+def relaunch(config_file: str, argv: list[str]) -> Relaunched:
+    """Run ``rlhf <argv>`` again as ``accelerate launch --config_file FILE -m cli.main <argv>`` and wait."""
+    import shlex
+    import subprocess
+
+    if not os.path.isfile(config_file):
+        raise UserError(f"--accelerate_config: no such file {config_file}")
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", config_file, "-m", "cli.main", *argv]
+    print(f"# rlhf: relaunching under accelerate: accelerate launch {shlex.join(cmd[3:])}", file=sys.stderr, flush=True)
+    proc = subprocess.Popen(cmd)
+    try:
+        return Relaunched(proc.wait())
+    except KeyboardInterrupt:
+        # Ctrl-C / SIGTERM reached this parent: pass SIGTERM on (torchrun forwards it to the workers, which
+        # checkpoint and stop) and wait for them, rather than killing the launcher under them
+        import signal
+
+        proc.send_signal(signal.SIGTERM)
+        return Relaunched(proc.wait())
+
+
 def _import(ref: str) -> Any:
     module, attr = ref.split(":")
     return getattr(importlib.import_module(module), attr)
@@ -93,7 +148,11 @@ def build_parser(name: str, spec: Command, cls: type) -> argparse.ArgumentParser
         g.add_argument("--overwrite", action="store_true", help="replace an output_dir that already holds a run")
         g.add_argument("--resume", action="store_true", help="continue the run in output_dir from its latest checkpoint")
     g.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="torch CPU threads (default: all cores, or $RLHF_THREADS)")
+                   help="torch CPU threads (default: all cores / processes per machine, or $RLHF_THREADS)")
+    if name in DISTRIBUTED:
+        g.add_argument("--accelerate_config", metavar="FILE.yaml", default=None,
+                       help="run under `accelerate launch --config_file FILE` (e.g. configs/accelerate/multi_cpu.yaml; "
+                       "see docs/distributed.md); ignored inside a launched process")
     g.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     if spec.positional:
         parser.add_argument(f"cfg::{spec.positional}", nargs="?", default=argparse.SUPPRESS, metavar=spec.positional.upper(),
@@ -115,7 +174,9 @@ def set_threads(n: int | None) -> None:
     """
     import torch
 
-    n = n or int(os.environ.get("RLHF_THREADS", "0")) or (os.cpu_count() or 1)
+    # under `accelerate launch` the machine's cores are shared by its processes
+    per_machine = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    n = n or int(os.environ.get("RLHF_THREADS", "0")) or max(1, (os.cpu_count() or 1) // per_machine)
     torch.set_num_threads(max(1, n))
     try:
         torch.set_num_interop_threads(1)
@@ -136,12 +197,32 @@ def run_command(name: str, argv: list[str]) -> Any:
     if spec.run_dir:
         from rl_core.runs import config_yaml, prepare_output_dir
 
-        print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
-        prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume,
-                           check_config=not spec.resume_any_config)
+        def prepare() -> None:
+            print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
+            prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume,
+                               check_config=not spec.resume_any_config)
+
+        if getattr(ns, "accelerate_config", None) and not _launched():
+            # refuse a bad config or output_dir here, in one line, before any process starts; the launched
+            # processes then run the same command (the directory holds only config.yaml, or the run to resume)
+            if not os.path.isfile(ns.accelerate_config):
+                raise UserError(f"--accelerate_config: no such file {ns.accelerate_config}")
+            prepare()
+            return relaunch(ns.accelerate_config, _without_flag([name, *argv], "--accelerate_config"))
+        if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
+            from rlhf.engine import run_on_main
+
+            run_on_main(prepare)  # launched: the main process alone checks and writes the output directory
+        else:
+            prepare()
     set_threads(ns.threads)
     fn: Callable[..., Any] = _import(spec.run)
-    return fn(cfg, resume=ns.resume) if spec.run_dir else fn(cfg)
+    result = fn(cfg, resume=ns.resume) if spec.run_dir else fn(cfg)
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
+        from rlhf.engine import end_processes
+
+        end_processes()
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,21 +237,60 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rlhf {version('rlhf')}")
         return 0
     name = argv[0]
+    previous_handlers = _terminate_as_interrupt()
     try:
         if name not in COMMANDS:
             close = difflib.get_close_matches(name, list(COMMANDS), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else f"; commands: {', '.join(COMMANDS)}"
             raise UserError(f"unknown command '{name}'{hint}")
-        run_command(name, argv[1:])
-        return 0
+        result = run_command(name, argv[1:])
+        return result.returncode if isinstance(result, Relaunched) else 0
     except UserError as e:
         if debug:
             raise
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        # rl_core.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        return getattr(e, "exit_code", 130)
+    except OSError as e:
+        import errno
+
+        if debug or e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            raise
+        print(f"error: could not write {e.filename or 'a file'}: {e.strerror}", file=sys.stderr)
+        return 2
+    finally:
+        _restore_handlers(previous_handlers)
+
+
+def _terminate_as_interrupt() -> dict[int, Any]:
+    """SIGTERM raises StopRequested (exit 143, a one-line message) where it would kill the process silently;
+    training loops install their own handlers that first checkpoint. Returns the handlers to restore."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def terminated(signum: int, frame: Any) -> None:
+        from rl_core.runs import StopRequested
+
+        raise StopRequested(f"stopped by {signal.Signals(signum).name}", signum)
+
+    if previous[signal.SIGTERM] == signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, terminated)
+    return previous
+
+
+def _restore_handlers(previous: dict[int, Any]) -> None:
+    import signal
+
+    for s, h in previous.items():
+        if h is not None:
+            signal.signal(s, h)
 
 
 if __name__ == "__main__":

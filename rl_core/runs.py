@@ -132,16 +132,23 @@ class MetricsLogger:
     """
 
     def __init__(self, output_dir: str | Path, *, tensorboard: bool = False, truncate_after_step: int | None = None,
-                 enabled: bool = True):
+                 enabled: bool = True, keep_rows: int | None = None):
         self.path = Path(output_dir) / METRICS_FILE
         self.enabled = enabled
+        self.rows = 0  # rows in the file: a checkpoint records it, so a resume keeps exactly those (keep_rows)
         self._tb = None
         if not enabled:
             return
         if truncate_after_step is not None and self.path.exists():
             keep = [ln for ln in self.path.read_text().splitlines()
                     if ln.strip() and _step_of(ln) is not None and _step_of(ln) <= truncate_after_step]
-            atomic_write_text(self.path, "".join(k + "\n" for k in keep))
+            # rows logged at the checkpoint's own step but after it was written (a final evaluation)
+            # are dropped too: the resumed run writes them again
+            keep = keep if keep_rows is None else keep[:keep_rows]
+            text = "".join(k + "\n" for k in keep)
+            if text != self.path.read_text():
+                atomic_write_text(self.path, text)
+            self.rows = len(keep)
         elif truncate_after_step is None and self.path.exists():
             self.path.unlink()
         if tensorboard:
@@ -158,6 +165,7 @@ class MetricsLogger:
         row = {"step": int(step), **{k: _jsonable(v) for k, v in metrics.items()}}
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        self.rows += 1
         if self._tb is not None:
             for k, v in row.items():
                 if k != "step" and isinstance(v, (int, float)):
@@ -185,3 +193,118 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()]
 
 
+
+
+# ----------------------------------------------------------------------------- checkpoint manifests
+MANIFEST_FILE = "manifest.json"
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(manifest: Path, files: list[Path] | None = None) -> None:
+    """Record the size and sha256 of ``files`` (default: every file under the manifest's directory) in
+    ``manifest``, written atomically and LAST: a checkpoint whose manifest is missing or disagrees with its
+    files is incomplete or damaged (:func:`manifest_problem`)."""
+    manifest = Path(manifest)
+    root = manifest.parent
+    if files is None:
+        files = [p for p in sorted(root.rglob("*")) if p.is_file() and p != manifest]
+    entries = {str(p.relative_to(root)): {"size": p.stat().st_size, "sha256": _sha256(p)} for p in files}
+    write_json(manifest, {"format": "rlhf.manifest/1", "files": entries})
+
+
+def manifest_problem(manifest: Path) -> str | None:
+    """Why the files named by ``manifest`` are not exactly as written (missing manifest, missing file, size or
+    checksum mismatch), or None when they all are."""
+    manifest = Path(manifest)
+    try:
+        entries = json.loads(manifest.read_text())["files"]
+    except FileNotFoundError:
+        return f"no {manifest.name} (incomplete)"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"unreadable {manifest.name} ({type(e).__name__})"
+    for rel, want in entries.items():
+        p = manifest.parent / rel
+        try:
+            size = p.stat().st_size
+        except OSError:
+            return f"{rel} is missing"
+        if size != want["size"]:
+            return f"{rel} has {size} bytes, {want['size']} were written"
+        if _sha256(p) != want["sha256"]:
+            return f"{rel} does not match its sha256"
+    return None
+
+
+# ----------------------------------------------------------------------------- stopping on SIGINT / SIGTERM
+class StopRequested(KeyboardInterrupt):
+    """A run stopped by SIGINT or SIGTERM (after saving a checkpoint at a step boundary, when it could).
+
+    The CLI prints the message as one line and exits with ``exit_code`` = 128 + the signal number (130 for
+    SIGINT, 143 for SIGTERM), the shell's convention. A KeyboardInterrupt, so ``except Exception`` does not
+    swallow it.
+    """
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+        self.exit_code = 128 + signum
+
+
+class StopSignals:
+    """SIGINT/SIGTERM handlers that only record the request, so a training loop can finish its step,
+    checkpoint and stop (``requested`` / ``signum``); a second signal stops at once (StopRequested).
+
+    ``install()`` (main thread only; elsewhere a no-op) and ``restore()`` the previous handlers.
+    """
+
+    def __init__(self, what: str = "run"):
+        self.what = what
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        import signal
+
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    def install(self) -> "StopSignals":
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread() and not self._previous:
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def restore(self) -> None:
+        import signal
+
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        import signal
+        import sys
+
+        if self.signum is not None:  # the second signal: stop now (checkpoints are atomic, nothing breaks)
+            self.restore()
+            raise StopRequested(f"{self.what}: stopped by a second {signal.Signals(signum).name} before the "
+                                "checkpoint; resume from the last one with --resume", signum)
+        self.signum = signum
+        print(f"{self.what}: {signal.Signals(signum).name} received: saving a checkpoint at the end of this step, "
+              "then stopping (send it again to stop at once)", file=sys.stderr, flush=True)

@@ -52,6 +52,7 @@ Contracts:
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
@@ -65,11 +66,21 @@ from typing import Any, Literal
 import torch
 
 from rl_core.config import UserError, check, check_positive, check_range, option
-from rl_core.runs import SUMMARY_FILE, MetricsLogger, write_json
+from rl_core.runs import (
+    MANIFEST_FILE,
+    SUMMARY_FILE,
+    MetricsLogger,
+    StopRequested,
+    StopSignals,
+    manifest_problem,
+    write_json,
+    write_manifest,
+)
 
 CHECKPOINT_DIR = "checkpoints"
 TRAINER_STATE = "trainer_state.json"
 TOKENS_KEY = "train/num_tokens"
+PROCESS_GROUP_TIMEOUT = datetime.timedelta(hours=3)  # see run_on_main
 MAX_CONSECUTIVE_NONFINITE = 10  # a run that only produces non-finite steps is stopped, whatever on_nonfinite says
 
 
@@ -195,7 +206,10 @@ class Run:
         self._saved_step: int | None = None
         self.last_train_metrics: dict[str, float] = {}
         self.logger = MetricsLogger(self.out, tensorboard=False, enabled=self.is_main,
-                                    truncate_after_step=None if resume_state is None else int(resume_state["step"]))
+                                    truncate_after_step=None if resume_state is None else int(resume_state["step"]),
+                                    keep_rows=None if resume_state is None else resume_state.get("metrics_rows"))
+        # SIGINT/SIGTERM: finish the step, checkpoint, stop (StopRequested; the CLI exits 130/143)
+        self._signals = StopSignals(stage).install()
         self._bar = None
         self._models: list[torch.nn.Module] = []  # prepared models: checked for NaN/inf before each save
         self._epoch_len = 0
@@ -315,16 +329,36 @@ class Run:
                 if len(group) == accum:
                     self.batch_in_epoch += len(group)
                     yield group
+                    self._stop_if_requested()
                     group = []
                     if self.step >= self.total_steps:
                         return
             if group:
                 self.batch_in_epoch += len(group)
                 yield group
+                self._stop_if_requested()
                 if self.step >= self.total_steps:
                     return
             self.epoch += 1
             self.batch_in_epoch = 0
+
+    def _stop_if_requested(self) -> None:
+        """At a step boundary: after SIGINT/SIGTERM (on any process), save a checkpoint and raise StopRequested."""
+        signum = self._signals.signum or 0
+        if self.accelerator.num_processes > 1:  # every process must stop at the same step (collectives)
+            flag = self.accelerator.reduce(torch.tensor(float(signum), device=self.accelerator.device), "sum")
+            signum = signum or (15 if float(flag) > 0 else 0)
+        if not signum:
+            return
+        path = self.save_checkpoint() or _latest_checkpoint(self.out / CHECKPOINT_DIR)
+        self._signals.restore()
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        import signal
+
+        raise StopRequested(f"{self.stage}: stopped by {signal.Signals(signum).name} after step {self.step}; "
+                            f"checkpoint {path} saved; continue with --resume", signum)
 
     def accumulate(self, model: torch.nn.Module, micro_batches: list[Any],
                    loss_fn: Callable[[Any], tuple[torch.Tensor, dict[str, float]]], *,
@@ -539,20 +573,33 @@ class Run:
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir(parents=True)
         acc.wait_for_everyone()
-        acc.save_state(str(tmp))
+        try:
+            acc.save_state(str(tmp))
+            acc.wait_for_everyone()  # every process's files are in tmp before it is sealed and renamed
+            if self.is_main:
+                state = {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                         "total_steps": self.total_steps, "skipped_steps": self.skipped_steps,
+                         "extra_state": self.extra_state,
+                         # the process layout, so a resume on another number of processes can carry the position
+                         "num_processes": acc.num_processes, "distributed_type": str(acc.distributed_type),
+                         "epoch_batches": self._epoch_len,
+                         # the open logging window, so a resumed run logs the same window means
+                         "window": self._window, "window_tokens": self._window_tokens,
+                         # metrics.jsonl rows written so far: a resumed run keeps exactly these
+                         "metrics_rows": self.logger.rows}
+                write_json(tmp / TRAINER_STATE, state)
+                write_manifest(tmp / MANIFEST_FILE)  # last: sizes and sha256 of every file, checked on resume
+                if final.exists():
+                    shutil.rmtree(final)
+                os.replace(tmp, final)
+        except (*_io_errors(), UserError) as e:  # a full disk: the earlier checkpoints are untouched
+            if self.is_main:
+                shutil.rmtree(tmp, ignore_errors=True)
+            last = _latest_checkpoint(root)
+            raise UserError(f"{self.stage}: could not write checkpoint {final} ({_io_reason(e)}); "
+                            + (f"the last checkpoint {last} is intact" if last else "no earlier checkpoint exists")
+                            ) from None
         if self.is_main:
-            state = {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
-                     "total_steps": self.total_steps, "skipped_steps": self.skipped_steps,
-                     "extra_state": self.extra_state,
-                     # the process layout, so a resume on another number of processes can carry the position over
-                     "num_processes": acc.num_processes, "distributed_type": str(acc.distributed_type),
-                     "epoch_batches": self._epoch_len,
-                     # the open logging window, so a resumed run logs the same window means
-                     "window": self._window, "window_tokens": self._window_tokens}
-            write_json(tmp / TRAINER_STATE, state)
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
             for old in _checkpoints(root)[:-self.cfg.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
         acc.wait_for_everyone()
@@ -583,12 +630,23 @@ class Run:
             full["loop_tokens_per_second"] = self._total_tokens / max(self._loop_time, 1e-9)
         full.update(summary)
         if self.is_main:
-            if model is not None:
-                save_model(acc.unwrap_model(model), tokenizer, self.out)
-            write_json(self.out / SUMMARY_FILE, full)
+            try:
+                if model is not None:
+                    save_model(acc.unwrap_model(model), tokenizer, self.out)
+                write_json(self.out / SUMMARY_FILE, full)
+            except (*_io_errors(), UserError) as e:
+                last = _latest_checkpoint(self.out / CHECKPOINT_DIR)
+                raise UserError(f"{self.stage}: could not save the final model in {self.out} ({_io_reason(e)}); "
+                                f"the trained state is in {last}: free space and rerun with --resume") from None
         acc.wait_for_everyone()
         self.logger.close()
-        acc.end_training()
+        # accelerate's end_training() would also destroy the process group, which the next stage of this
+        # process (the pipeline) still needs: end the trackers only; end_processes() closes the group.
+        for tracker in acc.trackers:
+            tracker.finish()
+        self._signals.restore()
+        if self._signals.requested:  # a signal during the final phase: the run is complete, stop after it
+            raise StopRequested(f"{self.stage}: finished, then stopped by {self._signals.name}", self._signals.signum)
         return full
 
     # ------------------------------------------------------------------ internals
@@ -624,7 +682,9 @@ def run_on_main(fn: Callable[[], Any]) -> Any:
     from accelerate import PartialState
     from accelerate.utils import broadcast_object_list
 
-    state = PartialState(cpu=use_cpu())  # initialises the process group, as the Accelerator would
+    # initialises the process group, as the Accelerator would, with a timeout long enough for the main process
+    # to run a single-process pipeline stage (preferences, evaluation) while the others wait
+    state = PartialState(cpu=use_cpu(), timeout=PROCESS_GROUP_TIMEOUT)
     if state.num_processes <= 1:
         return fn()
     box: list[Any] = [None]
@@ -645,6 +705,12 @@ def run_on_main(fn: Callable[[], Any]) -> Any:
     if kind == "error":
         raise RuntimeError(f"the main process failed: {value}")
     return value
+
+
+def end_processes() -> None:
+    """Close the process group of a launched run (at the end of a command; a no-op without one)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
 
 
 def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
@@ -671,7 +737,7 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     resume_dir, resume_state = None, None
     root = out / CHECKPOINT_DIR
     if resume:
-        resume_dir = _latest_checkpoint(root)
+        resume_dir = _usable_checkpoint(root, report=accelerator.is_main_process)
         if resume_dir is not None:
             resume_state = json.loads((resume_dir / TRAINER_STATE).read_text())
     if accelerator.is_main_process:
@@ -733,6 +799,45 @@ def _checkpoints(root: Path) -> list[Path]:
 def _latest_checkpoint(root: Path) -> Path | None:
     found = _checkpoints(root)
     return found[-1] if found else None
+
+
+def _usable_checkpoint(root: Path, report: bool = True) -> Path | None:
+    """The newest checkpoint whose files match its manifest (sizes and sha256); None when there is none.
+
+    Each newer damaged or incomplete checkpoint is reported in one line on stderr and passed over; when none
+    is usable the run starts from scratch, as a run killed before its first checkpoint does."""
+    import sys
+
+    found = _checkpoints(root)
+    usable = None
+    bad: list[tuple[Path, str]] = []
+    for ckpt in reversed(found):
+        problem = manifest_problem(ckpt / MANIFEST_FILE)
+        if problem is None:
+            usable = ckpt
+            break
+        bad.append((ckpt, problem))
+    if report:
+        then = f"resuming from {usable.name}" if usable else "starting from scratch"
+        for b, why in bad:
+            print(f"warning: checkpoint {b} is damaged or incomplete ({why}); {then}", file=sys.stderr, flush=True)
+    return usable
+
+
+def _io_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions a failed write raises (safetensors reports a full disk as SafetensorError, not OSError)."""
+    try:
+        from safetensors import SafetensorError
+
+        return (OSError, SafetensorError)
+    except ImportError:  # pragma: no cover
+        return (OSError,)
+
+
+def _io_reason(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
 
 
 def latest_checkpoint(output_dir: str | Path) -> Path | None:

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import json
+import os
 import shutil
 import sys
 import time
@@ -61,6 +62,9 @@ from rlhf.tasks.config import TaskConfig
 MARKER = "pipeline_stage.json"
 STATE_FILE = "pipeline.json"
 POLICIES = ("ppo", "dpo", "rloo", "grpo")
+# Stages that train on rlhf.engine: under `accelerate launch` every process runs them (data parallel); the
+# others (task files, preference sampling, evaluation) run on the main process only.
+DATA_PARALLEL = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo")
 
 
 @dataclass(frozen=True)
@@ -253,7 +257,13 @@ def _import(ref: str) -> Callable[..., Any]:
 
 def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
     """Run every enabled stage in order (skipping, resuming or re-running each, see the module doc), then the
-    report. Returns the state written to ``output_dir/pipeline.json``."""
+    report. Returns the state written to ``output_dir/pipeline.json``.
+
+    Under ``accelerate launch`` (docs/distributed.md) the training stages (:data:`DATA_PARALLEL`) run on every
+    process; the main process alone makes the skip/resume/run decisions, writes the bookkeeping files and runs
+    the other stages and the report, and the others wait for it (:func:`rlhf.engine.run_on_main`).
+    """
+    from rlhf.engine import run_on_main
     from rlhf.report import write_report
 
     root = Path(cfg.output_dir)
@@ -263,57 +273,80 @@ def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
     t_start = time.perf_counter()
     versions: dict[str, str] = {}
     state: dict[str, Any] = {"output_dir": str(root), "stages": [], "seconds": 0.0}
+    is_main = int(os.environ.get("RANK", "0") or 0) == 0
 
     def say(i: int, name: str, text: str) -> None:
-        print(f"[pipeline {i}/{n}] {name}: {text} (elapsed {_fmt_time(time.perf_counter() - t_start)})",
-              file=sys.stderr, flush=True)
+        if is_main:
+            print(f"[pipeline {i}/{n}] {name}: {text} (elapsed {_fmt_time(time.perf_counter() - t_start)})",
+                  file=sys.stderr, flush=True)
 
     for i, stage in enumerate(stages, 1):
         # 1. this stage's config, derived from the run dir, and the versions of what it reads
         stage_cfg = stage_config(cfg, stage.name)
         out = Path(stage_cfg.output_dir)
         inputs = {d: versions[d] for d in stage.deps if d in versions}
-        action, why = decide(stage, stage_cfg, inputs, resume)
+
+        def begin() -> tuple[str, str, dict[str, Any]]:
+            action, why = decide(stage, stage_cfg, inputs, resume)
+            if action == "skip":
+                return action, why, _marker(out)
+            # 2. a fresh stage starts from an empty directory; a resumed one keeps its checkpoints
+            if action == "run" and out.exists():
+                shutil.rmtree(out)
+            prepare_output_dir(out, stage_cfg, resume=action == "resume")
+            write_json(out / MARKER, {"stage": stage.name, "status": "running", "inputs": inputs})
+            return action, why, {}
+
+        action, why, marker = run_on_main(begin)
         if action == "skip":
-            marker = _marker(out)
             versions[stage.name] = marker["version"]
             say(i, stage.name, f"skipped ({why})")
             # the times of the run that made the outputs, so the report still shows what each stage costs
             state["stages"].append({"name": stage.name, "status": "skipped", "seconds": marker.get("seconds"),
                                     "cpu_seconds": marker.get("cpu_seconds")})
             continue
-        # 2. a fresh stage starts from an empty directory; a resumed one keeps its checkpoints
-        if action == "run" and out.exists():
-            shutil.rmtree(out)
         say(i, stage.name, ("resuming" if action == "resume" else "running") + f" ({why}) -> {out}")
-        prepare_output_dir(out, stage_cfg, resume=action == "resume")
-        write_json(out / MARKER, {"stage": stage.name, "status": "running", "inputs": inputs})
-        # 3. run it
+        # 3. run it: a training stage on every process (data parallel), any other on the main process only
         t0, cpu0 = time.perf_counter(), time.process_time()
-        _import(stage.run)(stage_cfg, resume=action == "resume")
+        run_stage = _import(stage.run)
+        if stage.name in DATA_PARALLEL:
+            run_stage(stage_cfg, resume=action == "resume")
+        else:
+            run_on_main(lambda: run_stage(stage_cfg, resume=action == "resume") and None)
         # wall time, and CPU time of this process (the cost of the stage on a machine that others share)
         seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - cpu0
-        versions[stage.name] = uuid.uuid4().hex
-        write_json(out / MARKER, {"stage": stage.name, "status": "done", "inputs": inputs,
-                                  "version": versions[stage.name], "seconds": round(seconds, 2),
-                                  "cpu_seconds": round(cpu_seconds, 2)})
+
+        def finish() -> str:
+            version = uuid.uuid4().hex
+            write_json(out / MARKER, {"stage": stage.name, "status": "done", "inputs": inputs, "version": version,
+                                      "seconds": round(seconds, 2), "cpu_seconds": round(cpu_seconds, 2)})
+            return version
+
+        versions[stage.name] = run_on_main(finish)
         state["stages"].append({"name": stage.name, "status": "resumed" if action == "resume" else "ran",
                                 "seconds": round(seconds, 2), "cpu_seconds": round(cpu_seconds, 2)})
         say(i, stage.name, f"done in {seconds:.1f}s (CPU {cpu_seconds:.1f}s)")
         state["seconds"] = round(time.perf_counter() - t_start, 2)
-        write_json(root / STATE_FILE, state)
+        if is_main:
+            write_json(root / STATE_FILE, state)
         gc.collect()  # models of the finished stage
 
-    # 4. the report, always redrawn from the files
+    # 4. the report, always redrawn from the files (by the main process)
     state["seconds"] = round(time.perf_counter() - t_start, 2)
-    write_json(root / STATE_FILE, state)
     t0 = time.perf_counter()
     say(n, "report", "writing")
-    report = write_report(root)
+
+    def report_() -> str:
+        write_json(root / STATE_FILE, state)
+        return str(write_report(root))
+
+    report = run_on_main(report_)
     state["stages"].append({"name": "report", "status": "ran", "seconds": round(time.perf_counter() - t0, 2)})
     state["seconds"] = round(time.perf_counter() - t_start, 2)
     state["report"] = str(report)
-    write_json(root / STATE_FILE, state)
+    if is_main:
+        write_json(root / STATE_FILE, state)
     say(n, "report", f"{report}")
-    print(f"pipeline: done in {_fmt_time(state['seconds'])}; report: {report}", file=sys.stderr, flush=True)
+    if is_main:
+        print(f"pipeline: done in {_fmt_time(state['seconds'])}; report: {report}", file=sys.stderr, flush=True)
     return state

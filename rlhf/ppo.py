@@ -468,9 +468,10 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         if test_prompts and run.due(cfg.eval_every):
             evaluate_now()
         if run.due(cfg.save_every):
-            run.save_checkpoint()
+            # the model dir before the checkpoint: a run killed in between re-saves it on resume
             if run.is_main:
                 _save_policy(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}")
+            run.save_checkpoint()
 
     # 7. final checkpoint, held-out evaluation, the plain HF model directories and summary.json
     run.save_checkpoint()
@@ -495,9 +496,19 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
 
 
 def _save_policy(model: torch.nn.Module, tokenizer: Any, out: Path) -> None:
+    """A plain HF directory, written to a temporary directory and renamed (a killed run never leaves a
+    half-written one)."""
+    import os
+    import shutil
+
     from rlhf.models import save_model
 
-    save_model(model, tokenizer, out)
+    tmp = out.parent / f".tmp-{out.name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_model(model, tokenizer, tmp)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
 
 
 # ----------------------------------------------------------------------------- evaluation

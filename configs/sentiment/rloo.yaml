@@ -1,16 +1,30 @@
-# rloo on the sentiment task: the SFT policy (runs/sentiment/sft) against the trained reward model
-# (runs/sentiment/reward); gold score (VADER), KL to the SFT model and grammaticality on held-out prompts.
-# `rlhf rloo` is `rlhf ppo --algo rloo`:  .venv/bin/python -m cli.main ppo --config configs/sentiment/rloo.yaml
+# RLOO on the sentiment task: the same SFT policy, reward model, prompts, sampling and evaluation as
+# configs/sentiment/ppo.yaml, with k=4 responses per prompt (16 prompts x 4 = 64 responses per step, as PPO's 64)
+# and no critic. ~2 minutes on 2 CPUs.
+#   .venv/bin/python -m cli.main ppo --config configs/sentiment/rloo.yaml
 output_dir: runs/sentiment/rloo
 model: runs/sentiment/sft
 reward_model: runs/sentiment/reward
 train_prompts: runs/sentiment/task/rl_prompts_train.jsonl
 test_prompts: runs/sentiment/task/rl_prompts_test.jsonl
+num_eval_prompts: 200
 gold_judge: rlhf.tasks.sentiment:gold_judge
 grammar_check: rlhf.tasks.sentiment:grammatical_fraction
 algo: rloo
-max_steps: 60
+seed: 0
+max_steps: 50
 batch_size: 16
 num_samples_per_prompt: 4
+ppo_epochs: 2
+minibatch_size: 32
+lr: 3.0e-4
+lr_scheduler: linear
+max_grad_norm: 1.0
+clip_eps: 0.2
+kl_coef: 0.15
+max_new_tokens: 24
+temperature: 0.5
 eval_every: 10
 save_every: 10
+# RLOO: sequence reward = score - kl_coef * sum_t KL_t (k1), leave-one-out baseline over the k samples.
+kl_estimator: k1

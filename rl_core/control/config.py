@@ -56,6 +56,8 @@ class ControlConfig:
     vf_coef: float = option(0.5, "value-loss coefficient")
     ent_coef: float = option(0.0, "entropy-bonus coefficient")
     max_grad_norm: float | None = option(0.5, "global grad-norm clip (null: off)")
+    on_nonfinite: Literal["skip", "stop"] = option("skip", "on a NaN/inf loss or gradient: skip that minibatch's "
+                                                   "update, or stop with an error")
     normalize_advantages: bool = option(True, "whiten advantages per minibatch")
     target_kl: float | None = option(None, "ppo: early-stop an update when approx_kl > 1.5*target_kl; "
                                            "ppo_kl: the KL target d_targ of the adaptive penalty (default 0.01)")

@@ -51,7 +51,16 @@ from rl_core.control.rollout import (
 )
 from rl_core.kl import kl_estimate, ppo_penalty_coef_update
 from rl_core.ppo import ppo_update
-from rl_core.runs import SUMMARY_FILE, MetricsLogger, read_metrics, write_json
+from rl_core.runs import (
+    SUMMARY_FILE,
+    MetricsLogger,
+    StopRequested,
+    StopSignals,
+    manifest_problem,
+    read_metrics,
+    write_json,
+    write_manifest,
+)
 
 CHECKPOINT_DIR = "checkpoints"
 FINAL_CHECKPOINT = "checkpoint.pt"
@@ -89,7 +98,7 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
     state = {"env_steps": 0, "iteration": 0, "evals": [], "kl_coef": cfg.kl_coef, "solved": None,
              "train_s": 0.0, "eval_s": 0.0, "next_eval": cfg.eval_every or math.inf,
              "next_checkpoint": cfg.checkpoint_every or math.inf}
-    ckpt_path = latest_checkpoint(out) if resume else None
+    ckpt_path = usable_checkpoint(out) if resume else None
     if ckpt_path is not None:
         ckpt = load_checkpoint(ckpt_path)
         agent.load_state_dict(ckpt["agent"])
@@ -116,6 +125,24 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
                disable=not cfg.progress, unit="step", dynamic_ncols=True, file=sys.stderr)
     t_last = time.perf_counter()
     loss_kind = _LOSS_KIND[cfg.algo]
+    signals = StopSignals("control").install()  # SIGINT/SIGTERM: checkpoint after this update, then stop
+    skipped = [0]
+
+    def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> float:
+        # Non-finite guard: a NaN/inf loss or gradient never reaches the weights (Adam skips grad-less params)
+        norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+        if not math.isfinite(norm):
+            where = f"update {state['iteration'] + 1} (env step {state['env_steps']})"
+            if cfg.on_nonfinite == "stop":
+                raise UserError(f"control: non-finite loss or gradient (grad norm {norm}) at {where}; "
+                                "lower lr or set on_nonfinite: skip")
+            print(f"warning: control: non-finite loss or gradient (grad norm {norm}) at {where}; minibatch "
+                  "update skipped", file=sys.stderr, flush=True)
+            skipped[0] += 1
+            for p in params:
+                p.grad = None
+        return norm
+
     while state["env_steps"] < cfg.total_env_steps and not (cfg.stop_on_solve and state["solved"]):
         # ---- 1. rollout: [N, T] tensors; mask = real transitions (env_steps counts only those)
         rollout = collector.collect(agent, cfg.n_steps, sample_gen)
@@ -152,7 +179,7 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
                 vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, max_grad_norm=cfg.max_grad_norm,
                 value_clip_eps=cfg.value_clip_eps, target_kl=cfg.target_kl if cfg.algo == "ppo" else None,
                 loss_kind=loss_kind, kl_coef=state["kl_coef"], normalize_advantages=cfg.normalize_advantages,
-                lr=lr, generator=shuffle_gen,
+                lr=lr, generator=shuffle_gen, clip_grad_norm=clip_grad_norm,
             )
 
         # ---- 5. ppo_kl: adapt the penalty from the KL of the updated policy (PPO paper, sec. 4)
@@ -170,6 +197,8 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
         state["train_s"] += now - t_last
         state["env_steps"], state["iteration"] = env_steps, state["iteration"] + 1
         row = train_metrics(stats, rollout, lr, clip_eps, cfg)
+        if skipped[0]:
+            row["optim/skipped_minibatches"], skipped[0] = skipped[0], 0
         row["time/fps"] = rollout["env_steps"] / max(now - t_last, 1e-9)
         bar.update(min(env_steps, cfg.total_env_steps) - bar.n)
 
@@ -183,11 +212,20 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
         logger.log(row, step=env_steps)
 
         # ---- 8. checkpoint
-        if env_steps >= state["next_checkpoint"]:
+        saved = env_steps >= state["next_checkpoint"]
+        if saved:
             while state["next_checkpoint"] <= env_steps:
                 state["next_checkpoint"] += cfg.checkpoint_every
             save_checkpoint(out, cfg, agent, optimizer, normalizer, collector, sample_gen, shuffle_gen, state)
+        if signals.requested:
+            path = save_checkpoint(out, cfg, agent, optimizer, normalizer, collector, sample_gen, shuffle_gen,
+                                   state) if not saved else latest_checkpoint(out)
+            signals.restore()
+            bar.close()
+            raise StopRequested(f"control: stopped by {signals.name} at env step {env_steps}; checkpoint {path} "
+                                "saved; continue with --resume", signals.signum)
         t_last = time.perf_counter()
+    signals.restore()
 
     # ---- 9. finish: a last evaluation if the last update was not evaluated, final checkpoint,
     #         learning curve, summary
@@ -329,16 +367,49 @@ def save_checkpoint(out: Path, cfg: ControlConfig, agent: ActorCritic, optimizer
                 "torch": torch.get_rng_state(), "numpy": np.random.get_state()},
         "state": copy.deepcopy(state),
     }
+    for name, p in agent.state_dict().items():
+        if p.is_floating_point() and not torch.isfinite(p).all():
+            raise UserError(f"control: parameter {name} is non-finite at env step {state['env_steps']}; "
+                            "checkpoint not written")
     folder = out / CHECKPOINT_DIR
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"step_{state['env_steps']:09d}.pt"
     tmp = path.with_suffix(".pt.tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(ckpt, tmp)
+        _manifest(path).unlink(missing_ok=True)
+        os.replace(tmp, path)
+        write_manifest(_manifest(path), [path])  # last: size and sha256, checked on resume
+    except (OSError, UserError) as e:  # a full disk: the earlier checkpoints are untouched
+        tmp.unlink(missing_ok=True)
+        raise UserError(f"control: could not write checkpoint {path} ({getattr(e, 'strerror', None) or e}); "
+                        "the earlier checkpoints are intact") from None
     older = [p for p in sorted(folder.glob("step_*.pt")) if p.name < path.name]
     for old in older[:max(0, len(older) - (cfg.keep_checkpoints - 1))]:
         old.unlink(missing_ok=True)
+        _manifest(old).unlink(missing_ok=True)
     return path
+
+
+def _manifest(path: Path) -> Path:
+    """The manifest of checkpoint ``step_N.pt``: ``step_N.json`` (size and sha256, written after the file)."""
+    return path.with_suffix(".json")
+
+
+def usable_checkpoint(out: Path) -> Path | None:
+    """The newest periodic checkpoint that matches its manifest (None when there is none); newer damaged or
+    incomplete ones are reported (one line each on stderr) and passed over."""
+    usable, bad = None, []
+    for path in sorted((out / CHECKPOINT_DIR).glob("step_*.pt"), reverse=True):
+        problem = manifest_problem(_manifest(path))
+        if problem is None:
+            usable = path
+            break
+        bad.append((path, problem))
+    then = f"resuming from {usable.name}" if usable else "starting from scratch"
+    for b, why in bad:
+        print(f"warning: checkpoint {b} is damaged or incomplete ({why}); {then}", file=sys.stderr, flush=True)
+    return usable
 
 
 def latest_checkpoint(out: Path) -> Path | None:

@@ -62,14 +62,23 @@ def context() -> Any:
     return _CTX
 
 
-def _child(argv: list[str], cwd: str, log: str) -> None:
-    """Child body: stdout and stderr to ``log``, run the CLI, exit with its code (tracebacks exit 1)."""
+def _child(argv: list[str], cwd: str, log: str, patches: Sequence[tuple[str, str, str]] = ()) -> None:
+    """Child body: stdout and stderr to ``log``, run the CLI, exit with its code (tracebacks exit 1).
+
+    ``patches``: ``(module, attribute, "module:replacement")`` swaps applied first (e.g. the pipeline's
+    report, whose figures take longer to draw than the tiny stages take to train, and which is redrawn from
+    the run's files on every run anyway)."""
     fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     os.close(fd)
     os.chdir(cwd)
     os.environ.update(CHILD_ENV)
+    import importlib
+
+    for module, attr, ref in patches:
+        mod, name = ref.split(":")
+        setattr(importlib.import_module(module), attr, getattr(importlib.import_module(mod), name))
     from cli.main import main
 
     code = main(list(argv))
@@ -93,11 +102,12 @@ class Outcome:
 class Child:
     """One CLI run in a forked child process."""
 
-    def __init__(self, argv: Sequence[str], *, cwd: Path, log: Path):
+    def __init__(self, argv: Sequence[str], *, cwd: Path, log: Path, patches: Sequence[tuple[str, str, str]] = ()):
         self.log = Path(log)
         self.log.parent.mkdir(parents=True, exist_ok=True)
         self.t0 = time.perf_counter()
-        self.proc = context().Process(target=_child, args=(list(argv), str(cwd), str(self.log)), daemon=True)
+        self.proc = context().Process(target=_child, args=(list(argv), str(cwd), str(self.log), list(patches)),
+                                      daemon=True)
         self.proc.start()
 
     @property
@@ -123,9 +133,10 @@ class Child:
 
 
 def run_cli(argv: Sequence[str], *, cwd: Path, log: Path, timeout: float = 300.0,
-            watch: Callable[[], Any] | None = None) -> tuple[Outcome, list[tuple[float, Any]]]:
+            watch: Callable[[], Any] | None = None, patches: Sequence[tuple[str, str, str]] = ()
+            ) -> tuple[Outcome, list[tuple[float, Any]]]:
     """Run to completion; ``watch()`` is polled meanwhile and each new value recorded with its time."""
-    child = Child(argv, cwd=cwd, log=log)
+    child = Child(argv, cwd=cwd, log=log, patches=patches)
     seen: list[tuple[float, Any]] = []
     if watch is not None:
         while child.alive():
@@ -137,12 +148,13 @@ def run_cli(argv: Sequence[str], *, cwd: Path, log: Path, timeout: float = 300.0
 
 
 def run_until(argv: Sequence[str], *, cwd: Path, log: Path, when: Callable[[], bool], delay: float = 0.0,
-              sig: int = signal.SIGKILL, timeout: float = 300.0, state: Callable[[], Any] | None = None) -> Outcome:
+              sig: int = signal.SIGKILL, timeout: float = 300.0, state: Callable[[], Any] | None = None,
+              patches: Sequence[tuple[str, str, str]] = ()) -> Outcome:
     """Start a run, wait until ``when()`` holds, sleep ``delay`` seconds, send ``sig``; wait for the exit.
 
     A run that ends before the condition (or the delay) is simply waited for (``killed`` False).
     """
-    child = Child(argv, cwd=cwd, log=log)
+    child = Child(argv, cwd=cwd, log=log, patches=patches)
     deadline = time.monotonic() + timeout
     while child.alive() and not when():
         if time.monotonic() > deadline:
@@ -262,6 +274,13 @@ def appearance_times(seen: list[tuple[float, Any]]) -> dict[Any, float]:
     for t, v in seen:
         out.setdefault(v, t)
     return out
+
+
+def stub_report(root: Any) -> Path:
+    """Stands in for :func:`rlhf.report.write_report` in the pipeline kill tests (see :func:`_child`)."""
+    path = Path(root) / "report.md"
+    path.write_text("# report (not drawn in this test)\n")
+    return path
 
 
 def start_warm() -> None:

@@ -9,7 +9,9 @@ restarted with ``--resume``:
 * ``("checkpoints", k, False)``: right after checkpoint ``k`` appears (the window between a checkpoint and the
   metrics, evaluations and model files that follow it);
 * ``("checkpoints", k, True)``: at a random time between checkpoint ``k`` and the next one (mid-step,
-  mid-evaluation or mid-save, wherever it lands; the seed of the draw is in the failure message).
+  mid-evaluation or mid-save, wherever it lands; the seed of the draw is in the failure message);
+* ``("model.safetensors", None, False)``: as soon as that file appears (the final save, after the final
+  checkpoint and the final evaluation's metrics row: the row must not be written twice).
 
 and a last ``--resume`` runs it to the end. CI tries two points per stage; ``-m slow`` tries more, including
 plain ``python -m cli.main`` subprocesses. The largest differences seen are printed (``-s``) and collected in
@@ -28,7 +30,8 @@ import pytest
 
 from tests.reliability import harness
 
-Point = tuple[str, int, bool]  # (checkpoint dir relative to the run dir, step, random delay after it?)
+# (checkpoint dir relative to the run dir, step, random delay after it?), or (file, None, False): when it appears
+Point = tuple[str, "int | None", bool]
 
 
 @dataclass
@@ -37,24 +40,30 @@ class Plan:
     metrics: list[str]  # directories holding a metrics.jsonl, relative to the run dir
     points: list[Point]  # CI kill points
     slow_points: list[Point]  # more kill points for -m slow
+    patches: tuple = ()  # harness._child patches
 
 
-CK = "checkpoints"
+CK, MODEL = "checkpoints", ("model.safetensors", None, False)
+NO_REPORT = (("rlhf.report", "write_report", "tests.reliability.harness:stub_report"),)
 PLANS = {
-    "sft": Plan(["."], ["."], [(CK, 2, False), (CK, 4, True)],
-                [(CK, 1, True), (CK, 2, False), (CK, 3, True), (CK, 4, False), (CK, 5, True), (CK, 6, False)]),
+    "sft": Plan(["."], ["."], [(CK, 3, True), MODEL],
+                [(CK, 1, True), (CK, 2, False), (CK, 3, True), (CK, 4, False), (CK, 5, True), (CK, 6, False),
+                 MODEL]),
     "reward": Plan(["."], ["."], [(CK, 2, False), (CK, 4, True)],
-                   [(CK, 1, True), (CK, 3, False), (CK, 4, True), (CK, 5, False), (CK, 6, False)]),
+                   [(CK, 1, True), (CK, 3, False), (CK, 4, True), (CK, 5, False), (CK, 6, False), MODEL]),
     "dpo": Plan([".", "models/step-0000006"], ["."], [(CK, 3, False), (CK, 4, True)],
-                [(CK, 1, False), (CK, 2, True), (CK, 3, True), (CK, 5, True), (CK, 6, False)]),
+                [(CK, 1, False), (CK, 2, True), (CK, 3, True), (CK, 5, True), (CK, 6, False), MODEL]),
     "ppo": Plan([".", "critic", "models/step-0000002"], ["."], [(CK, 2, False), (CK, 3, True)],
-                [(CK, 1, True), (CK, 2, True), (CK, 3, False), (CK, 4, True), (CK, 5, False)]),
+                [(CK, 1, True), (CK, 2, True), (CK, 3, False), (CK, 4, True), (CK, 5, False), MODEL]),
     "control": Plan(["checkpoint.pt"], ["."], [(CK, 256, False), (CK, 768, True)],
-                    [(CK, 256, True), (CK, 512, False), (CK, 768, True), (CK, 1024, True), (CK, 1280, False)]),
+                    [(CK, 256, True), (CK, 512, False), (CK, 768, True), (CK, 1024, True), (CK, 1280, False),
+                     ("checkpoint.pt", None, False)]),
     "pipeline": Plan(["base", "sft", "reward", "ppo", "dpo"], ["base", "sft", "reward", "ppo", "dpo"],
                      [("sft/checkpoints", 3, False), ("ppo/checkpoints", 1, True)],
-                     [("base/checkpoints", 3, True), ("sft/checkpoints", 3, False), ("reward/checkpoints", 3, False),
-                      ("ppo/checkpoints", 1, True), ("ppo/checkpoints", 2, False), ("dpo/checkpoints", 1, True)]),
+                     [("base/checkpoints", 3, True), ("sft/checkpoints", 3, False), ("reward/model.safetensors", None,
+                                                                                     False),
+                      ("ppo/checkpoints", 1, True), ("ppo/checkpoints", 2, False), ("dpo/checkpoints", 1, True)],
+                     patches=NO_REPORT),
 }
 RESULTS: dict[str, dict] = {}
 
@@ -67,10 +76,10 @@ def kill_and_resume(stage: str, argv: list[str], points: list[Point], root: Path
     """Reference run, then a run killed at ``points`` and resumed after each; returns the measured differences."""
     plan = PLANS[stage]
     rng = random.Random(seed)
-    dirs = sorted({d for d, _, _ in points})
+    dirs = sorted({d for d, step, _ in points if step is not None})
     ref = root / "ref"
     out, seen = harness.run_cli([*argv, "--output_dir", str(ref)], cwd=root, log=root / "ref.log",
-                                watch=_watch(ref, dirs))
+                                watch=_watch(ref, dirs), patches=plan.patches)
     assert out.exitcode == 0, out.log[-3000:]
     # when each (dir, step) checkpoint first appeared in the reference run
     first: dict[tuple[str, int], float] = {}
@@ -87,12 +96,13 @@ def kill_and_resume(stage: str, argv: list[str], points: list[Point], root: Path
             gap = (later[0] - first[(d, step)]) if later and (d, step) in first else 0.3
             delay = rng.uniform(0.0, max(gap, 0.0))
         args = [*argv, "--output_dir", str(cut)] + (["--resume"] if i else [])
-        o = harness.run_until(args, cwd=root, log=root / f"cut{i}.log",
-                              when=harness.checkpoint_reached(cut / d, step), delay=delay,
-                              state=_watch(cut, dirs))
+        when = harness.checkpoint_reached(cut / d, step) if step is not None else (cut / d).exists
+        o = harness.run_until(args, cwd=root, log=root / f"cut{i}.log", when=when, delay=delay,
+                              state=_watch(cut, dirs), patches=plan.patches)
         assert o.exitcode in (0, -signal.SIGKILL), o.log[-3000:]
         kills.append({"point": (d, step, rand), "delay_s": round(delay, 3), "killed": o.killed, **o.at})
-    final = harness.run_cli([*argv, "--output_dir", str(cut), "--resume"], cwd=root, log=root / "final.log")[0]
+    final = harness.run_cli([*argv, "--output_dir", str(cut), "--resume"], cwd=root, log=root / "final.log",
+                            patches=plan.patches)[0]
     assert final.exitcode == 0, final.log[-3000:]
 
     result = {"kills": kills, "weights": {}, "metrics": {}}
