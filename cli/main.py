@@ -248,10 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         if debug:
             raise
+        _close_progress_bars()
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         # rl_core.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
+        _close_progress_bars()
         print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
         return getattr(e, "exit_code", 130)
     except OSError as e:
@@ -259,10 +261,18 @@ def main(argv: list[str] | None = None) -> int:
 
         if debug or e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
             raise
+        _close_progress_bars()
         print(f"error: could not write {e.filename or 'a file'}: {e.strerror}", file=sys.stderr)
         return 2
     finally:
         _restore_handlers(previous_handlers)
+
+
+def _close_progress_bars() -> None:
+    """Close the progress bars a failed run left open, so that the error is the last line on stderr."""
+    tqdm = sys.modules.get("tqdm.std")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.close()
 
 
 def _terminate_as_interrupt() -> dict[int, Any]:

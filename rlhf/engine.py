@@ -808,7 +808,9 @@ def _usable_checkpoint(root: Path, report: bool = True) -> Path | None:
     is usable the run starts from scratch, as a run killed before its first checkpoint does."""
     import sys
 
-    found = _checkpoints(root)
+    # every step-N directory, also those missing trainer_state.json (the manifest names what is missing)
+    found = sorted((p for p in (root.iterdir() if root.is_dir() else []) if p.is_dir() and p.name.startswith("step-")
+                    and p.name[5:].isdigit()), key=lambda p: int(p.name[5:]))
     usable = None
     bad: list[tuple[Path, str]] = []
     for ckpt in reversed(found):

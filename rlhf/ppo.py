@@ -346,6 +346,8 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             if cfg.on_nonfinite == "stop":
                 raise NonFiniteError(f"{cfg.algo}: non-finite gradient norm at step {run.step + 1}; lower lr or "
                                      "set on_nonfinite: skip")
+            run.print(f"warning: {cfg.algo}: non-finite loss or gradient (grad norm {norm}) at step {run.step + 1}; "
+                      "minibatch update skipped")
             skipped += 1
             for p in params:
                 p.grad = None
@@ -437,6 +439,8 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         run.extra_state["kl_coef"] = kl_ctl.value
 
         t_end = time.perf_counter()
+        critic_metrics = {"loss/value": update["value_loss"], "val/clipfrac": update.get("value_clipfrac", 0.0),
+                          "val/explained_variance": update["explained_variance"]} if trained.has_values else {}
         run.track({
             "objective/kl": shaped["kl"],
             "objective/scores": float(scores.mean()),
@@ -446,12 +450,10 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             "objective/kl_coef": kl_ctl.value,
             "policy/approxkl": update["approx_kl"],
             "policy/clipfrac": update.get("clipfrac", 0.0),
-            "policy/entropy": update.get("entropy", float("nan")),
+            "policy/entropy": update["entropy"],
             "loss/policy": update["policy_loss"],
-            "loss/value": update.get("value_loss", 0.0),
+            **critic_metrics,
             "val/ratio": update["ratio"],
-            "val/clipfrac": update.get("value_clipfrac", 0.0),
-            "val/explained_variance": update.get("explained_variance", float("nan")),
             "val/num_eos_tokens": float((rollout.response_ids == eos_id).sum()),
             "val/response_length": float(mask.sum(-1).mean()),
             "val/advantages_mean": float(masked_mean(batch["advantages"], mask if batch["advantages"].dim() == 2

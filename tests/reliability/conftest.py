@@ -63,3 +63,63 @@ def stage_argv(tiny_model_dir, sft_files, pairs_files, ppo_world):
                     "--plot", "false", "--progress", "false", "--threads", "1"],
         "pipeline": ["pipeline", "--config", str(TINY_PIPELINE), "--threads", "1", "--eval_intermediate", "false"],
     }
+
+
+# Checkpoint directories (relative to the run dir) watched during a reference run, and child patches per stage.
+STAGE_WATCH = {s: ["checkpoints"] for s in ("sft", "reward", "dpo", "ppo", "control")}
+STAGE_WATCH["pipeline"] = [f"{s}/checkpoints" for s in ("base", "sft", "reward", "ppo", "dpo")]
+NO_REPORT = (("rlhf.report", "write_report", "tests.reliability.harness:stub_report"),)
+STAGE_PATCHES = {"pipeline": NO_REPORT}
+
+
+class Reference:
+    """An uninterrupted run of a stage: its directory and when each (checkpoint dir, step) first appeared."""
+
+    def __init__(self, run: Path, first: dict[tuple[str, int], float]):
+        self.run, self.first = run, first
+
+    def gap_after(self, d: str, step: int, default: float = 0.3) -> float:
+        """Seconds from checkpoint ``step`` of ``d`` to the next one (``default`` when unknown)."""
+        later = sorted(t for (dd, s), t in self.first.items() if dd == d and s > step)
+        return later[0] - self.first[(d, step)] if later and (d, step) in self.first else default
+
+
+@pytest.fixture(scope="session")
+def references(stage_argv, tmp_path_factory):
+    """``references(stage) -> Reference``: each stage's uninterrupted run, run once per session."""
+    cache: dict[str, Reference] = {}
+
+    def get(stage: str) -> Reference:
+        if stage not in cache:
+            root = tmp_path_factory.mktemp(f"ref_{stage}")
+            run, dirs = root / "run", STAGE_WATCH[stage]
+            out, seen = harness.run_cli([*stage_argv[stage], "--output_dir", str(run)], cwd=root,
+                                        log=root / "ref.log", patches=STAGE_PATCHES.get(stage, ()),
+                                        watch=lambda: tuple(harness.latest_step(run / d) for d in dirs))
+            assert out.exitcode == 0, out.log[-3000:]
+            first: dict[tuple[str, int], float] = {}
+            for t, steps in seen:
+                for d, s in zip(dirs, steps):
+                    first.setdefault((d, s), t)
+            cache[stage] = Reference(run, first)
+        return cache[stage]
+
+    return get
+
+
+def compare_runs(ref: Path, other: Path, finals: list[str], metrics: list[str]) -> dict:
+    """Largest differences between two runs' final tensors and metrics rows (and whether they are equal)."""
+    out: dict = {"weights": {}, "metrics": {}}
+    for rel in finals:
+        a, b = harness.tensors(ref / rel), harness.tensors(other / rel)
+        out["weights"][rel] = {"max_abs_diff": harness.max_abs_diff(a, b), "bitwise": harness.bitwise_equal(a, b)}
+    for rel in metrics:
+        ra, rb = harness.metric_rows(ref / rel), harness.metric_rows(other / rel)
+        out["metrics"][rel] = {"rows": len(ra), "max_abs_diff": harness.metrics_diff(ra, rb), "equal": ra == rb}
+    return out
+
+
+def assert_same_run(result: dict) -> None:
+    bad_w = {k: v for k, v in result["weights"].items() if not v["bitwise"]}
+    bad_m = {k: v for k, v in result["metrics"].items() if not v["equal"]}
+    assert not bad_w and not bad_m, f"weights {bad_w}, metrics {bad_m}"

@@ -176,11 +176,30 @@ def run_until(argv: Sequence[str], *, cwd: Path, log: Path, when: Callable[[], b
     return out
 
 
-def run_subprocess(argv: Sequence[str], *, cwd: Path, timeout: float = 300.0) -> subprocess.Popen:
-    """``python -m cli.main ARGV`` as a plain subprocess (slow tests), started but not waited for."""
+def subprocess_until(argv: Sequence[str], *, cwd: Path, when: Callable[[], bool], delay: float = 0.0,
+                     sig: int = signal.SIGKILL, timeout: float = 300.0,
+                     state: Callable[[], Any] | None = None) -> Outcome:
+    """:func:`run_until` with a plain ``python -m cli.main ARGV`` subprocess (a fresh interpreter, no fork
+    server): slower to start, and the most literal form of the test."""
     env = {**os.environ, **CHILD_ENV, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([PYTHON, "-m", "cli.main", *argv], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    log = Path(cwd) / f"subprocess-{time.monotonic_ns()}.log"
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        proc = subprocess.Popen([PYTHON, "-m", "cli.main", *argv], cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout
+        while proc.poll() is None and not when() and time.monotonic() < deadline:
+            time.sleep(0.002)
+        if delay and proc.poll() is None:
+            time.sleep(delay)
+        at: dict[str, Any] = {}
+        killed = False
+        if proc.poll() is None:
+            at = {"state": state() if state else None, "after_s": round(time.perf_counter() - t0, 3)}
+            proc.send_signal(sig)
+            killed = True
+        code = proc.wait(timeout)
+    return Outcome(code, killed=killed and code != 0, seconds=time.perf_counter() - t0, at=at,
+                   log=log.read_text(errors="replace"))
 
 
 # ----------------------------------------------------------------------------- what a run has written

@@ -29,6 +29,7 @@ from pathlib import Path
 import pytest
 
 from tests.reliability import harness
+from tests.reliability.conftest import STAGE_PATCHES, STAGE_WATCH, Reference, assert_same_run, compare_runs
 
 # (checkpoint dir relative to the run dir, step, random delay after it?), or (file, None, False): when it appears
 Point = tuple[str, "int | None", bool]
@@ -40,11 +41,9 @@ class Plan:
     metrics: list[str]  # directories holding a metrics.jsonl, relative to the run dir
     points: list[Point]  # CI kill points
     slow_points: list[Point]  # more kill points for -m slow
-    patches: tuple = ()  # harness._child patches
 
 
 CK, MODEL = "checkpoints", ("model.safetensors", None, False)
-NO_REPORT = (("rlhf.report", "write_report", "tests.reliability.harness:stub_report"),)
 PLANS = {
     "sft": Plan(["."], ["."], [(CK, 3, True), MODEL],
                 [(CK, 1, True), (CK, 2, False), (CK, 3, True), (CK, 4, False), (CK, 5, True), (CK, 6, False),
@@ -60,10 +59,9 @@ PLANS = {
                      ("checkpoint.pt", None, False)]),
     "pipeline": Plan(["base", "sft", "reward", "ppo", "dpo"], ["base", "sft", "reward", "ppo", "dpo"],
                      [("sft/checkpoints", 3, False), ("ppo/checkpoints", 1, True)],
-                     [("base/checkpoints", 3, True), ("sft/checkpoints", 3, False), ("reward/model.safetensors", None,
-                                                                                     False),
-                      ("ppo/checkpoints", 1, True), ("ppo/checkpoints", 2, False), ("dpo/checkpoints", 1, True)],
-                     patches=NO_REPORT),
+                     [("base/checkpoints", 3, True), ("sft/checkpoints", 3, False),
+                      ("reward/model.safetensors", None, False), ("ppo/checkpoints", 1, True),
+                      ("ppo/checkpoints", 2, False), ("dpo/checkpoints", 1, True)]),
 }
 RESULTS: dict[str, dict] = {}
 
@@ -72,47 +70,30 @@ def _watch(run: Path, dirs: list[str]):
     return lambda: tuple(harness.latest_step(run / d) for d in dirs)
 
 
-def kill_and_resume(stage: str, argv: list[str], points: list[Point], root: Path, seed: int) -> dict:
-    """Reference run, then a run killed at ``points`` and resumed after each; returns the measured differences."""
+def kill_and_resume(stage: str, argv: list[str], points: list[Point], root: Path, seed: int, ref: Reference,
+                    runner: str = "fork") -> dict:
+    """A run killed at ``points`` and resumed after each, compared with the reference run."""
     plan = PLANS[stage]
+    patches = STAGE_PATCHES.get(stage, ())
     rng = random.Random(seed)
-    dirs = sorted({d for d, step, _ in points if step is not None})
-    ref = root / "ref"
-    out, seen = harness.run_cli([*argv, "--output_dir", str(ref)], cwd=root, log=root / "ref.log",
-                                watch=_watch(ref, dirs), patches=plan.patches)
-    assert out.exitcode == 0, out.log[-3000:]
-    # when each (dir, step) checkpoint first appeared in the reference run
-    first: dict[tuple[str, int], float] = {}
-    for t, steps in seen:
-        for d, s in zip(dirs, steps):
-            first.setdefault((d, s), t)
-
+    dirs = STAGE_WATCH[stage]
     cut = root / "cut"
     kills = []
     for i, (d, step, rand) in enumerate(points):
-        delay = 0.0
-        if rand:
-            later = sorted(t for (dd, s), t in first.items() if dd == d and s > step)
-            gap = (later[0] - first[(d, step)]) if later and (d, step) in first else 0.3
-            delay = rng.uniform(0.0, max(gap, 0.0))
+        delay = rng.uniform(0.0, max(ref.gap_after(d, step), 0.0)) if rand else 0.0
         args = [*argv, "--output_dir", str(cut)] + (["--resume"] if i else [])
         when = harness.checkpoint_reached(cut / d, step) if step is not None else (cut / d).exists
-        o = harness.run_until(args, cwd=root, log=root / f"cut{i}.log", when=when, delay=delay,
-                              state=_watch(cut, dirs), patches=plan.patches)
+        if runner == "fork":
+            o = harness.run_until(args, cwd=root, log=root / f"cut{i}.log", when=when, delay=delay,
+                                  state=_watch(cut, dirs), patches=patches)
+        else:
+            o = harness.subprocess_until(args, cwd=root, when=when, delay=delay, state=_watch(cut, dirs))
         assert o.exitcode in (0, -signal.SIGKILL), o.log[-3000:]
         kills.append({"point": (d, step, rand), "delay_s": round(delay, 3), "killed": o.killed, **o.at})
     final = harness.run_cli([*argv, "--output_dir", str(cut), "--resume"], cwd=root, log=root / "final.log",
-                            patches=plan.patches)[0]
+                            patches=patches)[0]
     assert final.exitcode == 0, final.log[-3000:]
-
-    result = {"kills": kills, "weights": {}, "metrics": {}}
-    for rel in plan.finals:
-        a, b = harness.tensors(ref / rel), harness.tensors(cut / rel)
-        result["weights"][rel] = {"max_abs_diff": harness.max_abs_diff(a, b), "bitwise": harness.bitwise_equal(a, b)}
-    for rel in plan.metrics:
-        ra, rb = harness.metric_rows(ref / rel), harness.metric_rows(cut / rel)
-        result["metrics"][rel] = {"rows": len(ra), "max_abs_diff": harness.metrics_diff(ra, rb), "equal": ra == rb}
-    return result
+    return {"kills": kills, **compare_runs(ref.run, cut, plan.finals, plan.metrics)}
 
 
 def _check(stage: str, result: dict, seed: int) -> None:
@@ -123,9 +104,10 @@ def _check(stage: str, result: dict, seed: int) -> None:
     agg["max_weight_diff"] = max([agg["max_weight_diff"], *(w["max_abs_diff"] for w in result["weights"].values())])
     agg["max_metric_diff"] = max([agg["max_metric_diff"], *(m["max_abs_diff"] for m in result["metrics"].values())])
     print(f"\n[kill-resume] {stage} seed={seed}: {result}")
-    bad_w = {k: v for k, v in result["weights"].items() if not v["bitwise"]}
-    bad_m = {k: v for k, v in result["metrics"].items() if not v["equal"]}
-    assert not bad_w and not bad_m, f"{stage} (seed {seed}): weights {bad_w}, metrics {bad_m}; kills {result['kills']}"
+    try:
+        assert_same_run(result)
+    except AssertionError as e:
+        raise AssertionError(f"{stage} (seed {seed}): {e}; kills {result['kills']}") from None
     assert any(k["killed"] for k in result["kills"]), f"{stage}: no kill landed before the run ended: {result}"
 
 
@@ -138,15 +120,25 @@ def _warm_fork_server():
 
 
 @pytest.mark.parametrize("stage", list(PLANS))
-def test_kill_and_resume_equals_uninterrupted(stage, stage_argv, tmp_path):
+def test_kill_and_resume_equals_uninterrupted(stage, stage_argv, references, tmp_path):
     seed = int(os.environ.get("RLHF_KILL_SEED", "0")) + sorted(PLANS).index(stage)
-    result = kill_and_resume(stage, stage_argv[stage], PLANS[stage].points, tmp_path, seed)
+    result = kill_and_resume(stage, stage_argv[stage], PLANS[stage].points, tmp_path, seed, references(stage))
     _check(stage, result, seed)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", list(PLANS))
-def test_kill_and_resume_more_points(stage, stage_argv, tmp_path):
+def test_kill_and_resume_more_points(stage, stage_argv, references, tmp_path):
     seed = 100 + int(os.environ.get("RLHF_KILL_SEED", "0")) + sorted(PLANS).index(stage)
-    result = kill_and_resume(stage, stage_argv[stage], PLANS[stage].slow_points, tmp_path, seed)
+    result = kill_and_resume(stage, stage_argv[stage], PLANS[stage].slow_points, tmp_path, seed, references(stage))
+    _check(stage, result, seed)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["sft", "control"])
+def test_kill_and_resume_plain_subprocesses(stage, stage_argv, references, tmp_path):
+    """The same with ``python -m cli.main`` started afresh for every killed run (no fork server)."""
+    seed = 200 + sorted(PLANS).index(stage)
+    result = kill_and_resume(stage, stage_argv[stage], PLANS[stage].points, tmp_path, seed, references(stage),
+                             runner="subprocess")
     _check(stage, result, seed)

@@ -37,19 +37,19 @@ def statuses(state) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """A finished tiny pipeline run: (the directory holding ``run/``, the state, seconds it took)."""
+    """A finished tiny pipeline run: (the directory holding ``run/``, the state, CPU seconds it took)."""
     import os
 
     root = tmp_path_factory.mktemp("pipeline")
     cwd = os.getcwd()
     os.chdir(root)
     try:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         state = run_pipeline(tiny_config(), resume=True)  # --resume on a fresh directory runs everything
-        seconds = time.perf_counter() - t0
+        cpu_seconds = time.process_time() - t0
     finally:
         os.chdir(cwd)
-    return root, state, seconds
+    return root, state, cpu_seconds
 
 
 @pytest.fixture
@@ -61,9 +61,10 @@ def run_copy(built, tmp_path, monkeypatch):
 
 
 def test_tiny_pipeline_end_to_end(built):
-    root, state, seconds = built
+    root, state, cpu_seconds = built
     run = root / RUN
-    assert seconds < 120, f"the tiny pipeline took {seconds:.0f}s"
+    # CPU time, not wall time: CI machines are shared (about 15 s on an idle core; 2 minutes is the budget)
+    assert cpu_seconds < 120, f"the tiny pipeline took {cpu_seconds:.0f} CPU seconds"
     assert statuses(state) == {s.name: "ran" for s in STAGES if s.name not in ("rloo", "grpo")} | {"report": "ran"}
     for stage in ("task", "base", "sft", "prefs", "reward", "ppo", "dpo", "eval"):
         assert (run / stage / "config.yaml").is_file() and (run / stage / "pipeline_stage.json").is_file(), stage

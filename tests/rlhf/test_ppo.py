@@ -205,11 +205,13 @@ def test_smoke_finite_params_changed_checkpoint_written(runs, world, name):
     assert [row["step"] for row in train] == [1, 2]
     for row in train:
         for key in ("objective/kl", "objective/scores", "objective/rlhf_reward", "objective/non_score_reward",
-                    "objective/entropy", "policy/approxkl", "policy/clipfrac", "loss/policy", "loss/value",
+                    "objective/entropy", "policy/approxkl", "policy/clipfrac", "policy/entropy", "loss/policy",
                     "val/ratio", "val/num_eos_tokens"):
             assert math.isfinite(row[key]), (key, row[key])
-    if r["cfg"].algo == "ppo":
-        assert all(row["loss/value"] > 0 for row in train)
+    if r["cfg"].algo == "ppo":  # only a critic has a value loss
+        assert all(row["loss/value"] > 0 and math.isfinite(row["val/explained_variance"]) for row in train)
+    else:
+        assert all("loss/value" not in row for row in train)
     evals = [row for row in rows if "eval/gold_score" in row]
     assert [row["step"] for row in evals] == [0, 1, 2]
     assert evals[0]["eval/kl"] == pytest.approx(0.0, abs=1e-4)  # step 0 is the SFT model itself
