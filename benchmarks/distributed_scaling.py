@@ -3,10 +3,11 @@
     .venv/bin/python benchmarks/distributed_scaling.py                    # 3 interleaved repeats, ~6 min on 2 cores
     .venv/bin/python benchmarks/distributed_scaling.py --repeats 5 --sft_steps 40 --dpo_steps 30
 
-Both configurations do the same work on the same data order: one optimizer step sees the same global batch
-(1 process x batch 2b, or 2 processes x batch b; group_by_length off so the order does not depend on b), on
-the same cores: the single process gets ``--threads`` torch threads, each of the 2 processes ``threads / 2``
-(the CLI's default under `accelerate launch`). That is strong scaling on one machine. The model is the
+Every configuration does the same work on the same data order: one optimizer step sees the same global batch
+(1 process x batch 2b, or 2 processes x batch b; group_by_length off so the order does not depend on b). That
+is strong scaling on one machine. ``--configs`` lists ``PROCESSESxTHREADS`` (torch threads per process); the
+default ``1x1,1x2,2x1`` compares one process on one core, one process with 2 intra-op threads on both cores,
+and 2 data-parallel processes with one thread each (the CLI's default under `accelerate launch` on 2 cores). The model is the
 sentiment base architecture (Llama, 4 layers, width 128, 1.1M parameters, random init), the data the task's
 SFT demonstrations and preference pairs drawn from its grammar (labelled by the gold judge); fp32.
 
@@ -84,8 +85,9 @@ def _prepare(work: Path, n_sft: int, n_pairs: int) -> dict[str, str]:
             "num_parameters": count_parameters(model)}
 
 
-def _run(stage: str, processes: int, data: dict, args: argparse.Namespace, work: Path, tag: str) -> dict:
-    out = work / f"{stage}-{processes}-{tag}"
+def _run(stage: str, processes: int, threads: int, data: dict, args: argparse.Namespace, work: Path, tag: str
+         ) -> dict:
+    out = work / f"{stage}-{processes}x{threads}-{tag}"
     per_process = (args.sft_batch if stage == "sft" else args.dpo_batch) // processes
     common = ["--output_dir", str(out), "--model", data["model"], "--eval_data", "null", "--batch_size",
               str(per_process), "--group_by_length", "false", "--log_every", "10", "--save_every", "0",
@@ -97,9 +99,9 @@ def _run(stage: str, processes: int, data: dict, args: argparse.Namespace, work:
                    "--save_models", "false", "--ref_batch_size", "64"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
     if processes == 1:
-        cmd = [sys.executable, "-m", "cli.main", stage, *common, "--threads", str(args.threads)]
+        cmd = [sys.executable, "-m", "cli.main", stage, *common, "--threads", str(threads)]
     else:
-        env["RLHF_THREADS"] = str(max(1, args.threads // processes))
+        env["RLHF_THREADS"] = str(threads)
         cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(args.accelerate_config),
                "-m", "cli.main", stage, *common]
     t = time.perf_counter()
@@ -110,7 +112,8 @@ def _run(stage: str, processes: int, data: dict, args: argparse.Namespace, work:
     s = json.loads((out / "summary.json").read_text())
     assert s["num_processes"] == processes, s["num_processes"]
     steps, loop = s["steps"], s["loop_time_s"]
-    row = {"stage": stage, "processes": processes, "batch_per_process": per_process, "steps": steps,
+    row = {"stage": stage, "config": f"{processes}x{threads}", "processes": processes, "threads": threads,
+           "batch_per_process": per_process, "steps": steps,
            "loop_time_s": loop, "train_time_s": s["train_time_s"], "wall_s": wall,
            "tokens_per_s": s["train_tokens"] / loop, "step_ms": 1000 * loop / steps}
     if stage == "dpo":
@@ -123,7 +126,7 @@ def _probe_allreduce(numel: int, args: argparse.Namespace) -> dict:
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(args.accelerate_config),
            str(Path(__file__).resolve()), "--allreduce_worker", str(numel)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, "RLHF_THREADS": str(max(1, args.threads // 2))})
+                          env={**os.environ, "RLHF_THREADS": "1"})
     for line in proc.stdout.splitlines():
         if line.startswith("ALLREDUCE "):
             return json.loads(line[len("ALLREDUCE "):])
@@ -151,19 +154,19 @@ def _allreduce_worker(numel: int) -> None:
     dist.destroy_process_group()
 
 
-def _summary(rows: list[dict]) -> list[dict]:
+def _summary(rows: list[dict], configs: list[str]) -> list[dict]:
     out = []
     for stage, key in (("sft", "tokens_per_s"), ("dpo", "pairs_per_s")):
-        for n in (1, 2):
-            vals = [r[key] for r in rows if r["stage"] == stage and r["processes"] == n]
-            steps = [r["step_ms"] for r in rows if r["stage"] == stage and r["processes"] == n]
-            walls = [r["wall_s"] for r in rows if r["stage"] == stage and r["processes"] == n]
-            out.append({"stage": stage, "processes": n, "metric": key, "median": statistics.median(vals),
-                        "min": min(vals), "max": max(vals), "step_ms_median": statistics.median(steps),
-                        "wall_s_median": statistics.median(walls)})
-    for stage in ("sft", "dpo"):
-        one, two = [s for s in out if s["stage"] == stage]
-        two["speedup_vs_1"] = two["median"] / one["median"]
+        base = None
+        for c in configs:
+            mine = [r for r in rows if r["stage"] == stage and r["config"] == c]
+            vals = [r[key] for r in mine]
+            s = {"stage": stage, "config": c, "metric": key, "median": statistics.median(vals), "min": min(vals),
+                 "max": max(vals), "step_ms_median": statistics.median(r["step_ms"] for r in mine),
+                 "wall_s_median": statistics.median(r["wall_s"] for r in mine)}
+            base = base or s["median"]
+            s["speedup_vs_first"] = s["median"] / base
+            out.append(s)
     return out
 
 
@@ -174,7 +177,7 @@ def main() -> None:
     ap.add_argument("--dpo_steps", type=int, default=20)
     ap.add_argument("--sft_batch", type=int, default=64, help="global SFT batch (examples per optimizer step)")
     ap.add_argument("--dpo_batch", type=int, default=32, help="global DPO batch (pairs per optimizer step)")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 2, help="torch threads in all (split over processes)")
+    ap.add_argument("--configs", default="1x1,1x2,2x1", help="PROCESSESxTHREADS_PER_PROCESS, comma-separated")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "distributed_scaling.json"))
     ap.add_argument("--allreduce_worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -183,28 +186,31 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory(prefix="rlhf-dist-bench-") as tmp:
         work = Path(tmp)
-        data = _prepare(work, n_sft=max(2000, args.sft_batch * args.sft_steps), n_pairs=max(1024, args.dpo_batch * args.dpo_steps))
+        data = _prepare(work, n_sft=max(2000, args.sft_batch * args.sft_steps), n_pairs=args.dpo_batch * args.dpo_steps)
         args.accelerate_config = _accelerate_config(work)
+        configs = args.configs.split(",")
         rows: list[dict] = []
         for r in range(args.repeats):
-            order = (1, 2) if r % 2 == 0 else (2, 1)  # interleaved: drifts in the machine's load hit both
+            order = configs if r % 2 == 0 else configs[::-1]  # interleaved: drifts in the machine's load hit all
             for stage in ("sft", "dpo"):
-                for n in order:
-                    row = _run(stage, n, data, args, work, tag=str(r))
+                for c in order:
+                    n, t = (int(v) for v in c.split("x"))
+                    row = _run(stage, n, t, data, args, work, tag=str(r))
                     rows.append(row)
-                    print(f"repeat {r} {stage} x{n}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()
-                                                                    if isinstance(v, float)), file=sys.stderr)
+                    print(f"repeat {r} {stage} {c}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()
+                                                                  if isinstance(v, float)), file=sys.stderr)
         probe = _probe_allreduce(data["num_parameters"], args)
     result = {"machine": {"cpus": os.cpu_count(), "load_avg_at_end": os.getloadavg()},
-              "num_parameters": data["num_parameters"], "threads": args.threads, "args": {
+              "num_parameters": data["num_parameters"], "args": {
                   k: v for k, v in vars(args).items() if k not in ("allreduce_worker", "accelerate_config", "out")},
-              "summary": _summary(rows), "allreduce_probe": probe, "runs": rows}
+              "summary": _summary(rows, configs), "allreduce_probe": probe, "runs": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\n{'stage':<5} {'procs':>5} {'metric':<13} {'median':>10} {'range':>21} {'step ms':>8} {'speedup':>8}")
+    print(f"\n{'stage':<5} {'procs x threads':>15} {'metric':<13} {'median':>10} {'range':>21} {'step ms':>8} "
+          f"{'vs first':>8}")
     for s in result["summary"]:
-        print(f"{s['stage']:<5} {s['processes']:>5} {s['metric']:<13} {s['median']:>10.1f} "
-              f"{s['min']:>10.1f}-{s['max']:<10.1f} {s['step_ms_median']:>8.1f} {s.get('speedup_vs_1', 1.0):>8.2f}")
+        print(f"{s['stage']:<5} {s['config']:>15} {s['metric']:<13} {s['median']:>10.1f} "
+              f"{s['min']:>10.1f}-{s['max']:<10.1f} {s['step_ms_median']:>8.1f} {s['speedup_vs_first']:>8.2f}")
     print(f"gloo all-reduce of {probe['bytes'] / 1e6:.1f} MB (the gradient): median {probe['median_ms']:.2f} ms")
     print(f"wrote {args.out}")
 

@@ -19,7 +19,7 @@ Contenders (each library's defaults otherwise):
   (and ``remove_unused_columns=False`` so the sampler can see it): transformers' ``LengthGroupedSampler``.
 
 TRL settings that differ from its defaults (to match ours): ``bf16=False`` (we train in fp32),
-``gradient_checkpointing=False`` (TRL's RewardConfig turns it on by default; neither side checkpoints
+``activation_checkpointing=False`` (TRL's RewardConfig turns it on by default; neither side checkpoints
 activations), ``save_strategy="no"``, ``report_to=[]``, ``disable_tqdm=True``, ``logging_steps=10`` (ours logs
 every 10 steps too), ``use_cpu=True`` when there is no GPU.
 
@@ -121,7 +121,7 @@ def _worker(args: argparse.Namespace) -> dict:
         targs = RewardConfig(**extra, output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
                              max_length=args.max_length, learning_rate=args.lr, lr_scheduler_type="cosine",
                              warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, seed=0, bf16=False,
-                             gradient_checkpointing=False, use_cpu=not torch.cuda.is_available(), report_to=[],
+                             activation_checkpointing=False, use_cpu=not torch.cuda.is_available(), report_to=[],
                              save_strategy="no", logging_steps=10, disable_tqdm=True, dataloader_num_workers=0)
         trainer = RewardTrainer(model=model, args=targs, train_dataset=dataset, processing_class=tok)
         result = trainer.train()

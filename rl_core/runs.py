@@ -136,6 +136,7 @@ class MetricsLogger:
         self.path = Path(output_dir) / METRICS_FILE
         self.enabled = enabled
         self.rows = 0  # rows in the file: a checkpoint records it, so a resume keeps exactly those (keep_rows)
+        self._pending: str | None = None  # the truncated file, written with the first new row (see below)
         self._tb = None
         if not enabled:
             return
@@ -146,11 +147,13 @@ class MetricsLogger:
             # are dropped too: the resumed run writes them again
             keep = keep if keep_rows is None else keep[:keep_rows]
             text = "".join(k + "\n" for k in keep)
+            # Written only once the resumed run logs (or closes): a resume that fails first (bad data, a
+            # missing model) leaves the file exactly as it was.
             if text != self.path.read_text():
-                atomic_write_text(self.path, text)
+                self._pending = text
             self.rows = len(keep)
         elif truncate_after_step is None and self.path.exists():
-            self.path.unlink()
+            self._pending = ""  # a fresh run: the old rows go, once this run writes its first
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -163,6 +166,7 @@ class MetricsLogger:
         if not self.enabled:
             return
         row = {"step": int(step), **{k: _jsonable(v) for k, v in metrics.items()}}
+        self._apply_pending()
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
         self.rows += 1
@@ -171,7 +175,14 @@ class MetricsLogger:
                 if k != "step" and isinstance(v, (int, float)):
                     self._tb.add_scalar(k, v, step)
 
+    def _apply_pending(self) -> None:
+        if self._pending is not None:
+            atomic_write_text(self.path, self._pending)
+            self._pending = None
+
     def close(self) -> None:
+        if self.enabled:
+            self._apply_pending()
         if self._tb is not None:
             self._tb.close()
 

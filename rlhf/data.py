@@ -364,7 +364,8 @@ def detect_format(records: Sequence[Record], source: str) -> str:
             return "text"
         raise DataError(f"{rec.where}: cannot tell the data format from the fields {sorted(keys)}; expected "
                         "'prompt' and 'completion', 'text', or 'messages' (or set format explicitly)")
-    raise DataError(f"{source}: no readable rows")
+    bad = next((rec for rec in records if rec.error), None)  # name the first unreadable row, if there is one
+    raise DataError(f"{bad.where}: {bad.error} (and no row is readable)" if bad else f"{source}: no rows (empty)")
 
 
 def format_fields(fmt: str) -> dict[str, FieldKind]:

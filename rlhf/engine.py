@@ -81,6 +81,7 @@ CHECKPOINT_DIR = "checkpoints"
 TRAINER_STATE = "trainer_state.json"
 TOKENS_KEY = "train/num_tokens"
 PROCESS_GROUP_TIMEOUT = datetime.timedelta(hours=3)  # see run_on_main
+MAX_FLOAT32 = 3.4028234663852886e38
 MAX_CONSECUTIVE_NONFINITE = 10  # a run that only produces non-finite steps is stopped, whatever on_nonfinite says
 
 
@@ -120,6 +121,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
         check(self.lr > 0, f"lr must be > 0, got {self.lr!r}")
+        # (an lr beyond float32's range makes the optimiser step itself fail)
+        check(self.lr <= MAX_FLOAT32, f"lr must be a finite number <= {MAX_FLOAT32:.3g}, got {self.lr!r}")
         check_positive(self, "batch_size", "grad_accum_steps", "num_epochs", "log_every", "keep_checkpoints")
         check_positive(self, "weight_decay", "max_steps", "max_grad_norm", "eval_every", "save_every", allow_zero=True)
         check_range(self, "warmup_ratio", 0.0, 1.0)
@@ -508,7 +511,9 @@ class Run:
         if not self.is_main:
             return
         if self._bar is not None:
-            self._bar.write(" ".join(map(str, args)))
+            import sys
+
+            self._bar.write(" ".join(map(str, args)), file=sys.stderr)  # where the bar is (tqdm's default: stdout)
         else:
             import sys
 
@@ -526,6 +531,23 @@ class Run:
 
         part = list(fn(list(items[n * i // k: n * (i + 1) // k])))
         return list(gather_object(part))
+
+    @property
+    def sharded(self) -> bool:
+        """True when no process holds the full weights (FSDP, DeepSpeed ZeRO-3)."""
+        acc = self.accelerator
+        dtype = str(acc.distributed_type).upper()
+        if "FSDP" in dtype:
+            return True
+        plugin = getattr(acc.state, "deepspeed_plugin", None)
+        return "DEEPSPEED" in dtype and plugin is not None and int(getattr(plugin, "zero_stage", 0) or 0) == 3
+
+    def require_full_weights(self, what: str) -> None:
+        """A one-line UserError when ``what`` needs the full model on one process but the weights are sharded."""
+        if self.sharded:
+            raise UserError(f"{self.stage}: {what} needs the full weights on each process, which "
+                            f"{self.accelerator.distributed_type} shards; use configs/accelerate/ddp_multi_gpu.yaml "
+                            "or deepspeed_zero2.yaml (docs/distributed.md)")
 
     def mean_over_processes(self, value: float) -> float:
         """The mean of a per-process scalar over all processes (every process must call it)."""
@@ -629,10 +651,12 @@ class Run:
             full["train_tokens_per_second"] = self._total_tokens / self._train_time
             full["loop_tokens_per_second"] = self._total_tokens / max(self._loop_time, 1e-9)
         full.update(summary)
+        # FSDP / ZeRO-3 shard the weights: gathering them is a collective, on every process (DDP: nothing to do)
+        state_dict = acc.get_state_dict(model) if model is not None and self.sharded else None
         if self.is_main:
             try:
                 if model is not None:
-                    save_model(acc.unwrap_model(model), tokenizer, self.out)
+                    save_model(acc.unwrap_model(model), tokenizer, self.out, state_dict=state_dict)
                 write_json(self.out / SUMMARY_FILE, full)
             except (*_io_errors(), UserError) as e:
                 last = _latest_checkpoint(self.out / CHECKPOINT_DIR)
@@ -733,6 +757,10 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
                               log_with=log_with, step_scheduler_with_optimizer=False,
                               project_config=ProjectConfiguration(project_dir=str(out),
                                                                   logging_dir=str(out / "tensorboard")))
+    if "DEEPSPEED" in str(accelerator.distributed_type).upper() and cfg.grad_accum_steps > 1:
+        # accelerate's DeepSpeed backward also steps the DeepSpeed engine, on every micro-batch of our groups
+        raise UserError(f"{stage}: grad_accum_steps {cfg.grad_accum_steps} under DeepSpeed: the DeepSpeed engine "
+                        "steps on every micro-batch; set grad_accum_steps: 1 and raise batch_size")
     set_seed(cfg.seed)
     resume_dir, resume_state = None, None
     root = out / CHECKPOINT_DIR

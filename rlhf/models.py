@@ -177,9 +177,10 @@ def count_parameters(model: Any) -> int:
 
 
 # ----------------------------------------------------------------------------- saving
-def save_model(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
+def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict[str, Any] | None = None) -> Path:
     """Write a plain Hugging Face directory: safetensors weights, config, generation config (pad/eos/bos
-    ids), tokenizer. Call on the main process only, with the unwrapped model."""
+    ids), tokenizer. Call on the main process only, with the unwrapped model; ``state_dict`` (the gathered
+    full weights, ``accelerator.get_state_dict``) when the model is sharded (FSDP, DeepSpeed ZeRO-3)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     match_tokenizer(model, tokenizer)
@@ -187,7 +188,7 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
     if gen is not None:
         # Sampling defaults stay the caller's choice; only the token ids are recorded.
         gen.pad_token_id, gen.eos_token_id = tokenizer.pad_token_id, tokenizer.eos_token_id
-    model.save_pretrained(out)
+    model.save_pretrained(out, state_dict=state_dict)
     tokenizer.save_pretrained(out)
     return out
 

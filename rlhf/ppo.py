@@ -287,6 +287,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
 
     # 0. run context, models, scorers, prompts, optimiser; --resume restores weights/optimiser/position
     run = start_run(cfg, stage=cfg.algo, resume=resume)
+    run.require_full_weights("sampling rollouts (each process generates for its own prompts)")
     device = run.accelerator.device
     scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model")
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None

@@ -195,6 +195,8 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
 
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
     run = start_run(cfg, stage="reward", resume=resume)
+    if cfg.gold_eval_data:
+        run.require_full_weights("gold_eval_data (scored on the main process; set it null)")
 
     # 2. tokenizer (pad != EOS) and model: the LM's transformer with a new scalar head read at the last real token
     tokenizer = load_tokenizer(cfg.model, padding_side=cfg.padding_side)

@@ -8,11 +8,11 @@ Example (after ``rlhf reward --config configs/sentiment/reward.yaml``)::
 
     from rlhf import RewardModel
 
-    rm = RewardModel.from_pretrained("runs/sentiment/reward")          # a directory or a hub id; CPU or GPU
-    rm.score(["i thought the acting", "the movie was"],                # prompts
-             ["was great .", "boring and far too long ."])             # responses -> [2.9, -2.6]
-    rm.score_texts(["honestly , the soundtrack was wonderful ."])      # whole texts -> [3.1]
-    rm.prefer("the movie was", "great .", "awful .")                   # P(first preferred) -> 0.998
+    rm = RewardModel.from_pretrained("runs/sentiment/reward")      # a directory or a hub id; CPU or GPU (auto)
+    rm.score(["i thought the acting", "the movie"],                # prompts
+             ["was great .", "was boring and dull ."])             # responses -> [2.01, -1.6]
+    rm.score_texts(["to be honest , the soundtrack was wonderful ."])  # whole texts -> [1.77]
+    rm.prefer("the movie was", "great .", "awful .")               # P(first preferred) -> 0.944
 
 Inputs are encoded exactly as in training (:func:`rlhf.preferences.encode_prompt_response`: prompt ids +
 response ids + EOS, no other special tokens; message-list prompts go through the chat template), scored

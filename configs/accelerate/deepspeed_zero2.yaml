@@ -1,5 +1,10 @@
-# DeepSpeed ZeRO-2: optimizer state and gradients sharded (needs `pip install deepspeed`).
-#   accelerate launch --config_file configs/accelerate/deepspeed_zero2.yaml -m cli.main dpo --config configs/sentiment/dpo.yaml
+# DeepSpeed ZeRO-2: optimizer state and gradients sharded over the GPUs, parameters replicated (needs
+# `pip install deepspeed`, not a dependency of rlhf). Every stage runs under it, PPO included.
+#   accelerate launch --config_file configs/accelerate/deepspeed_zero2.yaml -m cli.main dpo --config configs/sentiment/dpo.yaml --precision bf16
+# Under DeepSpeed the engine steps inside accelerator.backward: use grad_accum_steps: 1 (rlhf refuses more;
+# raise batch_size instead), and gradient clipping is DeepSpeed's gradient_clipping below (max_grad_norm is
+# not applied). Checkpoints are partitioned per process: --resume on the same number of processes.
+# Not exercised by the CPU test suite (it needs GPUs and deepspeed).
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:
@@ -12,6 +17,6 @@ deepspeed_config:
 num_processes: 8
 num_machines: 1
 machine_rank: 0
-mixed_precision: bf16
+mixed_precision: 'no'   # precision comes from the stage config (--precision bf16)
 rdzv_backend: static
 same_network: true

@@ -1,6 +1,12 @@
-# DeepSpeed ZeRO-3: parameters sharded too; full 16-bit weights gathered at save so the output
-# is a plain Hugging Face directory (needs `pip install deepspeed`).
-#   accelerate launch --config_file configs/accelerate/deepspeed_zero3.yaml -m cli.main sft --config configs/sentiment/sft.yaml
+# DeepSpeed ZeRO-3: parameters sharded too (needs `pip install deepspeed`). SFT, reward and DPO (with
+# save_models: false) run under it; the full 16-bit weights are gathered at the end so the output is a plain
+# Hugging Face directory. PPO, DPO's save_models and reward's gold_eval_data need the full weights on one
+# process and stop with a one-line error: use deepspeed_zero2.yaml or ddp_multi_gpu.yaml for those.
+#   accelerate launch --config_file configs/accelerate/deepspeed_zero3.yaml -m cli.main sft --config configs/sentiment/sft.yaml --precision bf16
+# As for ZeRO-2: grad_accum_steps: 1, clipping by gradient_clipping, --resume on the same process count.
+# zero3_init_flag is false: with it, transformers would partition EVERY model a stage loads at from_pretrained
+# (DPO's frozen reference included), not only the one accelerate prepares.
+# Not exercised by the CPU test suite (it needs GPUs and deepspeed).
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:
@@ -9,11 +15,11 @@ deepspeed_config:
   gradient_clipping: 1.0
   offload_optimizer_device: none
   offload_param_device: none
-  zero3_init_flag: true
+  zero3_init_flag: false
   zero3_save_16bit_model: true
 num_processes: 8
 num_machines: 1
 machine_rank: 0
-mixed_precision: bf16
+mixed_precision: 'no'   # precision comes from the stage config (--precision bf16)
 rdzv_backend: static
 same_network: true

@@ -16,10 +16,11 @@ precompute_ref: true
 batch_size: 32
 max_steps: 0
 num_epochs: 1
-lr: 1.0e-4
+lr: 3.0e-5
 lr_scheduler: linear
 warmup_ratio: 0.1
 max_grad_norm: 1.0
-eval_every: 25
-save_every: 25
-log_every: 5
+eval_every: 50
+save_every: 50
+log_every: 10
+max_eval_pairs: 1000

@@ -84,6 +84,7 @@ class ControlConfig:
                        "eval_episodes", "lr", "adam_eps", "keep_checkpoints")
         check_positive(self, "minibatch_size", "eval_every", "checkpoint_every", "vf_coef", "ent_coef",
                        "clip_obs", "clip_reward", allow_zero=True)
+        check(self.lr <= 3.4028234663852886e38, f"lr must be a finite number within float32's range, got {self.lr!r}")
         check_range(self, "gamma", 0.0, 1.0)
         check_range(self, "lam", 0.0, 1.0)
         check(self.clip_eps > 0, f"clip_eps must be > 0, got {self.clip_eps!r}")

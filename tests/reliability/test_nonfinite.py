@@ -62,13 +62,11 @@ TARGETS = {
 }
 
 
-@pytest.mark.parametrize("stage", list(TARGETS))
-@pytest.mark.parametrize("value", [float("nan"), float("inf")], ids=["nan", "inf"])
+@pytest.mark.parametrize("stage, value", [("sft", math.nan), ("sft", math.inf), ("reward", math.nan),
+                                          ("reward", math.inf), ("dpo", math.nan), ("ppo", math.nan)])
 def test_nonfinite_loss_skips_the_update(stage, value, stage_argv, tmp_path, monkeypatch, capsys):
     import importlib
 
-    if stage in ("dpo", "ppo") and math.isinf(value):
-        pytest.skip("inf is covered by sft and reward")
     module, attr, calls = TARGETS[stage]
     _poison(monkeypatch, importlib.import_module(module), attr, calls, value)
     run = tmp_path / "run"
@@ -132,11 +130,25 @@ def test_control_nonfinite_loss(mode, stage_argv, tmp_path, monkeypatch, capsys)
         assert _all_finite(ckpt)
 
 
-def test_huge_learning_rate_never_writes_a_nonfinite_checkpoint(stage_argv, tmp_path, capsys):
+def test_nonfinite_weights_are_never_checkpointed(stage_argv, tmp_path, monkeypatch, capsys):
+    """Weights that became non-finite in an update with finite gradients (an overflow) are refused at the next
+    checkpoint: the run stops, naming the parameter and step, and the last checkpoint is the good step 1."""
+    import rlhf.engine
+
+    original = rlhf.engine.Run.optimizer_step
+
+    def overflowing_step(self, model, *args, **kwargs):
+        out = original(self, model, *args, **kwargs)
+        if self.step == 2:
+            with torch.no_grad():
+                next(self.accelerator.unwrap_model(model).parameters()).fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(rlhf.engine.Run, "optimizer_step", overflowing_step)
     run = tmp_path / "run"
-    # lr 1e39 overflows float32: the first update turns weights inf/NaN (the gradient itself was finite)
-    assert main([*stage_argv["sft"], "--output_dir", str(run), "--lr", "1e39"]) == 2
+    assert main([*stage_argv["sft"], "--output_dir", str(run)]) == 2
     line = _error_line(capsys)
-    assert line.startswith("error: sft: parameter ") and "is non-finite at step 1; checkpoint not written" in line
-    assert harness.checkpoint_steps(run / "checkpoints") == []
+    assert line.startswith("error: sft: parameter ") and "is non-finite at step 2; checkpoint not written" in line
+    assert harness.checkpoint_steps(run / "checkpoints") == [1]
+    assert _all_finite(run / "checkpoints" / "step-0000001")
     assert not (run / "model.safetensors").exists()
