@@ -14,7 +14,7 @@ of each step in metrics.jsonl. Both use fp32, the same torch thread count, no gr
 default of gradient checkpointing and bf16 autocast is switched off so the comparison is of the loops, not of
 precision).
 
-    nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 60 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
+    nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 50 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
 
 Writes ``results.json`` and ``results.md`` (tables) in ``--out``. The headline: TRL's final gold score, and the
 training time each of our runs needed to first reach it (linear interpolation between evaluations).
@@ -51,7 +51,9 @@ def ours(args: argparse.Namespace, algo: str, out: Path, overrides: dict[str, An
         test_prompts=args.test_prompts, num_eval_prompts=args.num_eval_prompts, gold_judge=GOLD, grammar_check=GRAMMAR,
         algo=algo, num_samples_per_prompt=k, batch_size=args.completions_per_step // k, max_steps=args.steps,
         max_new_tokens=args.max_new_tokens, eval_every=args.eval_every, save_every=0, lr=args.lr, kl_coef=args.kl_coef,
-        seed=args.seed, tensorboard=False, lr_scheduler="constant")
+        seed=args.seed, tensorboard=False, lr_scheduler="constant", temperature=args.temperature)
+    if algo == "ppo":  # configs/sentiment/ppo.yaml's update: 2 epochs of minibatches of 32, critic from the RM
+        kw.update(ppo_epochs=2, minibatch_size=32)
     if algo == "grpo":  # TRL GRPO's update: one gradient step per generation batch, clip 0.2, k3 KL in the loss
         kw.update(ppo_epochs=1, minibatch_size=args.completions_per_step, grpo_kl="loss")
     kw.update(overrides)
@@ -99,11 +101,13 @@ def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     train = datasets.Dataset.from_list([{"prompt": p} for p in
                                         load_prompts(args.train_prompts, tokenizer, split="train", skip_invalid=False)])
     test = load_prompts(args.test_prompts, tokenizer, split="test", skip_invalid=False)[: args.num_eval_prompts]
-    eval_cfg = PPOConfig(max_new_tokens=args.max_new_tokens, seed=args.seed, eval_batch_size=100)
+    eval_cfg = PPOConfig(max_new_tokens=args.max_new_tokens, seed=args.seed, eval_batch_size=100,
+                         temperature=args.temperature)
     gold, grammar = load_function(GOLD), load_function(GRAMMAR)
     config = GRPOConfig(
         output_dir=str(out), per_device_train_batch_size=args.completions_per_step, num_generations=args.k,
-        max_completion_length=args.max_new_tokens, learning_rate=args.lr, beta=args.kl_coef, temperature=1.0,
+        max_completion_length=args.max_new_tokens, learning_rate=args.lr, beta=args.kl_coef,
+        temperature=args.temperature,
         top_k=0, top_p=1.0, max_steps=args.steps, logging_steps=1, save_strategy="no", report_to="none", use_cpu=True,
         bf16=False, fp16=False, gradient_checkpointing=False, lr_scheduler_type="constant", warmup_steps=0,
         seed=args.seed, dataloader_num_workers=0, max_grad_norm=1.0, disable_tqdm=True)
@@ -155,7 +159,8 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
     trl = next(r for r in results if r["name"].startswith("TRL"))
     target = trl["curve"][-1]["gold"]
     lines = [f"Settings: {args.completions_per_step} completions/step, k={args.k} for GRPO, {args.steps} steps, "
-             f"max_new_tokens {args.max_new_tokens}, lr {args.lr}, kl_coef/beta {args.kl_coef}, "
+             f"max_new_tokens {args.max_new_tokens}, temperature {args.temperature}, lr {args.lr} (constant), "
+             f"kl_coef/beta {args.kl_coef}, "
              f"{args.threads} torch thread(s), {args.num_eval_prompts} held-out prompts.", ""]
     lines += ["| run | train time (s) | final gold | final KL | gold gain / KL | final grammatical | "
               f"time to TRL's final gold ({target:+.3f}) | vs TRL |", "|---|---|---|---|---|---|---|---|"]
@@ -186,13 +191,14 @@ def main() -> None:
     ap.add_argument("--train_prompts", default="runs/sentiment/task/rl_prompts_train.jsonl")
     ap.add_argument("--test_prompts", default="runs/sentiment/task/rl_prompts_test.jsonl")
     ap.add_argument("--num_eval_prompts", type=int, default=200)
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--eval_every", type=int, default=10)
     ap.add_argument("--completions_per_step", type=int, default=64)
     ap.add_argument("--k", type=int, default=4, help="completions per prompt for GRPO (ours and TRL's)")
     ap.add_argument("--max_new_tokens", type=int, default=24)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--kl_coef", type=float, default=0.05, help="our kl_coef and TRL's beta")
+    ap.add_argument("--kl_coef", type=float, default=0.15, help="our kl_coef and TRL's beta")
+    ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
     ap.add_argument("--ours_ppo", default="{}", help="JSON overrides for our PPO run (e.g. its tuned config)")
     ap.add_argument("--ours_grpo", default="{}", help="JSON overrides for our GRPO run")
     ap.add_argument("--runs", default="ppo,grpo,trl", help="which runs: any of ppo, grpo, trl")

@@ -256,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         _close_progress_bars()
-        print(f"error: {e}", file=sys.stderr)
+        message = str(e).replace("\r", "\\r").replace("\n", "\\n")  # one line, whatever the data held
+        print(f"error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         # rl_core.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal

@@ -109,7 +109,9 @@ def _records_from_jsonl(p: Path) -> list[Record]:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise DataError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    for i, line in enumerate(text.splitlines(), start=1):
+    # JSON Lines are separated by newlines only (str.splitlines would also cut at U+2028, U+0085, form feeds...,
+    # which may stand unescaped inside a JSON string); read_text already turned \r\n into \n
+    for i, line in enumerate(text.split("\n"), start=1):
         if not line.strip():
             continue
         where = f"{p} line {i}"
@@ -327,7 +329,9 @@ def _row_problem(rec: Record, fields: Mapping[str, FieldKind], optional: Mapping
     row = rec.value
     for name, kind in fields.items():
         if name not in row:
-            have = ", ".join(sorted(map(str, row))) or "none"
+            # keys are the data's: control characters escaped, so the message stays one line
+            have = ", ".join(sorted("".join(c if c.isprintable() else repr(c)[1:-1] for c in str(k)) for k in row)) \
+                or "none"
             return f"{rec.where}: field '{name}' is missing (fields present: {have})"
         why = validate_field(row[name], kind)
         if why:

@@ -336,7 +336,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     if test_prompts and run.step == 0:
         evaluate_now()
 
-    skipped = 0
+    skipped = int(run.extra_state.get("skipped_minibatches", 0))  # checkpointed, so a resumed run counts on
 
     def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> float:
         # The engine's non-finite guard, for the optimizer steps ppo_update takes: a NaN/inf gradient is dropped
@@ -438,6 +438,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         kl_ctl.update(run.mean_over_processes(shaped["kl"]), len(prompts) * run.accelerator.num_processes)
         run.step = step  # one rollout step done (ppo_update took the optimizer steps)
         run.extra_state["kl_coef"] = kl_ctl.value
+        run.extra_state["skipped_minibatches"] = skipped
 
         t_end = time.perf_counter()
         critic_metrics = {"loss/value": update["value_loss"], "val/clipfrac": update.get("value_clipfrac", 0.0),

@@ -60,7 +60,7 @@ from rlhf.data import (
     DataError,
     FieldKind,
     Truncation,
-    encode_text,
+    encode_prompt_completion,
     is_conversational_value,
     load_rows,
     pad_sequences,
@@ -103,7 +103,8 @@ def split_implicit_prompt(chosen: Any, rejected: Any) -> tuple[Any, Any, Any]:
     prompt, c, r = out["prompt"], out["chosen"], out["rejected"]
     if prompt + c != chosen or prompt + r != rejected:
         prompt, c, r = chosen[:0], chosen, rejected
-    if isinstance(chosen, str) and prompt and not prompt[-1].isspace() and not (c[:1].isspace() and r[:1].isspace()):
+    text = isinstance(chosen, str)
+    if text and prompt and not prompt[-1].isspace() and not (c[:1].isspace() and r[:1].isspace()):
         cut = max(prompt.rfind(" "), prompt.rfind("\n"), prompt.rfind("\t"))
         k = cut if cut >= 0 else 0
         prompt, c, r = chosen[:k], chosen[k:], rejected[k:]
@@ -150,8 +151,8 @@ def load_preference_rows(source: str | Path, *, split: str = "train", skip_inval
     """Read and validate a preference source (any :func:`rlhf.data.read_records` source).
 
     ``keep`` names further optional columns to validate and carry in each pair (e.g. ``{"p_chosen":
-    "float"}``). Raises :class:`rlhf.data.DataError` naming file, line and field for a bad row (unless ``skip_invalid``,
-    which drops and counts it); mixing text and conversational rows in one source is an error.
+    "float"}``). Raises :class:`rlhf.data.DataError` naming file, line and field for a bad row (unless
+    ``skip_invalid``, which drops and counts it); mixing text and conversational rows in one source is an error.
     """
     keep = dict(keep or {})
     rows = load_rows(source, fields=PAIR_FIELDS, optional={**OPTIONAL_FIELDS, **keep}, split=split,
@@ -172,10 +173,6 @@ def load_preference_rows(source: str | Path, *, split: str = "train", skip_inval
 
 
 # ----------------------------------------------------------------------------- tokenisation
-def _with_eos(ids: list[int], eos: int) -> list[int]:
-    return ids if ids and ids[-1] == eos else [*ids, eos]
-
-
 def encode_prompt_response(tokenizer: Any, prompt: Any, response: Any) -> tuple[list[int], list[int]]:
     """``(prompt_ids, response_ids)`` of one prompt/response, response ids ending with EOS.
 
@@ -193,8 +190,8 @@ def encode_prompt_response(tokenizer: Any, prompt: Any, response: Any) -> tuple[
             response = [{"role": "assistant", "content": response}]
         rendered = apply_chat_template({"prompt": list(prompt), "completion": list(response)}, tokenizer)
         prompt, response = rendered["prompt"], rendered["completion"]
-    p = encode_text(tokenizer, prompt) if prompt else []
-    return p, _with_eos(encode_text(tokenizer, response), tokenizer.eos_token_id)
+    ids, _, n = encode_prompt_completion(tokenizer, prompt, response)  # the SFT encoding: p + c + EOS
+    return ids[:n], ids[n:]
 
 
 def fit_to_length(prompt_ids: list[int], responses: Sequence[list[int]], max_length: int

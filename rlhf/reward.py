@@ -49,7 +49,8 @@ class RewardConfig(TrainConfig):
                                         "reports eval/gold_pearson; null = none")
     train_split: str = option("train", "split of train_data (save_to_disk DatasetDicts and hub data sets)")
     eval_split: str = option("test", "split of eval_data (save_to_disk DatasetDicts and hub data sets)")
-    lr: float = option(1e-4, "peak learning rate (AdamW)")
+    lr: float = option(1e-3, "peak learning rate (AdamW); 1e-3 suits the embedded task's ~1M-parameter models, "
+                       "use ~1e-5 to 1e-4 for models of 100M+ parameters")
     num_epochs: int = option(2, "passes over the training pairs (when max_steps is 0)")
     margin: float = option(0.0, "margin m in -log sigmoid(r_c - r_r - m); a 'margin' column in the data wins")
     center_coef: float = option(0.0, "reward-centring coefficient: + center_coef * mean((r_c + r_r)^2) "

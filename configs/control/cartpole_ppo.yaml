@@ -1,6 +1,6 @@
 # PPO (clipped) on CartPole-v1, tuned for wall-clock: gymnasium's native batched CartPole (16 envs),
-# rollouts of 16 x 32 = 512 steps, 15 epochs of full-batch (512) gradient steps -- a quarter of the
-# gradient steps per sample of rl-zoo's 8 x 32 / 20 epochs / batch 256 at a similar sample efficiency.
+# rollouts of 16 x 32 = 512 steps, 15 epochs of full-batch (512) gradient steps -- 3/8 of the
+# gradient steps per sample of rl-zoo's 8 x 32 / 20 epochs / batch 256, at a similar sample efficiency.
 # Target: deterministic eval mean >= 475 within 100k env steps.
 env_id: CartPole-v1
 algo: ppo

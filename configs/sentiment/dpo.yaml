@@ -14,13 +14,13 @@ beta: 0.1
 label_smoothing: 0.0
 precompute_ref: true
 batch_size: 32
-max_steps: 0
+max_steps: 200
 num_epochs: 1
 lr: 3.0e-5
 lr_scheduler: linear
 warmup_ratio: 0.1
 max_grad_norm: 1.0
-eval_every: 50
-save_every: 50
+eval_every: 25
+save_every: 25
 log_every: 10
 max_eval_pairs: 1000

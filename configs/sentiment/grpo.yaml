@@ -26,7 +26,13 @@ max_new_tokens: 24
 temperature: 0.5
 eval_every: 10
 save_every: 10
-# GRPO, TRL's convention: advantages (score - group mean) / group std; KL to the SFT model as a per-token k3
-# penalty kl_coef * k3 in the loss (TRL's beta), not in the reward.
-grpo_kl: loss
+# GRPO: advantages (reward - group mean) / group std, PPO clip loss. The KL to the SFT model goes in the REWARD
+# here (grpo_kl: reward: the k1-shaped sequence reward score - kl_coef * sum_t KL_t is group-normalised), not in
+# the loss as TRL does (grpo_kl: loss, the default: a token-mean k3 penalty, TRL's beta). Measured on this task
+# (50 steps, 200 held-out prompts): in the loss, kl_coef 0.15 drifts to KL 8.3 nats with 86% grammatical,
+# 0.25 gives gold +0.67 at 82% grammatical, 0.5 holds gold at +0.49; a token-mean penalty does not charge long
+# responses more, and the policy pads them with extra (often sentiment-mixed) clauses. In the reward: gold +0.78
+# at KL 3.2 with 94% grammatical.
+grpo_kl: reward
 grpo_scale_std: true
+kl_estimator: k1

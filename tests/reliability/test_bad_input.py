@@ -136,6 +136,18 @@ def test_hub_id_with_no_network_fails_fast(sft_argv, tmp_path, capsys, monkeypat
     one_line_error(code, capsys, "some-org/some-model-that-is-not-cached", "HF_HUB_OFFLINE=1")
 
 
+def test_hub_id_without_offline_mode_and_no_network_fails_fast(sft_argv, tmp_path, capsys, monkeypatch):
+    """HF_HUB_OFFLINE unset on a machine without network: a short probe of the hub, not the client's retries."""
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    t0 = time.perf_counter()
+    code = main([*_with(sft_argv, "--model", "some-org/some-model-that-is-not-cached"),
+                 "--output_dir", str(tmp_path / "o")])
+    assert time.perf_counter() - t0 < 30
+    one_line_error(code, capsys, "some-org/some-model-that-is-not-cached", "could not provide it")
+
+
 def _edit_tokenizer(model_dir: Path, dst: Path, drop: str) -> Path:
     """A copy of a model directory whose tokenizer has no ``drop`` token (``eos_token`` or ``pad_token``)."""
     shutil.copytree(model_dir, dst)

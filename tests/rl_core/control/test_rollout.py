@@ -168,11 +168,10 @@ def test_evaluate_episodes_runs_one_episode_per_sub_env_and_is_seeded():
     returns, lengths = evaluate_episodes(lambda obs: np.zeros(len(obs), np.int64), envs, seed=0)
     assert returns == [36.0, 36.0, 36.0] and lengths == [3, 3, 3]
     cart = make_vec_env("CartPole-v1", 4, "vector_entry_point")
-    rng = np.random.default_rng(0)
     policy = lambda obs: (obs[:, 2] > 0).astype(np.int64)  # noqa: E731
     first = evaluate_episodes(policy, cart, seed=7)
-    rng.random()
-    assert evaluate_episodes(policy, cart, seed=7) == first
+    assert evaluate_episodes(policy, cart, seed=7) == first  # the seed fixes the episodes
+    assert evaluate_episodes(policy, cart, seed=8) != first
 
 
 def test_running_mean_std_matches_numpy():
