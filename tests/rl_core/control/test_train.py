@@ -34,9 +34,10 @@ def summary_without_time(s):
     return s
 
 
-SMOKE = {
-    "reinforce": dict(n_steps=256, n_epochs=1, minibatch_size=0, normalize_advantages=False, lr=1e-2),
-    "reinforce_baseline": dict(n_steps=256, n_epochs=1, minibatch_size=0),
+SMOKE = {  # (REINFORCE learns from complete episodes only: longer windows, more steps)
+    "reinforce": dict(n_steps=256, n_epochs=1, minibatch_size=0, normalize_advantages=False, lr=1e-2,
+                      total_env_steps=2048),
+    "reinforce_baseline": dict(n_steps=256, n_epochs=1, minibatch_size=0, total_env_steps=2048),
     "a2c": dict(n_steps=16, n_epochs=1, minibatch_size=0, lr=7e-4),
     "ppo": dict(),
     "ppo_kl": dict(target_kl=0.001, kl_coef=0.5),
@@ -45,13 +46,12 @@ SMOKE = {
 
 @pytest.mark.parametrize("algo", list(SMOKE))
 def test_every_algorithm_runs_and_writes_its_outputs(tmp_path, algo):
-    cfg = tiny(tmp_path, algo=algo, total_env_steps=2048, plot=algo == "ppo", tensorboard=algo == "a2c",
-               **SMOKE[algo])
+    cfg = tiny(tmp_path, algo=algo, plot=algo == "ppo", tensorboard=algo == "a2c", **SMOKE[algo])
     torch.manual_seed(cfg.seed)
     summary = train_control(cfg)
     out = tmp_path / "run"
     assert (out / "checkpoint.pt").is_file() and list((out / "checkpoints").glob("step_*.pt"))
-    assert json.loads((out / "summary.json").read_text())["env_steps"] == summary["env_steps"] >= 2048
+    assert json.loads((out / "summary.json").read_text())["env_steps"] == summary["env_steps"] >= cfg.total_env_steps
     if algo == "ppo":
         assert (out / "learning_curve.png").stat().st_size > 1000
     if algo == "a2c":
