@@ -1,6 +1,6 @@
 """Benchmark (not a test): SFT tokens/s and DPO pairs/s on 1 process vs 2 data-parallel processes, in one run.
 
-    .venv/bin/python benchmarks/distributed_scaling.py                    # 3 interleaved repeats, ~6 min on 2 cores
+    .venv/bin/python benchmarks/distributed_scaling.py                    # 3 interleaved repeats (~25 min on 2 shared cores)
     .venv/bin/python benchmarks/distributed_scaling.py --repeats 5 --sft_steps 40 --dpo_steps 30
 
 Every configuration does the same work on the same data order: one optimizer step sees the same global batch

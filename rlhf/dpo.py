@@ -6,11 +6,17 @@ The policy starts from ``model`` (the SFT model); the reference is the frozen st
 :func:`rl_core.preference.dpo_loss` (``loss_type``: ``sigmoid``, ``ipo``, ``cdpo``, ``hinge``, TRL 1.20's
 definitions; ``cdpo`` is the sigmoid loss with ``label_smoothing``).
 
-Reference log-probs. By default (``precompute_ref: true``) they are computed ONCE, in a no-grad pass over the
-training and held-out pairs before training, stored with the examples, and the reference model is freed, so
-a step costs one forward and backward of the policy only. ``precompute_ref: false`` keeps the reference model
-in memory and runs it on every batch instead (the same numbers, up to float noise). Either way chosen and
-rejected go through ONE concatenated ``[2B, T]`` forward per batch (:func:`rlhf.preferences.concat_pairs`).
+Reference log-probs. By default (``precompute_ref: true``) they are computed ONCE, in a no-grad pass before
+training over the held-out pairs and the training pairs the run will draw (all of them, or, when ``max_steps``
+ends the run inside the first epoch, the prefix of the epoch-0 order it consumes), batched by length, stored
+with the examples, and the reference model is freed, so a step costs one forward and backward of the policy.
+``precompute_ref: false`` keeps the reference model in memory and runs it on every batch instead (the same
+numbers, up to float noise). Either way chosen and rejected go through ONE concatenated ``[2B, T]`` forward per
+batch (:func:`rlhf.preferences.concat_pairs`).
+
+Batches. ``group_by_length: true`` (default) draws batches of pairs of similar length (transformers'
+``get_length_grouped_indices``, seeded by ``(seed, epoch)``), which removes most padding; ``false`` is the
+engine's plain shuffle.
 
 Metrics (TRL's names). Training, every ``log_every`` steps: ``train/loss`` (the engine's name for the loss),
 ``rewards/chosen``, ``rewards/rejected``, ``rewards/margins``, ``rewards/accuracies``, ``logps/chosen``,
@@ -132,6 +138,8 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg:
 
     lp = pair_logps(policy, batch)
     if reference is None:
+        if "ref_chosen_logps" not in batch:
+            raise RuntimeError("dpo: no reference model and no precomputed reference log-probs in this batch")
         ref_chosen, ref_rejected = batch["ref_chosen_logps"], batch["ref_rejected_logps"]
     else:
         with torch.no_grad():
@@ -200,7 +208,10 @@ class DPOCollator:
 
     def __call__(self, examples: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
         out = self.pairs(examples)
-        if examples and "ref_chosen_logps" in examples[0]:
+        has_ref = ["ref_chosen_logps" in ex for ex in examples]
+        if any(has_ref) and not all(has_ref):  # a pair outside the precomputed prefix of the run's order
+            raise RuntimeError("dpo: a batch mixes pairs with and without precomputed reference log-probs")
+        if has_ref and all(has_ref):
             for key in ("ref_chosen_logps", "ref_rejected_logps"):
                 out[key] = torch.tensor([ex[key] for ex in examples], dtype=torch.float32)
         return out
@@ -262,15 +273,25 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         eval_set = eval_set[: cfg.max_eval_pairs]
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 
-    # 4. reference log-probs: once, before training, stored with the examples; then the reference is freed.
-    #    Each process computes a 1/num_processes share; the shares are gathered so every process has them all.
+    # 4. the training order (a function of seed and epoch only), then the reference log-probs: once, before
+    #    training, for every pair the run will draw (a max_steps shorter than an epoch needs only its prefix of
+    #    epoch 0), stored with the examples; then the reference model is freed
+    sampler = (LengthGroupedSampler([pair_length(ex) for ex in train_set], cfg.batch_size, cfg.seed)
+               if cfg.group_by_length else EpochSampler(len(train_set), cfg.seed, shuffle=True))
     if cfg.precompute_ref:
-        for examples in (train_set, eval_set or []):
+        # (a run resumed on another process count drew its first steps with the checkpoint's count: bound both)
+        processes = max(run.accelerator.num_processes, run.resume_processes)
+        drawn = cfg.max_steps * cfg.grad_accum_steps * cfg.batch_size * processes
+        used = list(sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
+        for examples in ([train_set[i] for i in used], eval_set or []):
+            # data parallel: each process computes a contiguous 1/num_processes share, gathered on every process
             ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
                                                                device=device, autocast=run.accelerator.autocast),
                                   examples)
             for ex, (rc, rr) in zip(examples, ref):
                 ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
+        run.print(f"dpo: reference log-probs of {len(used)} training and {len(eval_set or [])} held-out pairs "
+                  "precomputed; reference model freed")
         del reference
         reference = None
 
@@ -295,12 +316,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         sums["pairs"] = torch.ones_like(sums["loss"])
         return sums
 
-    if cfg.group_by_length:
-        sampler = LengthGroupedSampler([pair_length(ex) for ex in train_set], cfg.batch_size, cfg.seed)
-        train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler,
-                                               collate_fn=collate, num_workers=0)
-    else:
-        train_dl = run.dataloader(train_set, collate, shuffle=True)
+    train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=collate,
+                                           num_workers=0)  # as run.dataloader, with this stage's sampler
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
         eval_set = sorted(eval_set, key=pair_length)
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None

@@ -44,8 +44,12 @@ Contracts:
   set, and :meth:`Run.restore` resumes on another process count where the data position carries over
   (:func:`resume_position`; otherwise a one-line UserError).
 - Checkpoints live in ``output_dir/checkpoints/step-NNNNNNN`` (``accelerator.save_state`` plus
-  ``trainer_state.json``), are written to a temporary directory and renamed, and only the last
-  ``keep_checkpoints`` are kept. ``restore`` loads the latest one and truncates ``metrics.jsonl`` to its step.
+  ``trainer_state.json``), are written to a temporary directory, sealed with ``manifest.json`` (size and
+  sha256 of every file, written last) and renamed, and only the last ``keep_checkpoints`` are kept.
+  ``--resume`` takes the newest one that matches its manifest (a damaged one is reported in one line and
+  passed over); ``restore`` loads it and cuts ``metrics.jsonl`` back to the rows written before it.
+- SIGINT/SIGTERM set a flag; at the next step boundary the run saves a checkpoint and raises
+  :class:`rl_core.runs.StopRequested` (the CLI exits 130/143). docs/reliability.md has the whole story.
 - Data order is a function of ``(seed, epoch)`` only (:class:`EpochSampler`), so a resumed run skips the
   consumed batches of the current epoch and then sees exactly the batches the uninterrupted run saw.
 """
@@ -548,6 +552,13 @@ class Run:
             raise UserError(f"{self.stage}: {what} needs the full weights on each process, which "
                             f"{self.accelerator.distributed_type} shards; use configs/accelerate/ddp_multi_gpu.yaml "
                             "or deepspeed_zero2.yaml (docs/distributed.md)")
+
+    @property
+    def resume_processes(self) -> int:
+        """The process count of the checkpoint this run will resume from (``num_processes`` when none): data
+        consumed before the checkpoint was dealt out ``resume_processes`` batches at a time."""
+        st = self._resume_state or {}
+        return int(st.get("num_processes", self.accelerator.num_processes))
 
     def mean_over_processes(self, value: float) -> float:
         """The mean of a per-process scalar over all processes (every process must call it)."""

@@ -29,8 +29,10 @@ Algorithms (``algo``):
   every token; PPO clip loss (TRL's RLOO).
 * ``grpo``: k samples per prompt; advantage = (score - group mean) / group std (Shao et al. 2024); PPO clip
   loss. KL follows TRL's GRPO convention by default (``grpo_kl: loss``): no KL in the reward, a per-token k3
-  penalty ``kl_coef * k3(pi, ref)`` added to the loss (TRL's ``beta``); ``grpo_kl: reward`` instead normalises
-  the KL-shaped sequence reward, like RLOO.
+  penalty ``kl_coef * k3(pi, ref)`` added to the loss (TRL's ``beta``; ``rl_core.ppo.ppo_update``'s
+  ``ref_kl_coef``); ``grpo_kl: reward`` instead group-normalises the KL-shaped sequence reward
+  ``score - kl_coef * sum_t KL_t``, like RLOO. (configs/sentiment/grpo.yaml uses ``reward``: on that task the
+  token-mean loss penalty lets responses grow and lose grammaticality; the numbers are in the config.)
 * ``reinforce``: REINFORCE with baseline (seed notes sec. 2.5): per-token reward-to-go of the shaped rewards
   minus a baseline -- the batch's mean return (``batch_mean``, the algorithm box of sec. 2.5) or a moving
   average of it over steps (``moving_average``); plain policy-gradient loss, one epoch.
@@ -49,7 +51,10 @@ response), ``eval/grammatical`` (``grammar_check``), ``eval/response_length`` an
 ``summary.json`` holds the whole curve (``eval_curve``). Training metrics use TRL's names: ``objective/kl``,
 ``objective/scores``, ``objective/rlhf_reward``, ``objective/non_score_reward``, ``objective/entropy``,
 ``policy/approxkl``, ``policy/clipfrac``, ``policy/entropy``, ``loss/policy``, ``loss/value``, ``val/ratio``,
-``val/num_eos_tokens``, ``val/clipfrac``, ``val/explained_variance``, ``objective/kl_coef``.
+``val/num_eos_tokens``, ``val/clipfrac``, ``val/explained_variance`` (the last three and ``loss/value`` only with
+a critic), ``objective/kl_coef``, plus ``time/rollout_s``, ``time/step_s``, ``time/step_cpu_s`` and
+``train/tokens_per_second``
+(response tokens per second of step time).
 
 A "step" is one rollout batch and its update (``ppo_epochs`` passes of minibatch gradient steps); ``max_steps``
 counts those. Sampling noise and minibatch order are seeded by ``(seed, step)``, so ``--resume`` from a
@@ -357,7 +362,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     for prompt_groups in run.train_steps(prompt_dl):
         prompts = [p for group in prompt_groups for p in group for _ in range(k)]  # k consecutive copies each
         step = run.step + 1
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.process_time()
 
         # 1. generate: KV-cache sampling from the current policy; masks end at each row's first EOS
         ids, attn, _ = encode_prompts(tokenizer, prompts, max_prompt_length=cfg.max_prompt_length, device=device)
@@ -467,6 +472,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             "train/skipped_minibatches": float(skipped),
             "time/rollout_s": t_generated - t_start,
             "time/step_s": t_end - t_start,
+            "time/step_cpu_s": time.process_time() - cpu_start,  # CPU seconds: comparable on a shared machine
             "train/tokens_per_second": float(mask.sum()) / max(t_end - t_start, 1e-9),  # response tokens
         })
         if test_prompts and run.due(cfg.eval_every):

@@ -1,5 +1,5 @@
 # The base model: a tiny Llama (4 layers, width 128, ~1.1M parameters) trained from scratch on the
-# task corpus with the full LM loss. About 2 minutes on 2 CPU cores.
+# task corpus with the full LM loss (1500 steps of 32 documents, about 2.4 epochs). About 2 minutes of CPU.
 #   rlhf pretrain --config configs/sentiment/pretrain.yaml
 output_dir: runs/sentiment/base
 seed: 0
@@ -16,7 +16,7 @@ max_position_embeddings: 128
 max_length: 64
 truncation: truncate
 batch_size: 32
-max_steps: 2000
+max_steps: 1500
 lr: 2.0e-3
 weight_decay: 0.01
 lr_scheduler: cosine

@@ -16,7 +16,9 @@ Each iteration (seed notes sec. 2.3-2.6 and 2.10):
 Outputs in ``output_dir``: metrics.jsonl, checkpoints/step_*.pt (periodic, resumable),
 checkpoint.pt (final), learning_curve.png, summary.json.
 
-Resume (``resume=True``) continues from the newest checkpoints/step_*.pt. The checkpoint holds the
+Resume (``resume=True``) continues from the newest checkpoints/step_*.pt that matches its manifest
+(step_*.json, size and sha256, written after the file; a damaged one is reported and passed over);
+SIGINT/SIGTERM checkpoint after the current update and stop (exit 130/143). The checkpoint holds the
 agent, the optimiser, the normaliser, the pickled training envs and every RNG (action sampling,
 minibatch shuffles, torch/numpy globals), and evaluation episodes are seeded by their index, so a
 resumed run writes the same metrics.jsonl and summary as an uninterrupted one -- bit for bit, except

@@ -9,6 +9,7 @@ send the signal from inside a step, so the step it lands in is exact.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 
@@ -134,3 +135,60 @@ def test_control_sigint_in_an_update_checkpoints_that_update(stage_argv, referen
     monkeypatch.undo()
     assert main([*argv, "--resume"]) == 0
     assert_same_run(compare_runs(references("control").run, run, ["checkpoint.pt"], ["."]))
+
+
+# ----------------------------------------------------------------------------- two processes
+def _worker_pids(marker: str, rank: int) -> list[int]:
+    """Pids of `accelerate launch` workers whose command line holds ``marker`` and whose LOCAL_RANK is ``rank``."""
+    pids = []
+    for d in harness.Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            env = (d / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if marker in cmd and "cli.main" in cmd and f"LOCAL_RANK={rank}".encode() in env:
+            pids.append(int(d.name))
+    return pids
+
+
+@pytest.mark.slow
+def test_sigterm_to_one_of_two_processes_stops_both_at_the_same_step(stage_argv, tmp_path):
+    """Under `accelerate launch` (2 CPU processes) a SIGTERM to rank 1 alone: the flag is summed at the step
+    boundary, both ranks checkpoint the same step and stop; the resumed 2-process run equals an uninterrupted one."""
+    import subprocess
+    import sys
+    import time
+
+    from tests.distributed.test_launch import accelerate_config
+
+    def launch(out, *extra):
+        acc = accelerate_config(tmp_path / f"acc-{out.name}-{len(extra)}.yaml")
+        cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(acc), "-m", "cli.main",
+               *stage_argv["sft"], "--output_dir", str(out), *extra]
+        return subprocess.Popen(cmd, cwd=harness.REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env={**os.environ, **harness.CHILD_ENV, "PYTHONPATH": str(harness.REPO)})
+
+    ref = tmp_path / "ref"
+    p = launch(ref)
+    assert p.wait(400) == 0, p.stdout.read()[-3000:]
+    run = tmp_path / "run"
+    p = launch(run)
+    while p.poll() is None and harness.latest_step(run / "checkpoints") < 2:
+        time.sleep(0.005)
+    for pid in _worker_pids(str(run), rank=1):
+        os.kill(pid, signal.SIGTERM)
+    code = p.wait(400)
+    log = p.stdout.read()
+    assert code != 0 and log.count("stopped by SIGTERM after step") >= 1, log[-3000:]
+    line = next(ln for ln in log.splitlines() if "interrupted: sft: stopped by SIGTERM after step" in ln)
+    step = int(line.split("after step ")[1].split(";")[0])
+    assert harness.checkpoint_steps(run / "checkpoints")[-1] == step
+    assert manifest_problem(run / "checkpoints" / f"step-{step:07d}" / "manifest.json") is None
+    listed = json.loads((run / "checkpoints" / f"step-{step:07d}" / "manifest.json").read_text())["files"]
+    assert {"random_states_0.pkl", "random_states_1.pkl"} <= set(listed)  # both ranks' files are in it
+    p = launch(run, "--resume")
+    assert p.wait(400) == 0, p.stdout.read()[-3000:]
+    assert_same_run(compare_runs(ref, run, ["."], ["."]))

@@ -279,9 +279,11 @@ def test_resume_reproduces_the_uninterrupted_run(tiny, tmp_path):
 
 
 @pytest.mark.parametrize("loss_type,eps", [("ipo", 0.0), ("cdpo", 0.1), ("hinge", 0.0)])
-def test_live_reference_matches_precomputed(tiny, tmp_path, loss_type, eps):
+def test_live_reference_matches_precomputed(tiny, tmp_path, capsys, loss_type, eps):
     kw = dict(max_steps=3, eval_every=0, save_every=0, save_models=False, loss_type=loss_type, label_smoothing=eps)
     train_dpo(_cfg(tiny, tmp_path / "pre", precompute_ref=True, **kw))
+    # 3 steps x 4 pairs end inside the first epoch of 24 pairs: only the 12 pairs drawn are precomputed
+    assert "reference log-probs of 12 training and 8 held-out pairs precomputed" in capsys.readouterr().err
     train_dpo(_cfg(tiny, tmp_path / "live", precompute_ref=False, **kw))
     pre, live = read_metrics(tmp_path / "pre"), read_metrics(tmp_path / "live")
     keys = ["train/loss", *TRL_METRICS]

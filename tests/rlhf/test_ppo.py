@@ -241,7 +241,7 @@ def test_resume_equals_uninterrupted_run(world, tmp_path):
     train_ppo(PPOConfig(**tiny_ppo_kwargs(world, "ppo", cut, **kw)), resume=True)
     a, b = _weights(full), _weights(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    drop = {"train/tokens_per_second", "time/rollout_s", "time/step_s"}
+    drop = {"train/tokens_per_second", "time/rollout_s", "time/step_s", "time/step_cpu_s"}
     rows = [[{k: v for k, v in json.loads(line).items() if k not in drop}
              for line in (d / "metrics.jsonl").read_text().splitlines()] for d in (full, cut)]
     assert rows[0] == rows[1]
