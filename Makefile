@@ -27,8 +27,11 @@ install: $(STAMP)
 test: install
 	$(BIN)/python -m pytest -q
 
+# The demo's models are tiny and dispatch-bound: one torch thread per process is as fast
+# on an idle machine and far faster on a shared one (intra-op threads spin against each
+# other). Override with `make demo RLHF_THREADS=2`.
 demo: install
-	$(BIN)/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
+	RLHF_THREADS=$${RLHF_THREADS:-1} $(BIN)/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
 
 clean:
 	rm -rf $(VENV) runs
