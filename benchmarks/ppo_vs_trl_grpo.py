@@ -7,17 +7,24 @@ many prompts once, the GRPO runs ``completions_per_step / k`` prompts k times). 
 policy is evaluated by the SAME function, :func:`rlhf.ppo.evaluate_policy` (one sample per held-out prompt, fixed
 seed): gold score (VADER), reward, KL(policy || SFT) in nats per response, grammatical fraction.
 
-Wall-clock time is training time only: the sum of the steps' durations (generation + scoring + reference
-log-probs + update), evaluation and checkpointing excluded, for all runs alike. For TRL that is the time from
-``on_step_begin`` to ``on_step_end`` of its callback (TRL generates inside the step); for ours the ``time/step_s``
-of each step in metrics.jsonl. Both use fp32, the same torch thread count, no gradient checkpointing (TRL's
-default of gradient checkpointing and bf16 autocast is switched off so the comparison is of the loops, not of
-precision).
+Time is training time only: the sum of the steps' durations (generation + scoring + reference log-probs +
+update), evaluation and checkpointing excluded, for all runs alike. For TRL that is the time from
+``on_step_begin`` to ``on_step_end`` of its callback (TRL generates inside the step); for ours ``time/step_s``
+and ``time/step_cpu_s`` of each step in metrics.jsonl. Both wall seconds and the process's CPU seconds
+(``time.process_time``) are recorded; with one torch thread, CPU seconds measure the work done and do not
+depend on how loaded a shared machine is while each run happens to execute, so the headline uses them. Both use
+fp32, the same torch thread count, no gradient checkpointing (TRL's defaults of gradient checkpointing and bf16
+autocast are switched off so the comparison is of the loops, not of precision).
+
+Runs (``--runs``): ``trl``; ``grpo_trl_settings`` (our GRPO with TRL's exact update: one gradient step per
+batch, k3 KL in the loss with beta = kl_coef); ``ppo`` and ``grpo`` (our sentiment configs' updates: KL in the
+reward, 2 epochs of minibatches of 32).
 
     nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 50 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
 
-Writes ``results.json`` and ``results.md`` (tables) in ``--out``. The headline: TRL's final gold score, and the
-training time each of our runs needed to first reach it (linear interpolation between evaluations).
+Writes ``results.json`` and ``results.md`` (tables) in ``--out``. The headline: TRL's final gold score (mean of
+its last two evaluations), and the training CPU time each of our runs needed to first reach it (linear
+interpolation between evaluations), as a fraction of TRL's total.
 """
 
 from __future__ import annotations
@@ -42,9 +49,20 @@ GOLD = "rlhf.tasks.sentiment:gold_judge"
 GRAMMAR = "rlhf.tasks.sentiment:grammatical_fraction"
 
 
-def ours(args: argparse.Namespace, algo: str, out: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+VARIANTS = {
+    # configs/sentiment/ppo.yaml's update: critic from the RM, KL in the reward, 2 epochs of minibatches of 32
+    "ppo": ("ppo", dict(ppo_epochs=2, minibatch_size=32)),
+    # TRL GRPO's exact update: one gradient step per generation batch, clip 0.2, k3 KL (beta) in the loss
+    "grpo_trl_settings": ("grpo", dict(ppo_epochs=1, minibatch_size=None, grpo_kl="loss")),
+    # configs/sentiment/grpo.yaml's update: KL in the reward, 2 epochs of minibatches of 32
+    "grpo": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward")),
+}
+
+
+def ours(args: argparse.Namespace, variant: str, out: Path, overrides: dict[str, Any]) -> dict[str, Any]:
     from rlhf.ppo import PPOConfig, train_ppo
 
+    algo, update = VARIANTS[variant]
     k = 1 if algo == "ppo" else args.k
     kw: dict[str, Any] = dict(
         output_dir=str(out), model=args.sft, reward_model=args.reward, train_prompts=args.train_prompts,
@@ -52,31 +70,28 @@ def ours(args: argparse.Namespace, algo: str, out: Path, overrides: dict[str, An
         algo=algo, num_samples_per_prompt=k, batch_size=args.completions_per_step // k, max_steps=args.steps,
         max_new_tokens=args.max_new_tokens, eval_every=args.eval_every, save_every=0, lr=args.lr, kl_coef=args.kl_coef,
         seed=args.seed, tensorboard=False, lr_scheduler="constant", temperature=args.temperature)
-    if algo == "ppo":  # configs/sentiment/ppo.yaml's update: 2 epochs of minibatches of 32, critic from the RM
-        kw.update(ppo_epochs=2, minibatch_size=32)
-    if algo == "grpo":  # TRL GRPO's update: one gradient step per generation batch, clip 0.2, k3 KL in the loss
-        kw.update(ppo_epochs=1, minibatch_size=args.completions_per_step, grpo_kl="loss")
+    kw.update({key: (args.completions_per_step if key == "minibatch_size" and v is None else v)
+               for key, v in update.items()})
     kw.update(overrides)
     cfg = PPOConfig(**kw)
     t0 = time.perf_counter()
     train_ppo(cfg)
     total = time.perf_counter() - t0
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    step_time = {r["step"]: r["time/step_s"] for r in rows if "time/step_s" in r}
-    cum, curve = 0.0, []
-    times = {0: 0.0}
-    for s in sorted(step_time):
-        cum += step_time[s]
-        times[s] = cum
-    for r in rows:
-        if "eval/gold_score" in r:
-            curve.append(_point(r["step"], times.get(r["step"], cum), r))
-    return {"name": f"ours ({algo})", "config": {k: v for k, v in kw.items() if k not in ("output_dir",)},
-            "curve": curve, "train_time_s": cum, "total_wall_s": total}
+    wall = {r["step"]: r["time/step_s"] for r in rows if "time/step_s" in r}
+    cpu = {r["step"]: r["time/step_cpu_s"] for r in rows if "time/step_cpu_s" in r}
+    cum_wall = cum_cpu = 0.0
+    at = {0: (0.0, 0.0)}
+    for s in sorted(wall):
+        cum_wall, cum_cpu = cum_wall + wall[s], cum_cpu + cpu[s]
+        at[s] = (cum_wall, cum_cpu)
+    curve = [_point(r["step"], *at.get(r["step"], (cum_wall, cum_cpu)), r) for r in rows if "eval/gold_score" in r]
+    return {"name": f"ours ({variant})", "config": {k: v for k, v in kw.items() if k not in ("output_dir",)},
+            "curve": curve, "train_time_s": cum_wall, "train_cpu_s": cum_cpu, "total_wall_s": total}
 
 
-def _point(step: int, t: float, m: dict[str, float]) -> dict[str, float]:
-    return {"step": step, "train_time_s": t, "gold": m["eval/gold_score"], "kl": m["eval/kl"],
+def _point(step: int, wall: float, cpu: float, m: dict[str, float]) -> dict[str, float]:
+    return {"step": step, "train_time_s": wall, "train_cpu_s": cpu, "gold": m["eval/gold_score"], "kl": m["eval/kl"],
             "reward": m["eval/score"], "grammatical": m.get("eval/grammatical", float("nan"))}
 
 
@@ -113,19 +128,20 @@ def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
         seed=args.seed, dataloader_num_workers=0, max_grad_norm=1.0, disable_tqdm=True)
 
     curve: list[dict[str, float]] = []
-    clock = {"train": 0.0, "t": 0.0}
+    clock = {"train": 0.0, "cpu": 0.0, "t": 0.0, "c": 0.0}
 
     def measure(step: int) -> None:
         m = evaluate_policy(model, ref, tokenizer, test, eval_cfg, reward_model, gold, grammar)
-        curve.append(_point(step, clock["train"], m))
+        curve.append(_point(step, clock["train"], clock["cpu"], m))
         model.train()
 
     class Clock(TrainerCallback):
         def on_step_begin(self, a, state, control, **kw):
-            clock["t"] = time.perf_counter()
+            clock["t"], clock["c"] = time.perf_counter(), time.process_time()
 
         def on_step_end(self, a, state, control, **kw):
             clock["train"] += time.perf_counter() - clock["t"]
+            clock["cpu"] += time.process_time() - clock["c"]
             if state.global_step % args.eval_every == 0 or state.global_step == args.steps:
                 measure(state.global_step)
 
@@ -139,47 +155,53 @@ def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
                                                   if k in ("per_device_train_batch_size", "num_generations",
                                                            "max_completion_length", "learning_rate", "beta",
                                                            "num_iterations", "loss_type", "scale_rewards", "epsilon")},
-            "curve": curve, "train_time_s": clock["train"], "total_wall_s": time.perf_counter() - t0}
+            "curve": curve, "train_time_s": clock["train"], "train_cpu_s": clock["cpu"],
+            "total_wall_s": time.perf_counter() - t0}
 
 
-def time_to_reach(curve: list[dict[str, float]], target: float) -> float | None:
-    """Training time at which the gold score first reaches ``target`` (linear between evaluations)."""
+def time_to_reach(curve: list[dict[str, float]], target: float, key: str = "train_cpu_s") -> float | None:
+    """Training time (``key``) at which the gold score first reaches ``target`` (linear between evaluations)."""
     prev = None
     for p in curve:
         if p["gold"] >= target:
             if prev is None:
-                return p["train_time_s"]
+                return p[key]
             frac = (target - prev["gold"]) / max(p["gold"] - prev["gold"], 1e-12)
-            return prev["train_time_s"] + frac * (p["train_time_s"] - prev["train_time_s"])
+            return prev[key] + frac * (p[key] - prev[key])
         prev = p
     return None
 
 
 def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
     trl = next(r for r in results if r["name"].startswith("TRL"))
-    target = trl["curve"][-1]["gold"]
+    # TRL's "final" gold: the mean of its last two evaluations (one 200-prompt evaluation is noisy, +-0.02).
+    target = sum(p["gold"] for p in trl["curve"][-2:]) / len(trl["curve"][-2:])
     lines = [f"Settings: {args.completions_per_step} completions/step, k={args.k} for GRPO, {args.steps} steps, "
              f"max_new_tokens {args.max_new_tokens}, temperature {args.temperature}, lr {args.lr} (constant), "
-             f"kl_coef/beta {args.kl_coef}, "
-             f"{args.threads} torch thread(s), {args.num_eval_prompts} held-out prompts.", ""]
-    lines += ["| run | train time (s) | final gold | final KL | gold gain / KL | final grammatical | "
-              f"time to TRL's final gold ({target:+.3f}) | vs TRL |", "|---|---|---|---|---|---|---|---|"]
+             f"kl_coef/beta {args.kl_coef}, seed {args.seed}, {args.threads} torch thread(s), "
+             f"{args.num_eval_prompts} held-out prompts. Times are training time only (evaluation excluded); "
+             "CPU seconds of the process are the comparable measure on a shared machine, wall seconds are shown too.",
+             ""]
+    lines += ["| run | train CPU s | train wall s | CPU s / step | final gold | final KL | (gold - SFT) / KL | "
+              f"final grammatical | CPU s to TRL's final gold ({target:+.3f}) | vs TRL's total |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         c0, c1 = r["curve"][0], r["curve"][-1]
         reach = time_to_reach(r["curve"], target)
         gain_per_kl = (c1["gold"] - c0["gold"]) / c1["kl"] if c1["kl"] > 1e-6 else float("nan")
-        reach_s = "not reached" if reach is None else f"{reach:.1f} s"
-        ratio = "" if reach is None else f"{reach / trl['train_time_s']:.2f}x"
-        lines.append(f"| {r['name']} | {r['train_time_s']:.1f} | {c1['gold']:+.3f} | {c1['kl']:.2f} | "
-                     f"{gain_per_kl:.3f} | {c1['grammatical']:.2f} | {reach_s} | {ratio} |")
+        reach_s = "not reached" if reach is None else f"{reach:.1f}"
+        ratio = "" if reach is None else f"{reach / trl['train_cpu_s']:.2f}x"
+        lines.append(f"| {r['name']} | {r['train_cpu_s']:.1f} | {r['train_time_s']:.1f} | "
+                     f"{r['train_cpu_s'] / args.steps:.2f} | {c1['gold']:+.3f} | {c1['kl']:.2f} | {gain_per_kl:.3f} | "
+                     f"{c1['grammatical']:.2f} | {reach_s} | {ratio} |")
     for r in results:
         lines += ["", f"{r['name']}: gold score vs KL through training", "",
-                  "| step | train time (s) | gold | KL (nats) | reward | grammatical | gold/s |",
+                  "| step | train CPU s | gold | KL (nats) | reward | grammatical | gold gain per CPU s |",
                   "|---|---|---|---|---|---|---|"]
         g0 = r["curve"][0]["gold"]
         for p in r["curve"]:
-            rate = (p["gold"] - g0) / p["train_time_s"] if p["train_time_s"] > 0 else float("nan")
-            lines.append(f"| {p['step']} | {p['train_time_s']:.1f} | {p['gold']:+.3f} | {p['kl']:.2f} | "
+            rate = (p["gold"] - g0) / p["train_cpu_s"] if p["train_cpu_s"] > 0 else float("nan")
+            lines.append(f"| {p['step']} | {p['train_cpu_s']:.1f} | {p['gold']:+.3f} | {p['kl']:.2f} | "
                          f"{p['reward']:+.3f} | {p['grammatical']:.2f} | {rate:.4f} |")
     return "\n".join(lines) + "\n"
 
@@ -199,9 +221,9 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--kl_coef", type=float, default=0.15, help="our kl_coef and TRL's beta")
     ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
-    ap.add_argument("--ours_ppo", default="{}", help="JSON overrides for our PPO run (e.g. its tuned config)")
-    ap.add_argument("--ours_grpo", default="{}", help="JSON overrides for our GRPO run")
-    ap.add_argument("--runs", default="ppo,grpo,trl", help="which runs: any of ppo, grpo, trl")
+    ap.add_argument("--overrides", default="{}", help='JSON {variant: {PPOConfig field: value}} for our runs')
+    ap.add_argument("--runs", default="trl,grpo_trl_settings,ppo,grpo",
+                    help=f"which runs, in order: trl and any of {', '.join(VARIANTS)}")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench/ppo_vs_trl_grpo")
@@ -217,7 +239,7 @@ def main() -> None:
         if which == "trl":
             results.append(trl_grpo(args, d))
         else:
-            results.append(ours(args, which, d, json.loads(getattr(args, f"ours_{which}"))))
+            results.append(ours(args, which, d, json.loads(args.overrides).get(which, {})))
         (out / "results.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=2))
     if any(r["name"].startswith("TRL") for r in results):
         text = report(results, args)

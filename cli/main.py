@@ -256,8 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         _close_progress_bars()
-        message = str(e).replace("\r", "\\r").replace("\n", "\\n")  # one line, whatever the data held
-        print(f"error: {message}", file=sys.stderr)
+        print(error_line(e), file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         # rl_core.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
@@ -274,6 +273,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         _restore_handlers(previous_handlers)
+
+
+def error_line(e: BaseException) -> str:
+    """``error: <message>`` on one line, whatever the message quotes (a value or key holding a newline)."""
+    return "error: " + str(e).replace("\r", "\\r").replace("\n", "\\n")
 
 
 def _close_progress_bars() -> None:

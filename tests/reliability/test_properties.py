@@ -23,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cli.config import build_config, load_yaml, resolve_config
-from cli.main import COMMANDS, _import, build_parser
+from cli.main import COMMANDS, _import, build_parser, error_line
 from rl_core.config import ConfigError, UserError
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -64,9 +64,12 @@ def _write(lines: list, suffix: str = ".jsonl") -> Path:
     return p
 
 
-def _one_line(e: BaseException) -> None:
+def _one_line(e: BaseException, printed: bool = False) -> None:
+    """A UserError whose message is one line (``printed``: once the CLI prints it, escaping what the input
+    quoted, such as a command-line value holding a newline)."""
     assert isinstance(e, UserError), f"{type(e).__name__}: {e}"
-    assert str(e) and "\n" not in str(e), repr(str(e))
+    text = error_line(e) if printed else str(e)
+    assert str(e) and "\n" not in text, repr(text)
 
 
 @pytest.fixture(scope="module")
@@ -261,7 +264,7 @@ def test_command_lines_resolve_or_raise_user_error(data, name):
             raise UserError(f"unknown option '{unknown[0]}'")
         cfg = resolve_config(cls, ns.config, ns)
     except Exception as e:  # noqa: BLE001
-        _one_line(e)
+        _one_line(e, printed=True)
         return
     assert isinstance(cfg, cls)
     assert isinstance(ns, argparse.Namespace)
