@@ -1,6 +1,6 @@
 # RLHF-PPO on the sentiment task: the SFT policy (runs/sentiment/sft) against the trained reward model
 # (runs/sentiment/reward), with a critic initialised from that reward model. Held-out evaluation every 10 steps:
-# gold score (VADER), KL(policy || SFT) in nats per response, reward, grammatical fraction. ~3 minutes on 2 CPUs.
+# gold score (VADER), KL(policy || SFT) in nats per response, reward, grammatical fraction. 3-7 minutes on 2 shared CPUs.
 #   .venv/bin/python -m cli.main ppo --config configs/sentiment/ppo.yaml
 # Sampling at temperature 0.5 (training and evaluation alike, so KL compares like with like): the SFT model
 # mixes sentiments within a response at temperature 1 (about 1/3 of its samples are not grammatical), and the

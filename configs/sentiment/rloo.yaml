@@ -1,6 +1,6 @@
 # RLOO on the sentiment task: the same SFT policy, reward model, prompts, sampling and evaluation as
 # configs/sentiment/ppo.yaml, with k=4 responses per prompt (16 prompts x 4 = 64 responses per step, as PPO's 64)
-# and no critic. ~2 minutes on 2 CPUs.
+# and no critic. 2-4 minutes on 2 shared CPUs.
 #   .venv/bin/python -m cli.main ppo --config configs/sentiment/rloo.yaml
 output_dir: runs/sentiment/rloo
 model: runs/sentiment/sft
