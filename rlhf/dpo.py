@@ -48,7 +48,8 @@ from typing import Any, Literal
 import torch
 
 from rl_core.config import UserError, check, check_positive, option
-from rlhf.engine import TOKENS_KEY, EpochSampler, TrainConfig
+from rlhf.engine import TOKENS_KEY, TrainConfig
+from rlhf.preferences import pair_length
 
 LossType = Literal["sigmoid", "ipo", "cdpo", "hinge"]
 Truncation = Literal["error", "drop", "truncate"]
@@ -151,11 +152,6 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg:
     return loss, stats, {**lp, "ref_chosen_logps": ref_chosen, "ref_rejected_logps": ref_rejected}
 
 
-def pair_length(example: dict[str, Any]) -> int:
-    """Tokens of the longer side of a tokenised pair: its width in a concatenated batch."""
-    return len(example["prompt_ids"]) + max(len(example["chosen_ids"]), len(example["rejected_ids"]))
-
-
 @torch.inference_mode()
 def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], collate: Any, *, batch_size: int,
                     device: Any, autocast: Any = None) -> list[tuple[float, float]]:
@@ -177,26 +173,6 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
         for i, rc, rr in zip(idx, lp["chosen_logps"].float().tolist(), lp["rejected_logps"].float().tolist()):
             out[i] = (rc, rr)
     return out
-
-
-class LengthGroupedSampler(EpochSampler):
-    """An :class:`rlhf.engine.EpochSampler` whose order puts pairs of similar length in the same batch.
-
-    transformers' ``get_length_grouped_indices`` (``train_sampling_strategy: group_by_length``): a random
-    permutation, cut into megabatches of up to 50 batches, each sorted by length (longest batch first). The
-    order is a function of ``(seed, epoch)`` only, so ``--resume`` skips exactly the consumed batches. Short
-    batches are padded to their own width, which saves about 40% of the tokens on the sentiment pairs.
-    """
-
-    def __init__(self, lengths: list[int], batch_size: int, seed: int):
-        super().__init__(len(lengths), seed, shuffle=True)
-        self.lengths, self.batch_size = lengths, batch_size
-
-    def __iter__(self):  # type: ignore[override]
-        from transformers.trainer_pt_utils import get_length_grouped_indices
-
-        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        return iter(get_length_grouped_indices(self.lengths, self.batch_size, generator=g))
 
 
 @dataclass
@@ -273,16 +249,16 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         eval_set = eval_set[: cfg.max_eval_pairs]
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 
-    # 4. the training order (a function of seed and epoch only), then the reference log-probs: once, before
-    #    training, for every pair the run will draw (a max_steps shorter than an epoch needs only its prefix of
-    #    epoch 0), stored with the examples; then the reference model is freed
-    sampler = (LengthGroupedSampler([pair_length(ex) for ex in train_set], cfg.batch_size, cfg.seed)
-               if cfg.group_by_length else EpochSampler(len(train_set), cfg.seed, shuffle=True))
+    # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
+    #    rlhf.engine.EpochSampler), then the reference log-probs: once, before training, for every pair the run
+    #    will draw (a max_steps shorter than an epoch needs only its prefix of epoch 0), stored with the
+    #    examples; then the reference model is freed
+    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
     if cfg.precompute_ref:
         # (a run resumed on another process count drew its first steps with the checkpoint's count: bound both)
         processes = max(run.accelerator.num_processes, run.resume_processes)
         drawn = cfg.max_steps * cfg.grad_accum_steps * cfg.batch_size * processes
-        used = list(sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
+        used = list(train_dl.sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
         for examples in ([train_set[i] for i in used], eval_set or []):
             # data parallel: each process computes a contiguous 1/num_processes share, gathered on every process
             ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
@@ -316,19 +292,12 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         sums["pairs"] = torch.ones_like(sums["loss"])
         return sums
 
-    train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, collate_fn=collate,
-                                           num_workers=0)  # as run.dataloader, with this stage's sampler
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
         eval_set = sorted(eval_set, key=pair_length)
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 5. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
-    optimizer = run.optimizer(policy)
-    policy, optimizer, train_dl = run.prepare(policy, optimizer, train_dl)
-    if eval_dl is not None:
-        eval_dl = run.prepare(eval_dl)
-    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))
-    run.restore()
+    policy, optimizer, train_dl, eval_dl, scheduler = run.setup_training(policy, train_dl, eval_dl)
 
     def evaluate() -> dict[str, float]:
         if eval_dl is None:

@@ -10,10 +10,8 @@ Usage (the whole SFT loop; :mod:`rlhf.sft` is the worked example)::
 
     run = start_run(cfg, stage="sft", resume=resume)                 # accelerator, seed, logger
     train_dl = run.dataloader(train_set, collate, shuffle=True)
-    optimizer = run.optimizer(model)
-    model, optimizer, train_dl = run.prepare(model, optimizer, train_dl)
-    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))   # max_steps or num_epochs
-    run.restore()                                                    # --resume: weights, optimiser, RNG, data position
+    # AdamW, accelerate's prepare, the schedule over max_steps or num_epochs, then --resume's restore
+    model, optimizer, train_dl, eval_dl, scheduler = run.setup_training(model, train_dl, eval_dl)
     for micro_batches in run.train_steps(train_dl):                  # one optimizer step per item
         stats = run.accumulate(model, micro_batches, loss_fn)        # loss_fn(batch) -> (loss, stats)
         stats |= run.optimizer_step(model, optimizer, scheduler)     # clip, non-finite guard, step
@@ -81,6 +79,7 @@ from rl_core.runs import (
     write_manifest,
 )
 
+LengthOrder = Literal["transformers", "shuffled_batches"]  # EpochSampler's length-grouped orders
 CHECKPOINT_DIR = "checkpoints"
 TRAINER_STATE = "trainer_state.json"
 TOKENS_KEY = "train/num_tokens"
@@ -149,17 +148,34 @@ class EpochSampler(torch.utils.data.Sampler[int]):
     the batches of the current epoch it already consumed: nothing depends on how much global RNG was
     used before.
 
-    With ``lengths`` and ``batch_size`` the order is transformers' ``get_length_grouped_indices``
-    (``group_by_length``): the permutation is cut into megabatches of up to 50 batches, each sorted by
-    decreasing length, so a batch holds examples of similar length and little compute goes to padding.
+    With ``lengths`` and ``batch_size`` (``group_by_length``) a batch holds examples of similar length, so
+    little compute goes to padding. ``length_order`` picks how:
+
+    - ``"transformers"``: transformers' ``get_length_grouped_indices``: the permutation is cut into
+      megabatches of up to 50 batches, each sorted by decreasing length (SFT, DPO).
+    - ``"shuffled_batches"``: the permutation is cut into megabatches of ``mega_batch_mult`` batches, each
+      sorted by decreasing length and cut into batches; the full batches are then shuffled and the one
+      partial batch (if any) goes last, so the DataLoader's consecutive ``batch_size`` chunks are exactly
+      these batches (reward). Smaller megabatches keep batches more mixed in content. Naive form::
+
+          perm = shuffle(range(n)); batches = []
+          for mega in chunks(perm, mega_batch_mult * batch_size):
+              batches += chunks(sorted(mega, key=length, reverse=True), batch_size)
+          order = shuffle(full batches) + partial batch
     """
 
     def __init__(self, n: int, seed: int, shuffle: bool = True, lengths: Sequence[int] | None = None,
-                 batch_size: int | None = None):
+                 batch_size: int | None = None, length_order: LengthOrder = "transformers",
+                 mega_batch_mult: int = 8):
         self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
         if lengths is not None and len(lengths) != n:
             raise ValueError(f"lengths has {len(lengths)} entries for {n} examples")
+        if length_order not in ("transformers", "shuffled_batches"):
+            raise ValueError(f"length_order must be 'transformers' or 'shuffled_batches', got {length_order!r}")
+        if mega_batch_mult < 1:
+            raise ValueError(f"mega_batch_mult must be >= 1, got {mega_batch_mult}")
         self.lengths, self.batch_size = lengths, batch_size
+        self.length_order, self.mega_batch_mult = length_order, mega_batch_mult
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -171,11 +187,23 @@ class EpochSampler(torch.utils.data.Sampler[int]):
         if not self.shuffle:
             return iter(range(self.n))
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        if self.lengths is not None and self.batch_size:
+        if self.lengths is None or not self.batch_size:
+            return iter(torch.randperm(self.n, generator=g).tolist())
+        if self.length_order == "transformers":
             from transformers.trainer_pt_utils import get_length_grouped_indices
 
             return iter(get_length_grouped_indices(list(self.lengths), self.batch_size, generator=g))
-        return iter(torch.randperm(self.n, generator=g).tolist())
+        lengths, bs = self.lengths, self.batch_size
+        perm = torch.randperm(self.n, generator=g).tolist()
+        mega = bs * self.mega_batch_mult
+        batches: list[list[int]] = []
+        for i in range(0, self.n, mega):
+            chunk = sorted(perm[i:i + mega], key=lambda j: -lengths[j])
+            batches += [chunk[k:k + bs] for k in range(0, len(chunk), bs)]
+        partial = [b for b in batches if len(b) < bs]
+        full = [b for b in batches if len(b) == bs]
+        order = torch.randperm(len(full), generator=g).tolist()
+        return iter([j for b in [full[o] for o in order] + partial for j in b])
 
 
 # ----------------------------------------------------------------------------- the run context
@@ -224,13 +252,15 @@ class Run:
     # ------------------------------------------------------------------ building blocks
     def dataloader(self, dataset: Sequence[Any], collate_fn: Callable[[list[Any]], Any], *,
                    batch_size: int | None = None, shuffle: bool = False,
-                   lengths: Sequence[int] | None = None) -> torch.utils.data.DataLoader:
+                   lengths: Sequence[int] | None = None,
+                   length_order: LengthOrder = "transformers") -> torch.utils.data.DataLoader:
         """A (not yet prepared) DataLoader; shuffled by :class:`EpochSampler` when ``shuffle``, and grouped
-        by length when ``cfg.group_by_length`` and the examples' ``lengths`` are given."""
+        by length (in ``length_order``, see :class:`EpochSampler`) when ``cfg.group_by_length`` and the
+        examples' ``lengths`` are given. ``loader.sampler`` is the :class:`EpochSampler`."""
         bs = batch_size or self.cfg.batch_size
         grouped = shuffle and lengths is not None and self.cfg.group_by_length
         sampler = EpochSampler(len(dataset), self.cfg.seed, shuffle=shuffle, lengths=lengths if grouped else None,
-                               batch_size=bs if grouped else None)
+                               batch_size=bs if grouped else None, length_order=length_order)
         return torch.utils.data.DataLoader(dataset, batch_size=bs, sampler=sampler, collate_fn=collate_fn,
                                            num_workers=0)
 
@@ -273,6 +303,24 @@ class Run:
                               num_training_steps=total)
         self.accelerator.register_for_checkpointing(sched)
         return sched
+
+    def setup_training(self, model: torch.nn.Module, train_dl: Any, eval_dl: Any = None
+                       ) -> tuple[torch.nn.Module, torch.optim.Optimizer, Any, Any, Any]:
+        """The set-up every stage does between building its data and its loop, in this order: AdamW
+        (:meth:`optimizer`), ``accelerate`` preparation of model, optimiser and training loader (then of
+        ``eval_dl``, when given), the schedule over :meth:`plan_steps` (``max_steps`` or ``num_epochs``),
+        and, with ``--resume``, :meth:`restore` (weights, optimiser, scheduler, RNG, data position).
+
+        Returns ``(model, optimizer, train_dl, eval_dl, scheduler)``, prepared (``eval_dl`` stays None when
+        not given); ``run.total_steps`` and ``run.step`` are set.
+        """
+        optimizer = self.optimizer(model)
+        model, optimizer, train_dl = self.prepare(model, optimizer, train_dl)
+        if eval_dl is not None:
+            eval_dl = self.prepare(eval_dl)
+        scheduler = self.scheduler(optimizer, self.plan_steps(train_dl))
+        self.restore()
+        return model, optimizer, train_dl, eval_dl, scheduler
 
     # ------------------------------------------------------------------ resume
     def restore(self) -> bool:
@@ -431,7 +479,7 @@ class Run:
         bad = bool(bad_loss.item() > 0) or not math.isfinite(grad_norm)
         self._nonfinite_loss = False
         lr = float(optimizer.param_groups[0]["lr"])
-        self.step += 1
+        self.advance_step()
         if bad:
             what = "loss" if bad_loss.item() > 0 else f"gradient norm ({grad_norm})"
             where = f"step {self.step} (epoch {self.epoch}, batches up to {self.batch_in_epoch} of that epoch)"
@@ -456,6 +504,13 @@ class Run:
         self._train_time += time.perf_counter() - t
         return {"train/grad_norm": grad_norm, "train/learning_rate": lr,
                 "train/skipped": float(bad)}
+
+    def advance_step(self) -> int:
+        """Count one training step done and return the new ``step``: :meth:`optimizer_step` calls it; a stage
+        whose step is not one optimizer step (PPO: a rollout and its update's many optimizer steps) calls it
+        itself, once per step, before :meth:`track`."""
+        self.step += 1
+        return self.step
 
     def due(self, every: int) -> bool:
         """True when a periodic action (eval, save) falls on this step; the last step is left to the

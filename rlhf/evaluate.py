@@ -157,49 +157,64 @@ class Samples:
 
 def sample_responses(model: Any, tokenizer: Any, prompts: Sequence[str], *, max_new_tokens: int,
                      temperature: float = 1.0, top_k: int = 0, top_p: float = 1.0, batch_size: int = 64,
-                     seed: int = 0, max_prompt_length: int | None = None) -> Samples:
+                     seed: int = 0, max_prompt_length: int | None = None, generator: Any = None) -> Samples:
     """Sample one response per prompt with :func:`rlhf.rollout.sample`, in batches, from one seeded generator.
 
     The same ``seed`` and prompts give the same random stream for every model, so differences between models
-    are not sampling luck of different streams.
+    are not sampling luck of different streams. ``generator`` (a ``torch.Generator``) replaces the one seeded
+    with ``seed`` (PPO's held-out evaluation draws from its own seeded stream). The model samples in eval mode
+    and is put back in its mode afterwards.
     """
     import torch
 
     from rlhf.rollout import decode_responses, encode_prompts, sample
 
     device = next(model.parameters()).device
-    generator = torch.Generator(device=device).manual_seed(seed)
+    if generator is None:
+        generator = torch.Generator(device=device).manual_seed(seed)
+    was_training = model.training
     model.eval()
     out = Samples([], [], [], [], [])
-    for start in range(0, len(prompts), batch_size):
-        batch = list(prompts[start:start + batch_size])
-        ids, attn, _ = encode_prompts(tokenizer, batch, max_prompt_length=max_prompt_length, device=device)
-        rollout = sample(model, ids, attn, max_new_tokens=max_new_tokens, eos_token_id=tokenizer.eos_token_id,
-                         pad_token_id=tokenizer.pad_token_id, temperature=temperature, top_k=top_k, top_p=top_p,
-                         generator=generator)
-        out.prompts += batch
-        out.responses += decode_responses(tokenizer, rollout)
-        out.lengths += [int(n) for n in rollout.lengths.tolist()]
-        out.ended += [bool(e) for e in rollout.ended_with_eos(tokenizer.eos_token_id).tolist()]
-        out.rollouts.append(rollout)
+    try:
+        for start in range(0, len(prompts), batch_size):
+            batch = list(prompts[start:start + batch_size])
+            ids, attn, _ = encode_prompts(tokenizer, batch, max_prompt_length=max_prompt_length, device=device)
+            rollout = sample(model, ids, attn, max_new_tokens=max_new_tokens, eos_token_id=tokenizer.eos_token_id,
+                             pad_token_id=tokenizer.pad_token_id, temperature=temperature, top_k=top_k, top_p=top_p,
+                             generator=generator)
+            out.prompts += batch
+            out.responses += decode_responses(tokenizer, rollout)
+            out.lengths += [int(n) for n in rollout.lengths.tolist()]
+            out.ended += [bool(e) for e in rollout.ended_with_eos(tokenizer.eos_token_id).tolist()]
+            out.rollouts.append(rollout)
+    finally:
+        model.train(was_training)
     return out
 
 
-def sequence_kl(policy: Any, reference: Any, rollout: Any) -> Any:
+def sequence_kl(policy: Any, reference: Any, rollout: Any, *, temperature: float = 1.0) -> Any:
     """Per-response ``sum_t [log pi(y_t|.) - log ref(y_t|.)]`` over the response tokens: ``[B]``.
 
     For ``y ~ pi`` its mean estimates KL(pi || ref) of the response distributions. Both log-probs come from a
-    fresh forward through :func:`rlhf.sequence.sequence_logprobs` on the rollout's ids and masks.
+    fresh forward on the rollout's ids and masks (the shift and mask of :func:`rlhf.sequence.sequence_logprobs`),
+    of ``log_softmax(logits / temperature)``. ``policy=None`` takes pi's log-probs from the rollout itself
+    (``rollout.logprobs``: the sampler's, at the temperature it sampled with, which ``temperature`` must then
+    be), saving the policy forward (PPO's held-out evaluation).
     """
     import torch
 
-    from rlhf.sequence import sequence_logprobs
+    from rlhf.sequence import forward_logits, gather_token_logprobs, shift_mask
+
+    def logprobs_of(model: Any) -> torch.Tensor:  # [B, T-1]
+        logits = forward_logits(model, rollout.input_ids, rollout.attention_mask)
+        return gather_token_logprobs(logits / temperature if temperature != 1.0 else logits, rollout.input_ids)
 
     with torch.no_grad():
-        logprobs, mask = sequence_logprobs(policy, rollout.input_ids, rollout.attention_mask, rollout.response_mask)
-        ref_logprobs, _ = sequence_logprobs(reference, rollout.input_ids, rollout.attention_mask,
-                                            rollout.response_mask)
-    return ((logprobs - ref_logprobs) * mask).sum(-1)
+        ref_logprobs = logprobs_of(reference)
+        if policy is None:  # the response slice [:, P - 1:] lines up with rollout.logprobs and token_mask
+            return ((rollout.logprobs - ref_logprobs[:, rollout.prompt_length - 1:]) * rollout.token_mask).sum(-1)
+        logprobs = logprobs_of(policy)
+    return ((logprobs - ref_logprobs) * shift_mask(rollout.response_mask * rollout.attention_mask)).sum(-1)
 
 
 # ----------------------------------------------------------------------------- one model

@@ -316,10 +316,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
               + f"; {len(train_prompts)} train prompts, {len(test_prompts)} test prompts")
 
     prompt_dl = run.dataloader(train_prompts, list, shuffle=True)
-    optimizer = run.optimizer(model)
-    model, optimizer, prompt_dl = run.prepare(model, optimizer, prompt_dl)
-    scheduler = run.scheduler(optimizer, run.plan_steps(prompt_dl))
-    run.restore()
+    model, optimizer, prompt_dl, _, scheduler = run.setup_training(model, prompt_dl)
     trained = run.accelerator.unwrap_model(model)
     kl_ctl = (AdaptiveKLController(cfg.kl_coef, cfg.kl_target, cfg.kl_horizon) if cfg.adaptive_kl
               else FixedKLController(cfg.kl_coef))
@@ -441,7 +438,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         scheduler.step()
         # the controller sees the KL of the whole (all-process) rollout, so every process keeps one kl_coef
         kl_ctl.update(run.mean_over_processes(shaped["kl"]), len(prompts) * run.accelerator.num_processes)
-        run.step = step  # one rollout step done (ppo_update took the optimizer steps)
+        run.advance_step()  # one rollout step done (ppo_update took the optimizer steps): run.step == step
         run.extra_state["kl_coef"] = kl_ctl.value
         run.extra_state["skipped_minibatches"] = skipped
 
@@ -529,33 +526,25 @@ def evaluate_policy(policy: torch.nn.Module, ref: torch.nn.Module, tokenizer: An
     """Sample one response per held-out prompt (the same sampling noise at every evaluation) and measure it.
 
     Returns ``eval/score`` (the training reward), ``eval/gold_score`` (with ``gold``), ``eval/kl`` (mean over
-    prompts of the summed per-token log-ratio log pi - log ref of the sampled response: a k1 estimate of the
-    sequence KL(pi || ref) in nats), ``eval/grammatical`` (with ``grammar``), ``eval/response_length`` and
-    ``eval/eos_fraction``. Writes the prompts, responses and scores to ``out_file`` when given.
+    prompts of the summed per-token log-ratio log pi - log ref of the sampled response, both at the sampling
+    ``temperature``: a k1 estimate of the sequence KL(pi || ref) in nats), ``eval/grammatical`` (with
+    ``grammar``), ``eval/response_length`` and ``eval/eos_fraction``. Writes the prompts, responses and scores
+    to ``out_file`` when given. Sampling and KL are :mod:`rlhf.evaluate`'s (:func:`~rlhf.evaluate.sample_responses`,
+    :func:`~rlhf.evaluate.sequence_kl` with the sampler's own log-probs for pi).
     """
-    from rlhf.rollout import decode_responses, encode_prompts, sample
+    from rlhf.evaluate import sample_responses, sequence_kl
     from rlhf.scorers import call_scorer
-    from rlhf.sequence import forward_logits, gather_token_logprobs
 
-    device = next(policy.parameters()).device
-    gen = _step_generator(cfg.seed, 0, 2)  # fixed: every evaluation draws the same noise (smoother curves)
-    responses, kls, lengths, ended = [], [], [], []
-    for i in range(0, len(prompts), cfg.eval_batch_size):
-        chunk = prompts[i:i + cfg.eval_batch_size]
-        ids, attn, _ = encode_prompts(tokenizer, chunk, max_prompt_length=cfg.max_prompt_length, device=device)
-        r = sample(policy, ids, attn, max_new_tokens=cfg.max_new_tokens, eos_token_id=tokenizer.eos_token_id,
-                   pad_token_id=tokenizer.pad_token_id, temperature=cfg.temperature, top_k=cfg.top_k,
-                   top_p=cfg.top_p, generator=gen)
-        ref_lp = gather_token_logprobs(forward_logits(ref, r.input_ids, r.attention_mask) / cfg.temperature,
-                                       r.input_ids)[:, r.prompt_length - 1:]
-        kls += ((r.logprobs - ref_lp) * r.token_mask).sum(-1).tolist()
-        lengths += r.lengths.tolist()
-        ended += r.ended_with_eos(tokenizer.eos_token_id).tolist()
-        responses += decode_responses(tokenizer, r)
+    samples = sample_responses(policy, tokenizer, prompts, max_new_tokens=cfg.max_new_tokens,
+                               temperature=cfg.temperature, top_k=cfg.top_k, top_p=cfg.top_p,
+                               batch_size=cfg.eval_batch_size, max_prompt_length=cfg.max_prompt_length,
+                               generator=_step_generator(cfg.seed, 0, 2))  # fixed: the same noise at every evaluation
+    responses = samples.responses
+    kls = [kl for r in samples.rollouts for kl in sequence_kl(None, ref, r, temperature=cfg.temperature).tolist()]
     scores = call_scorer(scorer, prompts, responses, "reward_model")
     n = max(len(prompts), 1)
-    metrics = {"eval/score": sum(scores) / n, "eval/kl": sum(kls) / n, "eval/response_length": sum(lengths) / n,
-               "eval/eos_fraction": sum(ended) / n}
+    metrics = {"eval/score": sum(scores) / n, "eval/kl": sum(kls) / n, "eval/response_length": sum(samples.lengths) / n,
+               "eval/eos_fraction": sum(samples.ended) / n}
     golds = None
     if gold is not None:
         golds = call_scorer(gold, prompts, responses, "gold_judge")

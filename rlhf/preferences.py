@@ -339,43 +339,22 @@ def pair_length(example: Mapping[str, Any]) -> int:
 
 
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> Any:
-    """A :class:`rlhf.engine.EpochSampler` whose order puts examples of similar length in the same batch.
+    """The :class:`rlhf.engine.EpochSampler` that ``rlhf reward`` draws its batches from (``group_by_length``):
+    examples of similar length in the same batch, in the ``"shuffled_batches"`` order (mega-batches of
+    ``mega_batch_mult`` batches sorted by length, then the full batches shuffled; the order is a function of
+    ``(seed, epoch)`` only, so resume is exact). The order is implemented there; this names it for
+    preference pairs.
 
-    Padding is most of the compute when lengths vary (sentiment pairs: mean 17 tokens, batches padded to ~35),
-    so batching similar lengths together roughly halves the tokens per step. Order, as a function of
-    ``(seed, epoch)`` only (so resume is exact): a random permutation is cut into mega-batches of
-    ``mega_batch_mult * batch_size`` examples; each is sorted by length and cut into batches; the full batches
-    are shuffled, and the one partial batch (if any) goes last so that the DataLoader's consecutive
-    ``batch_size`` chunks are exactly these batches. Same scheme as transformers' ``LengthGroupedSampler``
-    (``group_by_length``), with smaller mega-batches by default (8 batches, not 50): on the sentiment pairs that
-    still cuts padded tokens from 1.62x to 1.11x the real ones, and keeps batches mixed in content.
-
-    Naive form::
-
-        perm = shuffle(range(n)); batches = []
-        for mega in chunks(perm, mega_batch_mult * batch_size):
-            batches += chunks(sorted(mega, key=length, reverse=True), batch_size)
-        order = shuffle(full batches) + partial batch
+    Padding is most of the compute when lengths vary (sentiment pairs: mean 17 tokens, batches padded to ~35);
+    on the sentiment pairs mega-batches of 8 batches (transformers' ``LengthGroupedSampler`` uses 50) cut
+    padded tokens from 1.62x to 1.11x the real ones and keep batches mixed in content.
     """
     from rlhf.engine import EpochSampler
 
-    class LengthGroupedSampler(EpochSampler):
-        def __iter__(self):  # type: ignore[override]
-            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            perm = torch.randperm(self.n, generator=g).tolist()
-            mega = batch_size * mega_batch_mult
-            batches: list[list[int]] = []
-            for i in range(0, self.n, mega):
-                chunk = sorted(perm[i:i + mega], key=lambda j: -lengths[j])
-                batches += [chunk[k:k + batch_size] for k in range(0, len(chunk), batch_size)]
-            partial = [b for b in batches if len(b) < batch_size]
-            full = [b for b in batches if len(b) == batch_size]
-            order = torch.randperm(len(full), generator=g).tolist()
-            return iter([j for b in [full[o] for o in order] + partial for j in b])
-
     if len(lengths) == 0 or batch_size < 1 or mega_batch_mult < 1:
         raise ValueError("length_grouped_sampler needs lengths, batch_size >= 1 and mega_batch_mult >= 1")
-    return LengthGroupedSampler(len(lengths), seed, shuffle=True)
+    return EpochSampler(len(lengths), seed, shuffle=True, lengths=lengths, batch_size=batch_size,
+                        length_order="shuffled_batches", mega_batch_mult=mega_batch_mult)
 
 
 def concat_pairs(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

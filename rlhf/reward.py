@@ -188,7 +188,6 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     from rlhf.preferences import (
         PreferenceCollator,
         build_preference_dataset,
-        length_grouped_sampler,
         load_preference_rows,
         pair_length,
     )
@@ -223,21 +222,13 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     if cfg.gold_eval_data and len(gold) < 3:
         raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold)}")
     collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
-    if cfg.group_by_length:
-        sampler = length_grouped_sampler([pair_length(e) for e in train_set], cfg.batch_size, cfg.seed)
-        train_dl = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler,
-                                               collate_fn=collate, num_workers=0)
-    else:
-        train_dl = run.dataloader(train_set, collate, shuffle=True)
+    # group_by_length: megabatches of 8 batches sorted by length, then the batches shuffled (rlhf.engine.EpochSampler)
+    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(e) for e in train_set],
+                              length_order="shuffled_batches")
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
-    optimizer = run.optimizer(model)
-    model, optimizer, train_dl = run.prepare(model, optimizer, train_dl)
-    if eval_dl is not None:
-        eval_dl = run.prepare(eval_dl)
-    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))
-    run.restore()
+    model, optimizer, train_dl, eval_dl, scheduler = run.setup_training(model, train_dl, eval_dl)
 
     def evaluate() -> dict[str, float]:
         out = {}

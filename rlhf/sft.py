@@ -170,12 +170,7 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
-    optimizer = run.optimizer(model)
-    model, optimizer, train_dl = run.prepare(model, optimizer, train_dl)
-    if eval_dl is not None:
-        eval_dl = run.prepare(eval_dl)
-    scheduler = run.scheduler(optimizer, run.plan_steps(train_dl))
-    run.restore()
+    model, optimizer, train_dl, eval_dl, scheduler = run.setup_training(model, train_dl, eval_dl)
 
     def evaluate() -> dict[str, float]:
         return eval_metrics(run.evaluate(model, eval_dl, lm_eval_sums)) if eval_dl is not None else {}
