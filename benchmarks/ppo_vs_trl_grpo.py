@@ -48,6 +48,9 @@ import torch  # noqa: E402
 
 GOLD = "rlhf.tasks.sentiment:gold_judge"
 GRAMMAR = "rlhf.tasks.sentiment:grammatical_fraction"
+# The speed-tuned settings of `grpo_fast`; `trl_fast` gives TRL the same learning rate and KL coefficient (as its
+# beta), so a gain that comes only from the hyperparameters shows up on both sides.
+FAST_LR, FAST_KL = 6e-4, 0.02
 
 
 VARIANTS = {
@@ -59,6 +62,8 @@ VARIANTS = {
     "grpo": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward")),
     # configs/sentiment/rloo.yaml's update: leave-one-out baseline, KL in the reward, 2 epochs of minibatches of 32
     "rloo": ("rloo", dict(ppo_epochs=2, minibatch_size=32)),
+    # configs/sentiment/grpo.yaml's update tuned for speed: twice the learning rate, a weaker KL penalty
+    "grpo_fast": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward", lr=FAST_LR, kl_coef=FAST_KL)),
 }
 
 
@@ -98,7 +103,7 @@ def _point(step: int, wall: float, cpu: float, m: dict[str, float]) -> dict[str,
             "reward": m["eval/score"], "grammatical": m.get("eval/grammatical", float("nan"))}
 
 
-def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[str, Any]:
     import datasets
     from transformers import TrainerCallback
     from trl import GRPOConfig, GRPOTrainer
@@ -124,7 +129,8 @@ def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     gold, grammar = load_function(GOLD), load_function(GRAMMAR)
     config = GRPOConfig(
         output_dir=str(out), per_device_train_batch_size=args.completions_per_step, num_generations=args.k,
-        max_completion_length=args.max_new_tokens, learning_rate=args.lr, beta=args.kl_coef,
+        max_completion_length=args.max_new_tokens, learning_rate=FAST_LR if fast else args.lr,
+        beta=FAST_KL if fast else args.kl_coef,
         temperature=args.temperature,
         top_k=0, top_p=1.0, max_steps=args.steps, logging_steps=1, save_strategy="no", report_to="none", use_cpu=True,
         bf16=False, fp16=False, gradient_checkpointing=False, lr_scheduler_type="constant", warmup_steps=0,
@@ -154,7 +160,7 @@ def trl_grpo(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     model.train()
     t0 = time.perf_counter()
     trainer.train()
-    return {"name": "TRL GRPOTrainer", "config": {k: v for k, v in config.to_dict().items()
+    return {"name": "TRL GRPOTrainer" + (" (fast: ours' lr and kl)" if fast else ""), "config": {k: v for k, v in config.to_dict().items()
                                                   if k in ("per_device_train_batch_size", "num_generations",
                                                            "max_completion_length", "learning_rate", "beta",
                                                            "num_iterations", "loss_type", "scale_rewards", "epsilon")},
@@ -176,7 +182,7 @@ def time_to_reach(curve: list[dict[str, float]], target: float, key: str = "trai
 
 
 def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
-    trl = next(r for r in results if r["name"].startswith("TRL"))
+    trl = next(r for r in results if r["name"] == "TRL GRPOTrainer")
     # TRL's "final" gold: the mean of its last two evaluations (one 200-prompt evaluation is noisy, +-0.02).
     target = sum(p["gold"] for p in trl["curve"][-2:]) / len(trl["curve"][-2:])
     lines = [f"Settings: {args.completions_per_step} completions/step, k={args.k} for GRPO, {args.steps} steps, "
@@ -226,7 +232,7 @@ def main() -> None:
     ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
     ap.add_argument("--overrides", default="{}", help='JSON {variant: {PPOConfig field: value}} for our runs')
     ap.add_argument("--runs", default="trl,grpo_trl_settings,ppo,grpo",
-                    help=f"which runs, in order: trl and any of {', '.join(VARIANTS)}")
+                    help=f"which runs, in order: trl, trl_fast and any of {', '.join(VARIANTS)}")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench/ppo_vs_trl_grpo")
@@ -239,12 +245,12 @@ def main() -> None:
         d = out / which
         shutil.rmtree(d, ignore_errors=True)
         print(f"== {which}", flush=True)
-        if which == "trl":
-            results.append(trl_grpo(args, d))
+        if which in ("trl", "trl_fast"):
+            results.append(trl_grpo(args, d, fast=which == "trl_fast"))
         else:
             results.append(ours(args, which, d, json.loads(args.overrides).get(which, {})))
         (out / "results.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=2))
-    if any(r["name"].startswith("TRL") for r in results):
+    if any(r["name"] == "TRL GRPOTrainer" for r in results):
         text = report(results, args)
         (out / "results.md").write_text(text)
         print(text)
