@@ -39,8 +39,6 @@ starting model, not the resumed policy), then restores weights, optimiser, sched
 
 from __future__ import annotations
 
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -199,17 +197,6 @@ def _disable_dropout(model: torch.nn.Module) -> None:
             m.p = 0.0
 
 
-def _save_policy(model: torch.nn.Module, tokenizer: Any, out: Path) -> None:
-    """Write a plain HF model directory atomically (temporary directory, then rename), so a run killed while
-    saving never leaves a half-written ``models/step-N`` behind."""
-    from rlhf.models import save_model
-
-    tmp = out.parent / f".tmp-{out.name}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_model(model, tokenizer, tmp)
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -217,7 +204,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     """Train ``cfg.model`` with DPO on ``cfg.train_data``; returns the summary (also in summary.json)."""
     from rl_core.preference import dpo_loss
     from rlhf.engine import start_run
-    from rlhf.models import count_parameters, load_causal_lm, load_tokenizer
+    from rlhf.models import count_parameters, load_causal_lm, load_tokenizer, save_model_atomic
     from rlhf.preferences import PreferenceCollator, build_preference_dataset
 
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
@@ -308,7 +295,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
 
     def save_policy() -> None:
         if cfg.save_models and run.is_main:
-            _save_policy(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
+            save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
         run.accelerator.wait_for_everyone()
 
     # 6. the starting model on held-out pairs (step 0: policy == reference)

@@ -193,6 +193,21 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict
     return out
 
 
+def save_model_atomic(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
+    """:func:`save_model` into a temporary directory, then a rename, so a run killed while saving never
+    leaves a half-written model directory (e.g. ``models/step-N``) behind."""
+    import shutil
+
+    out = Path(out_dir)
+    tmp = out.parent / f".tmp-{out.name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_model(model, tokenizer, tmp)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return out
+
+
 # ----------------------------------------------------------------------------- reward models
 def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = None) -> Any:
     """``AutoModelForSequenceClassification`` with ``num_labels=1`` (a scalar reward model).

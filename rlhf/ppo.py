@@ -285,7 +285,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     from rl_core.masked import masked_mean, masked_whiten
     from rl_core.ppo import ppo_update
     from rlhf.engine import NonFiniteError, start_run
-    from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer
+    from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
     from rlhf.rollout import decode_responses, encode_prompts, sample
     from rlhf.scorers import call_scorer, load_function, load_scorer
     from rlhf.sequence import forward_logits, gather_token_logprobs, last_token_index, token_entropy
@@ -477,14 +477,14 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         if run.due(cfg.save_every):
             # the model dir before the checkpoint: a run killed in between re-saves it on resume
             if run.is_main:
-                _save_policy(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}")
+                save_model_atomic(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}")
             run.save_checkpoint()
 
     # 7. final checkpoint, held-out evaluation, the plain HF model directories and summary.json
     run.save_checkpoint()
     final = evaluate_now() if test_prompts else {}
     if run.is_main and trained.critic is not None:
-        _save_policy(trained.critic.model, tokenizer, run.out / "critic")
+        save_model_atomic(trained.critic.model, tokenizer, run.out / "critic")
     curve = run.extra_state.get("eval_curve", [])
     initial = curve[0] if curve and curve[0]["step"] == 0 else {}
     summary: dict[str, Any] = {
@@ -502,20 +502,6 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     return run.finish(trained.policy, tokenizer, summary)
 
 
-def _save_policy(model: torch.nn.Module, tokenizer: Any, out: Path) -> None:
-    """A plain HF directory, written to a temporary directory and renamed (a killed run never leaves a
-    half-written one)."""
-    import os
-    import shutil
-
-    from rlhf.models import save_model
-
-    tmp = out.parent / f".tmp-{out.name}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_model(model, tokenizer, tmp)
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
 
 
 # ----------------------------------------------------------------------------- evaluation
