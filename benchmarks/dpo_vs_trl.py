@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import resource
 import statistics
 import subprocess
@@ -52,42 +51,10 @@ def _maxrss_mib() -> float:
 
 
 def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
-    """The model directory and a pair file of exactly steps * batch_size pairs."""
-    sys.path.insert(0, str(ROOT))
-    from rlhf.models import build_tiny_lm, save_model
-    from rlhf.tasks.sentiment import build_tokenizer, gold_score, sample_review
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _pairs import prepare_model_and_pairs
 
-    n = args.steps * args.batch_size
-    model = args.model
-    if not model:
-        sft = ROOT / "runs" / "sentiment" / "sft"
-        if (sft / "config.json").is_file():
-            model = str(sft)
-        else:  # the pretrain stage's default size; throughput does not depend on the weights
-            tok = build_tokenizer()
-            save_model(build_tiny_lm(tok, seed=0), tok, work / "model")
-            model = str(work / "model")
-    rows = []
-    source = args.data or str(ROOT / "runs" / "sentiment" / "prefs" / "train.jsonl")
-    if Path(source).is_file():
-        rows = [json.loads(line) for line in Path(source).read_text().splitlines() if line.strip()]
-    if len(rows) < n:  # synthesise pairs from the task's grammar (more positive completion chosen)
-        rng = random.Random(0)
-        while len(rows) < n:
-            prompt, a = sample_review(rng)
-            _, b = sample_review(rng)
-            ga, gb = gold_score([a, b])
-            if ga != gb and a != b:
-                rows.append({"prompt": prompt, "chosen": " " + (a if ga > gb else b),
-                             "rejected": " " + (b if ga > gb else a)})
-    for r in rows:  # TRL concatenates prompt + response as strings: make sure a space separates them
-        for k in ("chosen", "rejected"):
-            if not r[k].startswith(" "):
-                r[k] = " " + r[k]
-    data = work / "pairs.jsonl"
-    data.write_text("".join(json.dumps({k: r[k] for k in ("prompt", "chosen", "rejected")}) + "\n"
-                            for r in rows[:n]))
-    return model, str(data)
+    return prepare_model_and_pairs(args, work, space_prefix=True)
 
 
 # ----------------------------------------------------------------------------- workers (one per subprocess)

@@ -1,7 +1,9 @@
 # DPO from the fluent SFT model (sft_long.yaml) on its own preference pairs (preferences_long.yaml): dpo.yaml's
-# loss and schedule, only the starting model and the pairs differ. dpo.yaml starts from the 4-minute SFT model,
-# whose samples are only ~2/3 grammatical to begin with; from this one DPO can raise the gold score while the
-# grammar still accepts >= 90% of its completions.
+# loss and schedule with lr 1e-4 (at dpo.yaml's 3e-5 this sharper model barely moves: gold +0.05 at KL 0.08 after
+# 200 steps). Measured on 200 RL test prompts x 2 samples: at temperature 0.7 the gold score rises from -0.05 (SFT)
+# to +0.43 at KL 0.85 with 90% of completions grammatical (SFT: 98%); at temperature 1, +0.10 -> +0.42 at KL 0.98,
+# but grammaticality falls from 90% to 78%: the gold judge cannot see coherence, and DPO trades some of it away.
+# lr 3e-4 reaches gold +0.74 at KL 6 with only 36-46% grammatical.
 #   rlhf dpo --config configs/sentiment/dpo_long.yaml
 #   rlhf evaluate --models runs/sentiment/sft_long,runs/sentiment/dpo_long/models/step-0000050,... (see docs)
 output_dir: runs/sentiment/dpo_long
@@ -18,7 +20,7 @@ precompute_ref: true
 batch_size: 32
 max_steps: 200
 num_epochs: 1
-lr: 3.0e-5
+lr: 1.0e-4
 lr_scheduler: linear
 warmup_ratio: 0.1
 max_grad_norm: 1.0
