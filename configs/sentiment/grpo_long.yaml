@@ -1,0 +1,30 @@
+# configs/sentiment/grpo.yaml on the fluent chain (sft_long.yaml -> preferences_long.yaml -> reward_long.yaml): only the
+# models, pairs and output directory differ.
+#   rlhf ppo --config configs/sentiment/grpo_long.yaml
+output_dir: runs/sentiment/grpo_long
+model: runs/sentiment/sft_long
+reward_model: runs/sentiment/reward_long
+train_prompts: runs/sentiment/task/rl_prompts_train.jsonl
+test_prompts: runs/sentiment/task/rl_prompts_test.jsonl
+num_eval_prompts: 200
+gold_judge: rlhf.tasks.sentiment:gold_judge
+grammar_check: rlhf.tasks.sentiment:grammatical_fraction
+algo: grpo
+seed: 0
+max_steps: 50
+batch_size: 16
+num_samples_per_prompt: 4
+ppo_epochs: 2
+minibatch_size: 32
+lr: 3.0e-4
+lr_scheduler: linear
+max_grad_norm: 1.0
+clip_eps: 0.2
+kl_coef: 0.15
+max_new_tokens: 24
+temperature: 0.5
+eval_every: 10
+save_every: 10
+grpo_kl: reward
+grpo_scale_std: true
+kl_estimator: k1
