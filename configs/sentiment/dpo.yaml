@@ -2,11 +2,11 @@
 # the gold-labelled preference pairs of `rlhf preferences` (runs/sentiment/preferences). Reference log-probs are
 # precomputed once; the policy is saved every save_every steps in models/step-NNNNNNN for `rlhf evaluate`.
 #   .venv/bin/python -m cli.main dpo --config configs/sentiment/dpo.yaml --threads 1
-# Tuning (200 held-out prompts x 2 samples, KL to SFT in nats): with these settings the gold score rises from
-# +0.03 (SFT) to about +0.34 at KL ~0.3 while grammaticality stays at the SFT's level (0.66 vs 0.69). Longer or
-# hotter runs (a full epoch of the 24k pairs, or lr 1e-4) reach gold +0.65 but at KL ~4, where the policy writes
-# positive words into contrast clauses ("enjoyed it , but it was excellent .") and grammaticality falls to ~0.35:
-# the gold judge cannot see coherence, so beyond KL ~0.5 DPO over-optimises it.
+# Measured (200 held-out prompts x 2 samples at temperature 1, KL to SFT in nats) on the chain these configs
+# build: gold +0.023 (SFT) -> +0.146 at KL 0.06 after 200 steps, grammatical 0.54 (SFT 0.53). This SFT model is
+# only about half grammatical to begin with (see sft_long.yaml); from the fluent one, dpo_long.yaml. Longer or
+# hotter runs reach a higher gold score at KL ~4, where the policy writes positive words into contrast clauses
+# ("enjoyed it , but it was excellent .") and grammaticality falls to ~0.35: the gold judge cannot see coherence.
 output_dir: runs/sentiment/dpo
 seed: 0
 model: runs/sentiment/sft

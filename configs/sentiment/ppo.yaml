@@ -3,8 +3,10 @@
 # gold score (VADER), KL(policy || SFT) in nats per response, reward, grammatical fraction. 3-7 minutes on 2 shared CPUs.
 #   .venv/bin/python -m cli.main ppo --config configs/sentiment/ppo.yaml
 # Sampling at temperature 0.5 (training and evaluation alike, so KL compares like with like): the SFT model
-# mixes sentiments within a response at temperature 1 (about 1/3 of its samples are not grammatical), and the
-# reward cannot see that; sharper sampling keeps the policy's responses grammatical while it learns the reward.
+# mixes sentiments within a response at temperature 1 (about half of its samples are not grammatical), and the
+# reward cannot see that. Measured on the chain these configs build: gold -0.16 -> +0.77 at KL 3.6 in 50 steps,
+# but grammatical 0.57 (SFT 0.77 at T=0.5). From the fluent SFT model (ppo_long.yaml): -0.16 -> +0.78 at KL 3.0
+# with 0.985 grammatical.
 output_dir: runs/sentiment/ppo
 model: runs/sentiment/sft
 reward_model: runs/sentiment/reward
