@@ -1,11 +1,13 @@
-"""The model and preference-pair file shared by the pair-based benchmarks (dpo_vs_trl, reward_vs_trl)."""
+"""What the pair-based benchmarks (dpo_vs_trl, reward_vs_trl) share: the model and pair file, and the contender loop."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import random
+import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,3 +55,26 @@ def prepare_model_and_pairs(args: argparse.Namespace, work: Path, *, space_prefi
     data = work / "pairs.jsonl"
     data.write_text("".join(json.dumps({k: r[k] for k in ("prompt", "chosen", "rejected")}) + "\n" for r in rows[:n]))
     return model, str(data)
+
+
+def run_contenders(script: str, contenders: list[str], args: argparse.Namespace, keys: tuple[str, ...], model: str,
+                   data: str, env: dict[str, str], describe: Callable[[dict], str]) -> dict[str, list[dict]]:
+    """Run each contender ``args.repeats`` times, each time in a fresh subprocess of ``script --worker NAME``.
+
+    Repeats are interleaved (every contender once, then again), so a busy machine slows all of them alike. The
+    worker prints one ``RESULT {json}`` line; ``keys`` are the ``args`` fields passed on to it, ``describe`` turns
+    a result into the progress line printed after each run.
+    """
+    runs: dict[str, list[dict]] = {c: [] for c in contenders}
+    for r in range(args.repeats):
+        for c in contenders:
+            cmd = [sys.executable, script, "--worker", c, "--model_dir", model, "--data_file", data,
+                   *sum(([f"--{k}", str(getattr(args, k))] for k in keys), [])]
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+            if proc.returncode or line is None:
+                sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
+            res = json.loads(line[len("RESULT "):])
+            runs[c].append(res)
+            print(f"  repeat {r + 1} {c:22s} {describe(res)}", flush=True)
+    return runs

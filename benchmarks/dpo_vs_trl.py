@@ -36,11 +36,13 @@ import json
 import os
 import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _pairs import prepare_model_and_pairs, run_contenders  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTENDERS = ["rlhf", "rlhf (live ref)", "trl", "trl (precompute)", "trl (group_by_length)"]
@@ -48,13 +50,6 @@ CONTENDERS = ["rlhf", "rlhf (live ref)", "trl", "trl (precompute)", "trl (group_
 
 def _maxrss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _pairs import prepare_model_and_pairs
-
-    return prepare_model_and_pairs(args, work, space_prefix=True)
 
 
 # ----------------------------------------------------------------------------- workers (one per subprocess)
@@ -157,23 +152,13 @@ def main() -> None:
            "PYTHONPATH": str(ROOT)}
     contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
     with tempfile.TemporaryDirectory(prefix="dpo_bench_data_") as tmp:
-        model, data = _prepare(args, Path(tmp))
+        model, data = prepare_model_and_pairs(args, Path(tmp), space_prefix=True)
         print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
               f"{args.threads} threads, {args.repeats} repeats", flush=True)
-        runs: dict[str, list[dict]] = {c: [] for c in contenders}
-        for r in range(args.repeats):
-            for c in contenders:
-                cmd = [sys.executable, __file__, "--worker", c, "--model_dir", model, "--data_file", data,
-                       *sum(([f"--{k}", str(getattr(args, k))] for k in
-                             ("steps", "batch_size", "max_length", "beta", "lr", "threads")), [])]
-                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-                line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
-                if proc.returncode or line is None:
-                    sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
-                res = json.loads(line[len("RESULT "):])
-                runs[c].append(res)
-                print(f"  repeat {r + 1} {c:18s} {res['pairs_per_s']:8.1f} pairs/s  loop {res['loop_pairs_per_s']:8.1f}"
-                      f"  peak RSS {res['peak_rss_mib']:7.1f} MiB  loss {res['final_loss']:.4f}", flush=True)
+        runs = run_contenders(__file__, contenders, args, ("steps", "batch_size", "max_length", "beta", "lr", "threads"),
+                              model, data, env, lambda res: f"{res['pairs_per_s']:8.1f} pairs/s  loop "
+                              f"{res['loop_pairs_per_s']:8.1f}  peak RSS {res['peak_rss_mib']:7.1f} MiB  "
+                              f"loss {res['final_loss']:.4f}")
 
     med = {c: {k: statistics.median(x[k] for x in rs) for k in
                ("pairs_per_s", "loop_pairs_per_s", "peak_rss_mib", "rss_after_imports_mib", "wall_s")}

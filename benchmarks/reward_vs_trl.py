@@ -37,21 +37,16 @@ import datetime
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _pairs import prepare_model_and_pairs, run_contenders  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 CONTENDERS = ["rlhf", "trl", "rlhf (no grouping)", "trl (group_by_length)"]
-
-
-def _prepare(args: argparse.Namespace, work: Path) -> tuple[str, str]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _pairs import prepare_model_and_pairs
-
-    return prepare_model_and_pairs(args, work)
 
 
 # ----------------------------------------------------------------------------- workers (one per subprocess)
@@ -133,27 +128,16 @@ def main() -> None:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
            "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
     with tempfile.TemporaryDirectory(prefix="reward_bench_data_") as tmp:
-        model, data = _prepare(args, Path(tmp))
+        model, data = prepare_model_and_pairs(args, Path(tmp))
         print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
               f"{args.threads} threads, {args.repeats} repeat(s)", flush=True)
         contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
         unknown = [c for c in contenders if c not in CONTENDERS] + [c for c in ("rlhf", "trl") if c not in contenders]
         if unknown:
             sys.exit(f"--contenders: unknown or missing (rlhf and trl are required): {unknown}")
-        runs: dict[str, list[dict]] = {c: [] for c in contenders}
-        for r in range(args.repeats):
-            for c in contenders:  # interleaved, so a busy machine slows all alike
-                cmd = [sys.executable, __file__, "--worker", c, "--model_dir", model, "--data_file", data,
-                       *sum(([f"--{k}", str(getattr(args, k))] for k in
-                             ("steps", "batch_size", "max_length", "lr", "threads")), [])]
-                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-                line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
-                if proc.returncode or line is None:
-                    sys.exit(f"{c} failed:\n{proc.stderr[-3000:]}")
-                res = json.loads(line[len("RESULT "):])
-                runs[c].append(res)
-                print(f"  repeat {r + 1} {c:22s} loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to end "
-                      f"{res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}", flush=True)
+        runs = run_contenders(__file__, contenders, args, ("steps", "batch_size", "max_length", "lr", "threads"),
+                              model, data, env, lambda res: f"loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to "
+                              f"end {res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}")
 
     med = {c: {k: statistics.median(x[k] for x in rs) for k in ("loop_pairs_per_s", "pairs_per_s", "final_loss")}
            for c, rs in runs.items()}

@@ -300,9 +300,12 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
             samples = sample_responses(model, tokenizer, prompt_list, **sampling)
             # 3. score with the gold judge and the reward model
             scores = score_all(samples)
-        # 4. KL(policy || reference) from the policy's own samples (exactly 0 for the reference itself)
+        # 4. KL(policy || reference) from the policy's own samples (exactly 0 for the reference itself). With
+        #    exact sampling the sampler's log-probs are the policy's, so only the reference runs a forward pass;
+        #    otherwise both are re-scored at temperature 1 (the models' own distributions).
+        policy_for_kl = None if cfg.exact_kl else model
         kl = [0.0] * len(samples.responses) if same_as_ref else \
-            [float(v) for r in samples.rollouts for v in sequence_kl(model, ref_model, r).tolist()]
+            [float(v) for r in samples.rollouts for v in sequence_kl(policy_for_kl, ref_model, r).tolist()]
         metrics = _model_metrics(samples, scores, ref_scores, kl, grammar)
         rows = [{"prompt": p, "completion": c, **{f"{key}_score": s[i] for key, s in scores.items()},
                  "kl": k, "length": n, "eos": e}
