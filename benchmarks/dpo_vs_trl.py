@@ -11,7 +11,7 @@ contenders run interleaved, ``--repeats`` times; the table reports the median.
 
 Contenders:
 
-* ``rlhf`` -- :func:`rlhf.dpo.train_dpo`, defaults: reference log-probs precomputed once, reference freed;
+* ``rlhf`` -- :func:`rlhf.commands.dpo.train_dpo`, defaults: reference log-probs precomputed once, reference freed;
 * ``rlhf (live ref)`` -- ``precompute_ref: false`` (the reference model runs on every batch);
 * ``trl`` -- ``trl.DPOTrainer`` with its defaults (``precompute_ref_log_probs=False``: the reference runs on
   every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no saving,
@@ -70,8 +70,8 @@ def _worker(args: argparse.Namespace) -> dict:
 
         import rlhf.engine  # noqa: F401
         import rlhf.models  # noqa: F401
-        import rlhf.preferences  # noqa: F401
-        from rlhf.dpo import DPOConfig, train_dpo
+        import rlhf.commands.preferences  # noqa: F401
+        from rlhf.commands.dpo import DPOConfig, train_dpo
 
         base_rss = _maxrss_mib()
         cfg = DPOConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,

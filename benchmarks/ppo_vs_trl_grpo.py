@@ -4,7 +4,7 @@ All runs start from the same SFT model, are rewarded by the same reward model (T
 wrapping :class:`rlhf.reward_model.RewardModel`, so both see identical scores), draw from the same training
 prompts and sample the same number of completions per step (``--completions_per_step``: ours-PPO samples that
 many prompts once, the GRPO runs ``completions_per_step / k`` prompts k times). Every ``--eval_every`` steps the
-policy is evaluated by the SAME function, :func:`rlhf.ppo.evaluate_policy` (one sample per held-out prompt, fixed
+policy is evaluated by the SAME function, :func:`rlhf.commands.ppo.evaluate_policy` (one sample per held-out prompt, fixed
 seed): gold score (VADER), reward, KL(policy || SFT) in nats per response, grammatical fraction.
 
 Time is training time only: the sum of the steps' durations (generation + scoring + reference log-probs +
@@ -68,7 +68,7 @@ VARIANTS = {
 
 
 def ours(args: argparse.Namespace, variant: str, out: Path, overrides: dict[str, Any]) -> dict[str, Any]:
-    from rlhf.ppo import PPOConfig, train_ppo
+    from rlhf.commands.ppo import PPOConfig, train_ppo
 
     algo, update = VARIANTS[variant]
     k = 1 if algo == "ppo" else args.k
@@ -109,7 +109,7 @@ def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[st
     from trl import GRPOConfig, GRPOTrainer
 
     from rlhf.models import load_causal_lm, load_tokenizer
-    from rlhf.ppo import PPOConfig, evaluate_policy, load_prompts
+    from rlhf.commands.ppo import PPOConfig, evaluate_policy, load_prompts
     from rlhf.reward_model import RewardModel
     from rlhf.scorers import load_function
 

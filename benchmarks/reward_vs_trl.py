@@ -5,14 +5,14 @@
 
 Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs in a FRESH subprocess, from the
 same initial weights (the model directory loaded as ``AutoModelForSequenceClassification(num_labels=1)``) on the
-SAME token sequences: the pairs are tokenised once with :func:`rlhf.preferences.tokenize_pair` and TRL gets them
+SAME token sequences: the pairs are tokenised once with :func:`rlhf.commands.preferences.tokenize_pair` and TRL gets them
 pre-tokenised (``chosen_ids`` / ``rejected_ids`` = prompt ids + response ids + EOS), so both see identical
 inputs. Both do one forward over ``[chosen; rejected]`` per batch, fp32, AdamW, cosine schedule, no warm-up,
 grad clipping 1.0, no evaluation, no checkpointing during the loop, seed 0.
 
 Contenders (each library's defaults otherwise):
 
-* ``rlhf`` -- :func:`rlhf.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``);
+* ``rlhf`` -- :func:`rlhf.commands.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``);
 * ``trl`` -- ``trl.RewardTrainer``: random batches (its default);
 * ``rlhf (no grouping)`` -- ``group_by_length: false``: random batches, like TRL's default (the loop alone);
 * ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"`` with a precomputed ``length`` column
@@ -59,7 +59,7 @@ def _worker(args: argparse.Namespace) -> dict:
     n_pairs = args.steps * args.batch_size
     t0 = time.perf_counter()
     if args.worker.startswith("rlhf"):
-        from rlhf.reward import RewardConfig, train_reward
+        from rlhf.commands.reward import RewardConfig, train_reward
 
         cfg = RewardConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
                            batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
@@ -75,7 +75,7 @@ def _worker(args: argparse.Namespace) -> dict:
         from trl import RewardConfig, RewardTrainer
 
         from rlhf.models import load_reward_model, load_tokenizer
-        from rlhf.preferences import build_preference_dataset, pair_length
+        from rlhf.commands.preferences import build_preference_dataset, pair_length
 
         transformers.logging.set_verbosity_error()
         tok = load_tokenizer(args.model_dir, padding_side="right")

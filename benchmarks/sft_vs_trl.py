@@ -53,7 +53,7 @@ def _worker(name: str, args: argparse.Namespace) -> dict:
     sys.path.insert(0, str(ROOT))
     rows = [json.loads(line) for line in Path(args.data).read_text().splitlines()]
     if name == "rlhf":
-        from rlhf.sft import SFTConfig, train_sft
+        from rlhf.commands.sft import SFTConfig, train_sft
 
         out = Path(args.work) / f"rlhf-{os.getpid()}"
         cfg = SFTConfig(output_dir=str(out), model=args.model, train_data=args.data, eval_data=None,

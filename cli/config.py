@@ -1,6 +1,6 @@
 """Config resolution for every command: defaults < YAML file < command-line flags.
 
-Config classes are dataclasses declared with :func:`rl_core.config.option`. This module
+Config classes are dataclasses declared with :func:`rl_core.infra.config.option`. This module
 turns one into argparse flags (both ``--output_dir`` and ``--output-dir`` spellings,
 nested sections as ``--section.field``), reads YAML, checks keys and types, and builds
 the typed instance. Every user mistake becomes a :class:`ConfigError` with a one-line
@@ -17,7 +17,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, Union
 
-from rl_core.config import ConfigError, UserError
+from rl_core.infra.config import ConfigError, UserError
 
 _MISSING = object()
 

@@ -19,7 +19,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 
 @dataclass(frozen=True)
@@ -38,28 +38,28 @@ COMMANDS: dict[str, Command] = {
     "task": Command("rlhf.tasks.config:TaskConfig", "rlhf.tasks.config:write_task_files",
                     "Write an embedded offline task's data sets and tokenizer (e.g. `rlhf task sentiment`).",
                     positional="name"),
-    "pretrain": Command("rlhf.sft:PretrainConfig", "rlhf.sft:train_pretrain",
+    "pretrain": Command("rlhf.commands.sft:PretrainConfig", "rlhf.commands.sft:train_pretrain",
                         "Build a tiny causal LM from a tokenizer and pretrain it on a text corpus."),
-    "sft": Command("rlhf.sft:SFTConfig", "rlhf.sft:train_sft",
+    "sft": Command("rlhf.commands.sft:SFTConfig", "rlhf.commands.sft:train_sft",
                    "Supervised fine-tuning on prompt/completion, text or chat data."),
-    "generate": Command("rlhf.generate:GenerateConfig", "rlhf.generate:run_generate",
+    "generate": Command("rlhf.commands.generate:GenerateConfig", "rlhf.commands.generate:run_generate",
                         "Sample completions from a model for prompts.", run_dir=False),
-    "preferences": Command("rlhf.preferences:PreferencesConfig", "rlhf.preferences:make_preferences",
+    "preferences": Command("rlhf.commands.preferences:PreferencesConfig", "rlhf.commands.preferences:make_preferences",
                            "Sample completions and label preference pairs with simulated annotators."),
-    "reward": Command("rlhf.reward:RewardConfig", "rlhf.reward:train_reward",
+    "reward": Command("rlhf.commands.reward:RewardConfig", "rlhf.commands.reward:train_reward",
                       "Train a Bradley-Terry reward model on preference pairs."),
-    "score": Command("rlhf.score:ScoreConfig", "rlhf.score:run_score",
+    "score": Command("rlhf.commands.score:ScoreConfig", "rlhf.commands.score:run_score",
                      "Score responses with a reward model.", run_dir=False),
-    "dpo": Command("rlhf.dpo:DPOConfig", "rlhf.dpo:train_dpo",
+    "dpo": Command("rlhf.commands.dpo:DPOConfig", "rlhf.commands.dpo:train_dpo",
                    "Direct Preference Optimization (sigmoid, IPO, conservative, hinge)."),
-    "ppo": Command("rlhf.ppo:PPOConfig", "rlhf.ppo:train_ppo",
+    "ppo": Command("rlhf.commands.ppo:PPOConfig", "rlhf.commands.ppo:train_ppo",
                    "RLHF with PPO (or RLOO, GRPO, REINFORCE) against a reward model or function."),
-    "evaluate": Command("rlhf.evaluate:EvaluateConfig", "rlhf.evaluate:run_evaluate",
+    "evaluate": Command("rlhf.commands.evaluate:EvaluateConfig", "rlhf.commands.evaluate:run_evaluate",
                         "Evaluate model directories on a prompt set (gold score, reward, KL, diversity)."),
-    "report": Command("rlhf.report:ReportConfig", "rlhf.report:run_report",
+    "report": Command("rlhf.commands.report:ReportConfig", "rlhf.commands.report:run_report",
                       "Write report.md with tables and figures for a pipeline run directory.", run_dir=False,
                       positional="run_dir"),
-    "pipeline": Command("rlhf.pipeline:PipelineConfig", "rlhf.pipeline:run_pipeline",
+    "pipeline": Command("rlhf.commands.pipeline:PipelineConfig", "rlhf.commands.pipeline:run_pipeline",
                         "The whole story: task, base model, SFT, preferences, reward model, PPO, DPO, report.",
                         resume_any_config=True),
 }
@@ -202,7 +202,7 @@ def run_command(name: str, argv: list[str]) -> Any:
         raise UserError(f"unknown option '{unknown[0]}'{_closest_flag(parser, unknown[0])}")
     cfg = resolve_config(cls, ns.config, ns)
     if spec.run_dir:
-        from rl_core.runs import config_yaml, prepare_output_dir
+        from rl_core.infra.runs import config_yaml, prepare_output_dir
 
         def prepare() -> None:
             print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(e), file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        # rl_core.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
+        # rl_core.infra.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
         _close_progress_bars()
         print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
         return getattr(e, "exit_code", 130)
@@ -298,7 +298,7 @@ def _terminate_as_interrupt() -> dict[int, Any]:
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def terminated(signum: int, frame: Any) -> None:
-        from rl_core.runs import StopRequested
+        from rl_core.infra.runs import StopRequested
 
         raise StopRequested(f"stopped by {signal.Signals(signum).name}", signum)
 

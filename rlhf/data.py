@@ -55,7 +55,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 FieldKind = Literal["text", "messages", "text_or_messages", "int", "float", "bool", "any"]
 Format = Literal["auto", "prompt_completion", "text", "messages"]
@@ -411,7 +411,7 @@ class DataStats:
 
 def encode_text(tokenizer: Any, text: str) -> list[int]:
     """Token ids of ``text`` with no special tokens added (the one encoding used for prompts, completions,
-    texts, and by :mod:`rlhf.generate`)."""
+    texts, and by :mod:`rlhf.commands.generate`)."""
     return list(tokenizer(text, add_special_tokens=False)["input_ids"])
 
 

@@ -6,7 +6,7 @@ periodic evaluation, atomic checkpoints, ``--resume``, a non-finite guard, the f
 ``summary.json``. There is no trainer class to subclass: a stage builds a :class:`Run` with
 :func:`start_run` and writes its own loop, top to bottom, calling the run's small methods.
 
-Usage (the whole SFT loop; :mod:`rlhf.sft` is the worked example)::
+Usage (the whole SFT loop; :mod:`rlhf.commands.sft` is the worked example)::
 
     run = start_run(cfg, stage="sft", resume=resume)                 # accelerator, seed, logger
     train_dl = run.dataloader(train_set, collate, shuffle=True)
@@ -47,7 +47,7 @@ Contracts:
   ``--resume`` takes the newest one that matches its manifest (a damaged one is reported in one line and
   passed over); ``restore`` loads it and cuts ``metrics.jsonl`` back to the rows written before it.
 - SIGINT/SIGTERM set a flag; at the next step boundary the run saves a checkpoint and raises
-  :class:`rl_core.runs.StopRequested` (the CLI exits 130/143). docs/reliability.md has the whole story.
+  :class:`rl_core.infra.runs.StopRequested` (the CLI exits 130/143). docs/reliability.md has the whole story.
 - Data order is a function of ``(seed, epoch)`` only (:class:`EpochSampler`), so a resumed run skips the
   consumed batches of the current epoch and then sees exactly the batches the uninterrupted run saw.
 """
@@ -67,8 +67,8 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, check_range, option
-from rl_core.runs import (
+from rl_core.infra.config import UserError, check, check_positive, check_range, option
+from rl_core.infra.runs import (
     MANIFEST_FILE,
     SUMMARY_FILE,
     MetricsLogger,

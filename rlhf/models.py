@@ -24,7 +24,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 PAD_TOKEN = "<pad>"
 PaddingSide = Literal["left", "right"]

@@ -14,7 +14,7 @@ Example (after ``rlhf reward --config configs/sentiment/reward.yaml``)::
     rm.score_texts(["to be honest , the soundtrack was wonderful ."])  # whole texts -> [1.77]
     rm.prefer("the movie was", "great .", "awful .")               # P(first preferred) -> 0.944
 
-Inputs are encoded exactly as in training (:func:`rlhf.preferences.encode_prompt_response`: prompt ids +
+Inputs are encoded exactly as in training (:func:`rlhf.commands.preferences.encode_prompt_response`: prompt ids +
 response ids + EOS, no other special tokens; message-list prompts go through the chat template), scored
 in length-sorted batches under ``torch.inference_mode`` with explicit position ids, so the result does not
 depend on the batch size, the padding side or the order of the inputs.
@@ -34,7 +34,7 @@ from typing import Any
 
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rlhf.sequence import position_ids_from_mask
 
 __all__ = ["RewardModel", "reward_scores", "score_sequences", "model_max_length"]
@@ -146,7 +146,7 @@ class RewardModel:
             raise TypeError("score() takes lists of prompts and responses; for one pair pass [prompt], [response]")
         if len(prompts) != len(responses):
             raise ValueError(f"{len(prompts)} prompts but {len(responses)} responses")
-        from rlhf.preferences import encode_prompt_response, fit_to_length
+        from rlhf.commands.preferences import encode_prompt_response, fit_to_length
 
         seqs = []
         for prompt, response in zip(prompts, responses):

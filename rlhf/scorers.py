@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 __all__ = ["Scorer", "is_function_ref", "load_function", "load_scorer", "call_scorer"]
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 

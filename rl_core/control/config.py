@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from rl_core.config import check, check_positive, check_range, option
+from rl_core.infra.config import check, check_positive, check_range, option
 
 Algo = Literal["reinforce", "reinforce_baseline", "a2c", "ppo", "ppo_kl"]
 

@@ -32,7 +32,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 
 
 # ------------------------------------------------------------------------------------- envs

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from rl_core.advantages import gae, reward_to_go
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rl_core.control.agents import ActorCritic, action_spec, observation_dim
 from rl_core.control.config import ControlConfig
 from rl_core.control.rollout import (
@@ -53,7 +53,7 @@ from rl_core.control.rollout import (
 )
 from rl_core.kl import kl_estimate, ppo_penalty_coef_update
 from rl_core.ppo import ppo_update
-from rl_core.runs import (
+from rl_core.infra.runs import (
     SUMMARY_FILE,
     MetricsLogger,
     StopRequested,

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from rl_core.config import check_positive, option
+from rl_core.infra.config import check_positive, option
 
 
 @dataclass

@@ -11,8 +11,8 @@ from hypothesis import given, settings, strategies as st
 
 from cli.config import build_config, coerce, load_yaml, resolve_config
 from cli.main import Command, build_parser, main
-from rl_core.config import ConfigError, UserError, check, option
-from rl_core.runs import prepare_output_dir
+from rl_core.infra.config import ConfigError, UserError, check, option
+from rl_core.infra.runs import prepare_output_dir
 
 
 @dataclasses.dataclass

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from cli.main import main
-from rl_core.runs import read_metrics
+from rl_core.infra.runs import read_metrics
 from tests.rlhf.test_dpo import _pairs, _write_jsonl
 
 

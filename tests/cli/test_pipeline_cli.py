@@ -57,7 +57,7 @@ def test_cli_pipeline_errors_are_one_line(tmp_path, capsys):
 @pytest.mark.parametrize("path", ["configs/sentiment/pipeline.yaml", "tests/configs/pipeline_tiny.yaml"])
 def test_pipeline_configs_resolve(path):
     from cli.config import resolve_config
-    from rlhf.pipeline import PipelineConfig
+    from rlhf.commands.pipeline import PipelineConfig
 
     cfg = resolve_config(PipelineConfig, str(REPO / path), argparse.Namespace())
     assert cfg.run_ppo and cfg.run_dpo

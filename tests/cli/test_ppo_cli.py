@@ -70,7 +70,7 @@ def test_cli_function_reward_with_value_head_critic(world, tmp_path):
 @pytest.mark.parametrize("name", ["ppo", "rloo", "grpo"])
 def test_shipped_sentiment_configs_resolve(name):
     from cli.config import resolve_config
-    from rlhf.ppo import PPOConfig
+    from rlhf.commands.ppo import PPOConfig
 
     cfg = resolve_config(PPOConfig, str(REPO / "configs" / "sentiment" / f"{name}.yaml"), argparse.Namespace())
     assert cfg.algo == name and cfg.gold_judge == "rlhf.tasks.sentiment:gold_judge"

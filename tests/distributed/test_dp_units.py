@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rlhf.engine import TrainConfig, resume_position, run_on_main, start_run
 
 

@@ -23,7 +23,7 @@ import pytest
 import yaml
 
 from cli.main import main
-from rl_core.runs import read_metrics
+from rl_core.infra.runs import read_metrics
 
 REPO = Path(__file__).resolve().parents[2]
 PIPELINE = REPO / "tests" / "distributed" / "pipeline_2proc.yaml"

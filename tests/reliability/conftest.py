@@ -68,7 +68,7 @@ def stage_argv(tiny_model_dir, sft_files, pairs_files, ppo_world):
 # Checkpoint directories (relative to the run dir) watched during a reference run, and child patches per stage.
 STAGE_WATCH = {s: ["checkpoints"] for s in ("sft", "reward", "dpo", "ppo", "control")}
 STAGE_WATCH["pipeline"] = [f"{s}/checkpoints" for s in ("base", "sft", "reward", "ppo", "dpo")]
-NO_REPORT = (("rlhf.report", "write_report", "tests.reliability.harness:stub_report"),)
+NO_REPORT = (("rlhf.commands.report", "write_report", "tests.reliability.harness:stub_report"),)
 STAGE_PATCHES = {"pipeline": NO_REPORT}
 
 

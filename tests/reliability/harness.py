@@ -36,9 +36,9 @@ PRELOAD = [
     "torch", "numpy", "yaml", "safetensors.torch", "transformers", "accelerate", "datasets", "tokenizers",
     "gymnasium", "transformers.models.llama.modeling_llama", "transformers.trainer_pt_utils",
     "transformers.optimization", "huggingface_hub",
-    "cli.main", "cli.config", "rl_core.runs", "rl_core.control.train", "rlhf.engine", "rlhf.data", "rlhf.models",
-    "rlhf.sequence", "rlhf.sft", "rlhf.reward", "rlhf.reward_model", "rlhf.preferences", "rlhf.dpo", "rlhf.ppo",
-    "rlhf.rollout", "rlhf.generate", "rlhf.evaluate", "rlhf.report", "rlhf.pipeline", "rlhf.tasks.sentiment",
+    "cli.main", "cli.config", "rl_core.infra.runs", "rl_core.control.train", "rlhf.engine", "rlhf.data", "rlhf.models",
+    "rlhf.sequence", "rlhf.commands.sft", "rlhf.commands.reward", "rlhf.reward_model", "rlhf.commands.preferences", "rlhf.commands.dpo", "rlhf.commands.ppo",
+    "rlhf.rollout", "rlhf.commands.generate", "rlhf.commands.evaluate", "rlhf.commands.report", "rlhf.commands.pipeline", "rlhf.tasks.sentiment",
     "rlhf.tasks.config", "tests.reliability.harness",
 ]
 CHILD_ENV = {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
@@ -296,7 +296,7 @@ def appearance_times(seen: list[tuple[float, Any]]) -> dict[Any, float]:
 
 
 def stub_report(root: Any) -> Path:
-    """Stands in for :func:`rlhf.report.write_report` in the pipeline kill tests (see :func:`_child`)."""
+    """Stands in for :func:`rlhf.commands.report.write_report` in the pipeline kill tests (see :func:`_child`)."""
     path = Path(root) / "report.md"
     path.write_text("# report (not drawn in this test)\n")
     return path

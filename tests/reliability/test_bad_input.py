@@ -23,7 +23,7 @@ import pytest
 
 import tests.rl_core.control.envs  # noqa: F401  (registers RlhfTest/MultiDiscrete-v0)
 from cli.main import main
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from tests.reliability import harness
 from tests.reliability.conftest import assert_same_run, compare_runs, write_jsonl
 
@@ -307,12 +307,12 @@ def _enospc(*args, **kwargs):
 
 
 def test_disk_full_writing_the_config_leaves_the_run_untouched(finished_sft, monkeypatch, capsys):
-    import rl_core.runs
+    import rl_core.infra.runs
 
     argv, run, _ = finished_sft
     before = snapshot(run)
     capsys.readouterr()
-    monkeypatch.setattr(rl_core.runs.os, "fsync", _enospc)  # the temporary file's flush fails
+    monkeypatch.setattr(rl_core.infra.runs.os, "fsync", _enospc)  # the temporary file's flush fails
     one_line_error(main([*argv, "--resume"]), capsys, "could not write", "config.yaml", "No space left on device")
     monkeypatch.undo()
     assert snapshot(run) == before
@@ -393,15 +393,15 @@ def test_disk_full_during_a_control_checkpoint(stage_argv, references, tmp_path,
 
 
 def test_disk_full_appending_a_metrics_row(sft_argv, tmp_path, monkeypatch, capsys):
-    import rl_core.runs
+    import rl_core.infra.runs
 
-    real_log = rl_core.runs.MetricsLogger.log
+    real_log = rl_core.infra.runs.MetricsLogger.log
 
     def full(self, metrics, step):
         if step == 2:
             raise OSError(errno.ENOSPC, "No space left on device", str(self.path))
         return real_log(self, metrics, step)
 
-    monkeypatch.setattr(rl_core.runs.MetricsLogger, "log", full)
+    monkeypatch.setattr(rl_core.infra.runs.MetricsLogger, "log", full)
     one_line_error(main([*sft_argv, "--output_dir", str(tmp_path / "run")]), capsys, "could not write",
                    "metrics.jsonl", "No space left on device")

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from rl_core.runs import manifest_problem
+from rl_core.infra.runs import manifest_problem
 from tests.reliability import harness
 from tests.reliability.conftest import assert_same_run, compare_runs
 

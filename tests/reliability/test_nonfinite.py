@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from cli.main import main
-from rl_core.runs import read_metrics
+from rl_core.infra.runs import read_metrics
 from tests.reliability import harness
 
 
@@ -55,9 +55,9 @@ def _error_line(capsys) -> str:
 
 # which function to poison per stage, and the training call of step 2 (one call per step; ppo: 2 epochs x 1)
 TARGETS = {
-    "sft": ("rlhf.sft", "lm_loss", {2}),
-    "reward": ("rlhf.reward", "reward_loss", {2}),
-    "dpo": ("rlhf.dpo", "dpo_batch_loss", {2}),
+    "sft": ("rlhf.commands.sft", "lm_loss", {2}),
+    "reward": ("rlhf.commands.reward", "reward_loss", {2}),
+    "dpo": ("rlhf.commands.dpo", "dpo_batch_loss", {2}),
     "ppo": ("rl_core.ppo", "ppo_clip_loss", {3}),
 }
 

@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cli.config import build_config, load_yaml, resolve_config
 from cli.main import COMMANDS, _import, build_parser, error_line
-from rl_core.config import ConfigError, UserError
+from rl_core.infra.config import ConfigError, UserError
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 WORDS = ["the", "movie", "was", "great", "bad", ".", "i", "loved", "plot", "acting", "not", "zzz", ""]
@@ -108,7 +108,7 @@ def test_lm_loader_gives_examples_or_a_data_error(tok, lines, skip, max_length, 
 @given(lines=lines_of(good_pair), skip=st.booleans(), max_length=st.integers(2, 32),
        truncation=st.sampled_from(["error", "drop", "truncate"]))
 def test_preference_loader_gives_pairs_or_a_data_error(tok, lines, skip, max_length, truncation):
-    from rlhf.preferences import build_preference_dataset
+    from rlhf.commands.preferences import build_preference_dataset
 
     path = _write(lines)
     try:
@@ -127,7 +127,7 @@ def test_preference_loader_gives_pairs_or_a_data_error(tok, lines, skip, max_len
 @settings(max_examples=100, **SETTINGS)
 @given(lines=lines_of(st.fixed_dictionaries({"prompt": words})), skip=st.booleans())
 def test_prompt_loader_gives_prompts_or_a_data_error(tok, lines, skip):
-    from rlhf.ppo import load_prompts
+    from rlhf.commands.ppo import load_prompts
 
     path = _write(lines)
     try:
@@ -206,7 +206,7 @@ def test_real_stage_configs_build_or_raise_config_error(data, name):
 @settings(max_examples=150, **SETTINGS)
 @given(data=st.data())
 def test_pipeline_sections_build_or_raise_config_error(data):
-    from rlhf.pipeline import SECTION, PipelineConfig
+    from rlhf.commands.pipeline import SECTION, PipelineConfig
 
     sections = sorted(set(SECTION.values()))
     mapping = {}

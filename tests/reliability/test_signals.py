@@ -16,7 +16,7 @@ import signal
 import pytest
 
 from cli.main import main
-from rl_core.runs import manifest_problem
+from rl_core.infra.runs import manifest_problem
 from tests.reliability import harness
 from tests.reliability.conftest import STAGE_PATCHES, assert_same_run, compare_runs
 
@@ -87,12 +87,12 @@ def _signal_inside(monkeypatch, module, attr, at_call: int, signals: int = 1, si
 
 def test_sigterm_in_step_3_checkpoints_step_3_and_restores_handlers(stage_argv, references, tmp_path, monkeypatch,
                                                                    capsys):
-    import rlhf.sft
+    import rlhf.commands.sft
 
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     run = tmp_path / "run"
     argv = [*stage_argv["sft"], "--output_dir", str(run)]
-    _signal_inside(monkeypatch, rlhf.sft, "lm_loss", at_call=3)  # one micro-batch per step: call 3 = step 3
+    _signal_inside(monkeypatch, rlhf.commands.sft, "lm_loss", at_call=3)  # one micro-batch per step: call 3 = step 3
     assert main(argv) == 143
     err = capsys.readouterr().err.strip().splitlines()
     assert any("SIGTERM received: saving a checkpoint at the end of this step" in ln for ln in err)
@@ -107,11 +107,11 @@ def test_sigterm_in_step_3_checkpoints_step_3_and_restores_handlers(stage_argv, 
 
 def test_second_signal_stops_at_once_and_the_last_checkpoint_resumes(stage_argv, references, tmp_path, monkeypatch,
                                                                       capsys):
-    import rlhf.sft
+    import rlhf.commands.sft
 
     run = tmp_path / "run"
     argv = [*stage_argv["sft"], "--output_dir", str(run)]
-    _signal_inside(monkeypatch, rlhf.sft, "lm_loss", at_call=4, signals=2)
+    _signal_inside(monkeypatch, rlhf.commands.sft, "lm_loss", at_call=4, signals=2)
     assert main(argv) == 143
     err = capsys.readouterr().err.strip().splitlines()
     assert "stopped by a second SIGTERM" in err[-1]

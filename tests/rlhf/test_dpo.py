@@ -1,4 +1,4 @@
-"""rlhf.dpo: parity with TRL's DPOTrainer, padding-side independence, precompute == live reference, and a
+"""rlhf.commands.dpo: parity with TRL's DPOTrainer, padding-side independence, precompute == live reference, and a
 smoke run (finite loss, ln 2 at the start, parameters changed, checkpoints and model dirs, reload, resume)."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_core.runs import read_metrics
-from rlhf.dpo import DPOCollator, DPOConfig, dpo_batch_loss, pair_logps, train_dpo
-from rlhf.preferences import PreferenceCollator, build_preference_dataset
+from rl_core.infra.runs import read_metrics
+from rlhf.commands.dpo import DPOCollator, DPOConfig, dpo_batch_loss, pair_logps, train_dpo
+from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
 
 TRL_METRICS = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
                "logps/rejected")
@@ -120,7 +120,7 @@ def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n)
     beta = 0.5
     trainer = _trl_trainer(trl_policy, trl_ref, tok, rows, theirs, beta, eps, tmp_path / "trl")
 
-    # the same token ids: TRL's tokenisation of the text pairs equals rlhf.preferences'
+    # the same token ids: TRL's tokenisation of the text pairs equals rlhf.commands.preferences'
     examples, _ = build_preference_dataset(str(data), tok, max_length=64)
     for ex, trl_ex in zip(examples, trainer.train_dataset):
         for k in ("prompt_ids", "chosen_ids", "rejected_ids"):
@@ -150,7 +150,7 @@ def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n)
 
 def test_trl_parity_precomputed_reference(tiny, tmp_path):
     """TRL's precompute_ref_log_probs path and ours agree on the stored reference log-probs."""
-    from rlhf.dpo import reference_logps
+    from rlhf.commands.dpo import reference_logps
 
     rows = _pairs(5, seed=6)
     data = _write_jsonl(tmp_path / "pairs.jsonl", rows)
@@ -296,7 +296,7 @@ def test_live_reference_matches_precomputed(tiny, tmp_path, capsys, loss_type, e
 
 
 def test_config_checks():
-    from rl_core.config import ConfigError
+    from rl_core.infra.config import ConfigError
 
     with pytest.raises(ConfigError, match="label_smoothing"):
         DPOConfig(loss_type="sigmoid", label_smoothing=0.1)

@@ -9,8 +9,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from rl_core.config import ConfigError
-from rl_core.runs import read_metrics
+from rl_core.infra.config import ConfigError
+from rl_core.infra.runs import read_metrics
 from rlhf.engine import EpochSampler, NonFiniteError, TrainConfig, latest_checkpoint, start_run
 
 

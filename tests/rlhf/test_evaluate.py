@@ -1,4 +1,4 @@
-"""rlhf.evaluate: the metrics, the sequence-KL estimate against an exact enumeration, and the command's outputs."""
+"""rlhf.commands.evaluate: the metrics, the sequence-KL estimate against an exact enumeration, and the command's outputs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from rlhf.evaluate import (
+from rlhf.commands.evaluate import (
     EvaluateConfig,
     distinct_n,
     mean_stderr,
@@ -191,7 +191,7 @@ def test_run_evaluate_is_seeded_and_resume_reuses_results(tmp_path, model_dirs):
 
 
 def test_evaluate_config_errors():
-    from rl_core.config import ConfigError, UserError
+    from rl_core.infra.config import ConfigError, UserError
 
     with pytest.raises(ConfigError, match="names"):
         EvaluateConfig(models=["a", "b"], names=["x"])

@@ -1,4 +1,4 @@
-"""rlhf.generate: seeded batched sampling equals plain transformers' generate; the command writes JSON lines."""
+"""rlhf.commands.generate: seeded batched sampling equals plain transformers' generate; the command writes JSON lines."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
-from rl_core.config import UserError
-from rlhf.generate import GenerateConfig, generate_samples, run_generate, sample_completions
+from rl_core.infra.config import UserError
+from rlhf.commands.generate import GenerateConfig, generate_samples, run_generate, sample_completions
 
 PROMPTS = ["the movie was", "i thought the acting was", "honestly , the plot", "i"]
 

@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rlhf.models import (build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer, resolve_model_source,
                          save_model)
 

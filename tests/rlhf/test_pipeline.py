@@ -1,4 +1,4 @@
-"""rlhf.pipeline on the tiny config: the whole chain end to end, skipping, re-running downstream, resuming.
+"""rlhf.commands.pipeline on the tiny config: the whole chain end to end, skipping, re-running downstream, resuming.
 
 One tiny run is built once per module; each test copies it and works on the copy. Paths are relative
 (``run``) and each test runs in its own working directory, so a copy's saved stage configs equal the original's.
@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from cli.config import build_config, load_yaml
-from rl_core.config import ConfigError
-from rlhf.pipeline import STAGES, PipelineConfig, run_pipeline, stage_config
+from rl_core.infra.config import ConfigError
+from rlhf.commands.pipeline import STAGES, PipelineConfig, run_pipeline, stage_config
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "pipeline_tiny.yaml"
 RUN = "run"

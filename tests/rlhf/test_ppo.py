@@ -100,7 +100,7 @@ def runs(world, tmp_path_factory):
     import rl_core.kl
     import rl_core.ppo
     import rlhf.rollout
-    from rlhf.ppo import PPOConfig, train_ppo
+    from rlhf.commands.ppo import PPOConfig, train_ppo
 
     out: dict[str, dict[str, Any]] = {}
     root = tmp_path_factory.mktemp("ppo_runs")
@@ -227,7 +227,7 @@ def test_smoke_finite_params_changed_checkpoint_written(runs, world, name):
 
 # ----------------------------------------------------------------------------- resume
 def test_resume_equals_uninterrupted_run(world, tmp_path):
-    from rlhf.ppo import PPOConfig, train_ppo
+    from rlhf.commands.ppo import PPOConfig, train_ppo
 
     kw = dict(max_steps=3, save_every=1, keep_checkpoints=5, eval_every=0, test_prompts=None)
     full = tmp_path / "full"

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from rlhf.data import DataError
-from rlhf.preferences import (
+from rlhf.commands.preferences import (
     PreferenceCollator,
     PreferencesConfig,
     annotator_probability,
@@ -246,7 +246,7 @@ def test_label_pairs_pairing_and_skips():
 
 
 def test_config_validation():
-    from rl_core.config import ConfigError
+    from rl_core.infra.config import ConfigError
 
     with pytest.raises(ConfigError, match="completions_per_prompt"):
         PreferencesConfig(completions_per_prompt=1)
@@ -295,7 +295,7 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
 
 
 def test_length_grouped_sampler_is_a_seeded_permutation_with_less_padding():
-    from rlhf.preferences import length_grouped_sampler
+    from rlhf.commands.preferences import length_grouped_sampler
 
     rng = random.Random(0)
     lengths = [rng.randint(3, 45) for _ in range(1000)]

@@ -1,4 +1,4 @@
-"""rlhf.report: report.md and its figures from a run directory's files alone (a synthetic run, no training)."""
+"""rlhf.commands.report: report.md and its figures from a run directory's files alone (a synthetic run, no training)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from rlhf.report import ReportConfig, frontier_points, run_report, samples_table, split_name, write_report
+from rlhf.commands.report import ReportConfig, frontier_points, run_report, samples_table, split_name, write_report
 
 
 def _entry(name, gold, kl, reward=0.0, samples=None):
@@ -94,7 +94,7 @@ def test_samples_table_escapes_pipes():
 
 
 def test_report_needs_a_run_dir(tmp_path):
-    from rl_core.config import UserError
+    from rl_core.infra.config import UserError
 
     with pytest.raises(UserError, match="give the run directory"):
         run_report(ReportConfig())

@@ -9,7 +9,7 @@ import torch
 from safetensors.torch import load_file
 
 from rlhf.models import build_tiny_lm, load_reward_model, save_model
-from rlhf.reward import RewardConfig, pair_rewards, pearson, reward_loss, train_reward
+from rlhf.commands.reward import RewardConfig, pair_rewards, pearson, reward_loss, train_reward
 from rlhf.tasks.sentiment import build_tokenizer, gold_score, sample_review
 
 TINY = dict(hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64)
@@ -92,7 +92,7 @@ def test_smoke_run_trains_saves_and_reloads_identically(setup):
 
     plain = AutoModelForSequenceClassification.from_pretrained(str(out)).eval()
     init.load_state_dict(final, strict=False)
-    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
 
     examples, _ = build_preference_dataset(root / "test.jsonl", tok)
     batch = PreferenceCollator(tok.pad_token_id)(examples[:8])
@@ -104,7 +104,7 @@ def test_smoke_run_trains_saves_and_reloads_identically(setup):
 
 def test_one_forward_per_micro_batch_and_margin_column(setup):
     root, tok = setup
-    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
 
     model = load_reward_model(str(root / "lm"), tok)
     calls = []
@@ -145,7 +145,7 @@ def test_pearson_and_config_checks():
     x, y = [1.0, 2.0, 3.0, -1.0], [2.0, 4.0, 6.5, 0.3]
     assert pearson(x, y) == pytest.approx(float(np.corrcoef(x, y)[0, 1]), rel=1e-12)
     assert pearson([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) == 0.0
-    from rl_core.config import ConfigError
+    from rl_core.infra.config import ConfigError
 
     with pytest.raises(ConfigError, match="center_coef"):
         RewardConfig(center_coef=-1.0)

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rlhf.data import pad_sequences
 from rlhf.models import build_tiny_lm, load_reward_model, save_model
 from rlhf.reward_model import RewardModel, reward_scores

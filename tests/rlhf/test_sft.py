@@ -8,9 +8,9 @@ import shutil
 import pytest
 import torch
 
-from rl_core.config import ConfigError
-from rl_core.runs import read_metrics
-from rlhf.sft import PretrainConfig, SFTConfig, train_pretrain, train_sft
+from rl_core.infra.config import ConfigError
+from rl_core.infra.runs import read_metrics
+from rlhf.commands.sft import PretrainConfig, SFTConfig, train_pretrain, train_sft
 
 from ..conftest import TINY_LM
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from rl_core.config import UserError
+from rl_core.infra.config import UserError
 from rl_core.control.agents import ActorCritic, action_spec, observation_dim
 
 

@@ -195,7 +195,7 @@ def test_reward_scaling_uses_the_discounted_return_and_resets_it():
 
 
 def test_unknown_env_and_unsupported_spaces_are_user_errors():
-    from rl_core.config import UserError
+    from rl_core.infra.config import UserError
 
     with pytest.raises(UserError, match="cannot make environment 'NoSuchEnv-v9'"):
         make_vec_env("NoSuchEnv-v9", 1)

@@ -11,11 +11,11 @@ import torch
 
 import tests.rl_core.control.envs  # noqa: F401  (registers the test envs)
 from rl_core.advantages import gae
-from rl_core.config import ConfigError, UserError
+from rl_core.infra.config import ConfigError, UserError
 from rl_core.control import train as train_mod
 from rl_core.control.config import ControlConfig
 from rl_core.control.train import returns_and_advantages, train_control
-from rl_core.runs import read_metrics
+from rl_core.infra.runs import read_metrics
 
 
 def tiny(tmp_path, name="run", **kw) -> ControlConfig:

@@ -21,7 +21,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option
 from rlhf.engine import TOKENS_KEY, TrainConfig
 
 Format = Literal["auto", "prompt_completion", "text", "messages"]

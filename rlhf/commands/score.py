@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from rl_core.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option
 
 
 @dataclass
@@ -66,7 +66,7 @@ def _check_prompt(row: dict[str, Any]) -> tuple[str, str] | None:
 
 def run_score(cfg: ScoreConfig) -> list[float]:
     """Score ``--prompt/--response`` (printed) or the rows of ``--input`` (JSON lines); returns the scores."""
-    from rl_core.runs import atomic_write_text
+    from rl_core.infra.runs import atomic_write_text
     from rlhf.reward_model import RewardModel
 
     # 1. what to score: exactly one of a prompt/response pair and an input file

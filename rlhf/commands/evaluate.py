@@ -42,8 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rl_core.config import UserError, check, check_positive, option
-from rl_core.runs import write_json
+from rl_core.infra.config import UserError, check, check_positive, option
+from rl_core.infra.runs import write_json
 
 EVAL_FILE = "eval.json"
 TABLE_FILE = "eval.md"
@@ -393,7 +393,7 @@ def run_evaluate(cfg: EvaluateConfig, resume: bool = False) -> dict[str, Any]:
                     cached[name] = saved["result"]
 
     def save_one(result: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-        from rl_core.runs import atomic_write_text
+        from rl_core.infra.runs import atomic_write_text
 
         atomic_write_text(out / "samples" / f"{_safe(result['name'])}.jsonl",
                           "".join(json.dumps(r) + "\n" for r in rows))
@@ -411,7 +411,7 @@ def run_evaluate(cfg: EvaluateConfig, resume: bool = False) -> dict[str, Any]:
     report = {"settings": settings, "reference": cfg.reference_dir, "num_prompts": len(prompts),
               "exact_kl": cfg.exact_kl, "models": results, "runtime_s": round(time.perf_counter() - t0, 2)}
     write_json(out / EVAL_FILE, report)
-    from rl_core.runs import atomic_write_text
+    from rl_core.infra.runs import atomic_write_text
 
     atomic_write_text(out / TABLE_FILE, table)
     print(table, flush=True)

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option
 
 
 @dataclass
@@ -108,7 +108,7 @@ def sample_completions(model: Any, tokenizer: Any, prompts: Sequence[str], *, ma
 
 def run_generate(cfg: GenerateConfig) -> list[Sample]:
     """Load the model, read the prompts, sample, and write JSON lines to stdout or ``output_file``."""
-    from rl_core.runs import atomic_write_text
+    from rl_core.infra.runs import atomic_write_text
     from rlhf.models import load_causal_lm, load_tokenizer
 
     # 1. prompts: exactly one of --prompt and --prompts_file

@@ -49,14 +49,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rl_core.config import ConfigError, check, option, to_dict
-from rl_core.runs import CONFIG_FILE, config_diff, load_config_dict, prepare_output_dir, write_json
-from rlhf.dpo import DPOConfig
-from rlhf.evaluate import EvaluateConfig
-from rlhf.ppo import PPOConfig
-from rlhf.preferences import PreferencesConfig
-from rlhf.reward import RewardConfig
-from rlhf.sft import PretrainConfig, SFTConfig
+from rl_core.infra.config import ConfigError, check, option, to_dict
+from rl_core.infra.runs import CONFIG_FILE, config_diff, load_config_dict, prepare_output_dir, write_json
+from rlhf.commands.dpo import DPOConfig
+from rlhf.commands.evaluate import EvaluateConfig
+from rlhf.commands.ppo import PPOConfig
+from rlhf.commands.preferences import PreferencesConfig
+from rlhf.commands.reward import RewardConfig
+from rlhf.commands.sft import PretrainConfig, SFTConfig
 from rlhf.tasks.config import TaskConfig
 
 MARKER = "pipeline_stage.json"
@@ -77,15 +77,15 @@ class Stage:
 
 STAGES = (
     Stage("task", "rlhf.tasks.config:write_task_files", (), "task.json"),
-    Stage("base", "rlhf.sft:train_pretrain", ("task",), "summary.json"),
-    Stage("sft", "rlhf.sft:train_sft", ("task", "base"), "summary.json"),
-    Stage("prefs", "rlhf.preferences:make_preferences", ("task", "sft"), "stats.json"),
-    Stage("reward", "rlhf.reward:train_reward", ("prefs", "sft"), "summary.json"),
-    Stage("ppo", "rlhf.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
-    Stage("dpo", "rlhf.dpo:train_dpo", ("sft", "prefs"), "summary.json"),
-    Stage("rloo", "rlhf.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
-    Stage("grpo", "rlhf.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
-    Stage("eval", "rlhf.evaluate:run_evaluate", ("task", "sft", "reward", *POLICIES), "eval.json"),
+    Stage("base", "rlhf.commands.sft:train_pretrain", ("task",), "summary.json"),
+    Stage("sft", "rlhf.commands.sft:train_sft", ("task", "base"), "summary.json"),
+    Stage("prefs", "rlhf.commands.preferences:make_preferences", ("task", "sft"), "stats.json"),
+    Stage("reward", "rlhf.commands.reward:train_reward", ("prefs", "sft"), "summary.json"),
+    Stage("ppo", "rlhf.commands.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
+    Stage("dpo", "rlhf.commands.dpo:train_dpo", ("sft", "prefs"), "summary.json"),
+    Stage("rloo", "rlhf.commands.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
+    Stage("grpo", "rlhf.commands.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
+    Stage("eval", "rlhf.commands.evaluate:run_evaluate", ("task", "sft", "reward", *POLICIES), "eval.json"),
 )
 # The config section of each stage (a stage directory name is not always its section's name).
 SECTION = {"task": "task", "base": "pretrain", "sft": "sft", "prefs": "preferences", "reward": "reward",
@@ -264,7 +264,7 @@ def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
     the other stages and the report, and the others wait for it (:func:`rlhf.engine.run_on_main`).
     """
     from rlhf.engine import run_on_main
-    from rlhf.report import write_report
+    from rlhf.commands.report import write_report
 
     root = Path(cfg.output_dir)
     root.mkdir(parents=True, exist_ok=True)

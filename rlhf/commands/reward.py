@@ -8,7 +8,7 @@ saved as such, so plain transformers and TRL load the result. The loss
     -log sigmoid(r(x, y_chosen) - r(x, y_rejected) - margin) + center_coef * (r_chosen + r_rejected)^2
 
 Each micro-batch is ONE forward pass over ``[chosen; rejected]`` stacked to ``[2B, T]``
-(:func:`rlhf.preferences.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
+(:func:`rlhf.commands.preferences.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
 ``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
 held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option
 from rlhf.engine import TOKENS_KEY, TrainConfig
 
 Truncation = Literal["error", "drop", "truncate"]
@@ -77,7 +77,7 @@ class RewardConfig(TrainConfig):
 # ----------------------------------------------------------------------------- loss and evaluation
 def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward over the stacked ``[2B, T]``."""
-    from rlhf.preferences import concat_pairs
+    from rlhf.commands.preferences import concat_pairs
     from rlhf.reward_model import reward_scores
 
     both = concat_pairs(batch)
@@ -150,7 +150,7 @@ def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: b
                    ) -> tuple[list[list[int]], list[float]]:
     """Encoded ``prompt + response`` sequences and gold scores of ``{prompt, response, score}`` rows."""
     from rlhf.data import load_rows
-    from rlhf.preferences import encode_prompt_response, fit_to_length
+    from rlhf.commands.preferences import encode_prompt_response, fit_to_length
 
     rows = load_rows(source, fields={"prompt": "text_or_messages", "response": "any", "score": "float"},
                      skip_invalid=skip_invalid)
@@ -185,7 +185,7 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     from rlhf.data import DataError
     from rlhf.engine import start_run
     from rlhf.models import count_parameters, load_reward_model, load_tokenizer
-    from rlhf.preferences import (
+    from rlhf.commands.preferences import (
         PreferenceCollator,
         build_preference_dataset,
         load_preference_rows,

@@ -12,7 +12,7 @@ ends the run inside the first epoch, the prefix of the epoch-0 order it consumes
 with the examples, and the reference model is freed, so a step costs one forward and backward of the policy.
 ``precompute_ref: false`` keeps the reference model in memory and runs it on every batch instead (the same
 numbers, up to float noise). Either way chosen and rejected go through ONE concatenated ``[2B, T]`` forward per
-batch (:func:`rlhf.preferences.concat_pairs`).
+batch (:func:`rlhf.commands.preferences.concat_pairs`).
 
 Batches. ``group_by_length: true`` (default) draws batches of pairs of similar length (transformers'
 ``get_length_grouped_indices``, seeded by ``(seed, epoch)``), which removes most padding; ``false`` is the
@@ -45,9 +45,9 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option
 from rlhf.engine import TOKENS_KEY, TrainConfig
-from rlhf.preferences import pair_length
+from rlhf.commands.preferences import pair_length
 
 LossType = Literal["sigmoid", "ipo", "cdpo", "hinge"]
 Truncation = Literal["error", "drop", "truncate"]
@@ -110,8 +110,8 @@ class DPOConfig(TrainConfig):
 def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Summed response log-probs of both sides of each pair with ONE forward: ``chosen_logps``,
     ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
-    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.preferences.PreferenceCollator` batch."""
-    from rlhf.preferences import concat_pairs
+    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.commands.preferences.PreferenceCollator` batch."""
+    from rlhf.commands.preferences import concat_pairs
     from rlhf.sequence import summed_logprobs
 
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
@@ -175,7 +175,7 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
 
 @dataclass
 class DPOCollator:
-    """:class:`rlhf.preferences.PreferenceCollator` plus the stored reference log-probs ``ref_chosen_logps``,
+    """:class:`rlhf.commands.preferences.PreferenceCollator` plus the stored reference log-probs ``ref_chosen_logps``,
     ``ref_rejected_logps`` ``[B]`` when the examples carry them (``precompute_ref``)."""
 
     pairs: Any  # a PreferenceCollator
@@ -205,7 +205,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     from rl_core.preference import dpo_loss
     from rlhf.engine import start_run
     from rlhf.models import count_parameters, load_causal_lm, load_tokenizer, save_model_atomic
-    from rlhf.preferences import PreferenceCollator, build_preference_dataset
+    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
 
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
     run = start_run(cfg, stage="dpo", resume=resume)

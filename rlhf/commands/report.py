@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rl_core.config import UserError, check, option
-from rl_core.runs import SUMMARY_FILE, atomic_write_text, read_metrics
+from rl_core.infra.config import UserError, check, option
+from rl_core.infra.runs import SUMMARY_FILE, atomic_write_text, read_metrics
 
 REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
@@ -322,7 +322,7 @@ def stages_table(pipeline: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- the command
 def write_report(run_dir: str | Path, *, num_samples: int = 6) -> Path:
     """Draw every figure and write report.md for ``run_dir``; returns the report's path."""
-    from rlhf.evaluate import COLUMNS, metrics_table
+    from rlhf.commands.evaluate import COLUMNS, metrics_table
 
     root = Path(run_dir)
     if not root.is_dir():

@@ -72,7 +72,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import UserError, check, check_positive, check_range, option
+from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rlhf.engine import TrainConfig
 
 Algo = Literal["ppo", "rloo", "grpo", "reinforce"]
@@ -515,10 +515,10 @@ def evaluate_policy(policy: torch.nn.Module, ref: torch.nn.Module, tokenizer: An
     prompts of the summed per-token log-ratio log pi - log ref of the sampled response, both at the sampling
     ``temperature``: a k1 estimate of the sequence KL(pi || ref) in nats), ``eval/grammatical`` (with
     ``grammar``), ``eval/response_length`` and ``eval/eos_fraction``. Writes the prompts, responses and scores
-    to ``out_file`` when given. Sampling and KL are :mod:`rlhf.evaluate`'s (:func:`~rlhf.evaluate.sample_responses`,
-    :func:`~rlhf.evaluate.sequence_kl` with the sampler's own log-probs for pi).
+    to ``out_file`` when given. Sampling and KL are :mod:`rlhf.commands.evaluate`'s (:func:`~rlhf.commands.evaluate.sample_responses`,
+    :func:`~rlhf.commands.evaluate.sequence_kl` with the sampler's own log-probs for pi).
     """
-    from rlhf.evaluate import sample_responses, sequence_kl
+    from rlhf.commands.evaluate import sample_responses, sequence_kl
     from rlhf.scorers import call_scorer
 
     samples = sample_responses(policy, tokenizer, prompts, max_new_tokens=cfg.max_new_tokens,
@@ -538,7 +538,7 @@ def evaluate_policy(policy: torch.nn.Module, ref: torch.nn.Module, tokenizer: An
     if grammar is not None:
         metrics["eval/grammatical"] = float(grammar(prompts, responses))
     if out_file is not None:
-        from rl_core.runs import atomic_write_text
+        from rl_core.infra.runs import atomic_write_text
 
         rows = [{"prompt": p, "response": y, "score": s, "kl": kl, **({"gold": g} if golds else {})}
                 for p, y, s, kl, g in zip(prompts, responses, scores, kls, golds or [None] * len(prompts))]

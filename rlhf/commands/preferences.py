@@ -55,7 +55,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.config import check, check_positive, option
+from rl_core.infra.config import check, check_positive, option
 from rlhf.data import (
     DataError,
     FieldKind,
@@ -451,7 +451,7 @@ def _split_seed(seed: int, split: str) -> int:
 def _write_jsonl(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     import json
 
-    from rl_core.runs import atomic_write_text
+    from rl_core.infra.runs import atomic_write_text
 
     atomic_write_text(path, "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
 
@@ -464,9 +464,9 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
     """
     import json
 
-    from rl_core.runs import write_json
+    from rl_core.infra.runs import write_json
     from rlhf.data import load_rows
-    from rlhf.generate import sample_completions
+    from rlhf.commands.generate import sample_completions
     from rlhf.models import load_causal_lm, load_tokenizer
     from rlhf.scorers import call_scorer, load_function
 
