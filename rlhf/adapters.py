@@ -1,0 +1,194 @@
+"""LoRA adapters through ``peft``: the config section, wrapping, the adapter-disabled reference, loading, merging.
+
+LoRA (Hu et al. 2022, eq. 3) trains a low-rank update ``W + (alpha / r) * B A`` of each targeted linear layer
+and freezes ``W``, so a policy's trainable state is a few MB and -- the point for RLHF -- the frozen reference
+model IS the base: the same module with the adapter switched off (``with model.disable_adapter():``), not a
+second copy of the weights (TRL does the same in its DPO/PPO/GRPO trainers).
+
+- :class:`PeftConfig`: the ``peft`` section every training stage carries (``--peft.enabled true --peft.r 16``).
+- :func:`wrap`: a model -> a ``peft.PeftModel`` (``task_type`` ``CAUSAL_LM``, or ``SEQ_CLS`` for reward models
+  and critics, whose new ``score`` head is trained in full and saved with the adapter).
+- :func:`adapter_disabled`: the reference forward (a no-op context for a model without an adapter).
+- :func:`is_adapter_dir`, :func:`adapter_base`: an adapter directory is recognised by ``adapter_config.json``;
+  its base is ``base_model_name_or_path`` (saved as an absolute path).
+- :func:`load_causal_lm_any`, :func:`load_reward_model_any`: a plain model directory or an adapter directory in,
+  the model out (the adapter applied to its base, trainable or not).
+- :func:`merge_to_dir`: an adapter directory -> a plain merged Hugging Face directory (``rlhf merge``).
+- :func:`parameter_report`: trainable / total parameters and the weights' memory, printed at each stage's start.
+
+Adapters are saved in PEFT's own format (``adapter_config.json``, ``adapter_model.safetensors``) beside the
+tokenizer; when the tokenizer grew (a pad token was added) PEFT also saves the resized embedding rows, so the
+directory reloads to exactly the trained model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from rl_core.infra.config import UserError, check, check_positive, option
+from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer
+
+ADAPTER_CONFIG = "adapter_config.json"
+TaskType = Literal["CAUSAL_LM", "SEQ_CLS"]
+
+
+@dataclass
+class PeftConfig:
+    """``peft``: train a LoRA adapter instead of every weight (Hu et al. 2022)."""
+
+    enabled: bool = option(False, "train a LoRA adapter (peft) instead of every weight")
+    r: int = option(16, "LoRA rank")
+    alpha: float = option(32.0, "LoRA alpha: the update is scaled by alpha / r")
+    dropout: float = option(0.0, "dropout on the LoRA input (0 keeps --resume bit-exact and policy == reference "
+                            "at step 0)")
+    target_modules: list[str] = option(["all-linear"], "module names (or suffixes) to adapt; all-linear = every "
+                                       "linear layer but the output head")
+    modules_to_save: list[str] = option([], "modules trained in full and saved with the adapter (reward models "
+                                        "and critics add their score head themselves)")
+    bias: Literal["none", "all", "lora_only"] = option("none", "which biases are trained")
+
+    def __post_init__(self) -> None:
+        check_positive(self, "r", "alpha")
+        check(0.0 <= self.dropout < 1.0, f"peft.dropout must be in [0, 1), got {self.dropout!r}")
+        check(bool(self.target_modules), "peft.target_modules must name at least one module (or all-linear)")
+
+    def lora_config(self, task_type: TaskType = "CAUSAL_LM") -> Any:
+        """The ``peft.LoraConfig`` of this section."""
+        from peft import LoraConfig
+
+        targets: Any = "all-linear" if list(self.target_modules) == ["all-linear"] else list(self.target_modules)
+        return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout, target_modules=targets,
+                          modules_to_save=list(self.modules_to_save) or None, bias=self.bias, task_type=task_type)
+
+
+# ----------------------------------------------------------------------------- wrapping
+def is_peft_model(model: Any) -> bool:
+    from peft import PeftModel
+
+    return isinstance(model, PeftModel)
+
+
+def wrap(model: Any, cfg: PeftConfig, task_type: TaskType = "CAUSAL_LM") -> Any:
+    """``model`` with a fresh LoRA adapter (``peft.get_peft_model``); only the adapter (and, for ``SEQ_CLS``,
+    the score head) is trainable. A model that already carries an adapter (an adapter directory loaded
+    trainable) is returned as it is: training continues that adapter."""
+    from peft import get_peft_model
+
+    if is_peft_model(model):
+        return model
+    try:
+        return get_peft_model(model, cfg.lora_config(task_type))
+    except ValueError as e:  # e.g. target_modules that match nothing in this architecture
+        raise UserError(f"peft: {str(e).splitlines()[0]}") from None
+
+
+@contextlib.contextmanager
+def adapter_disabled(model: Any) -> Iterator[None]:
+    """The base model's forward: ``model.disable_adapter()`` for a PEFT model, nothing otherwise.
+
+    This is how the reference of DPO and PPO (and PPO's frozen starting point) costs no second copy."""
+    if is_peft_model(model):
+        with model.disable_adapter():
+            yield
+    else:
+        yield
+
+
+# ----------------------------------------------------------------------------- adapter directories
+def is_adapter_dir(path: str | Path) -> bool:
+    """True for a PEFT adapter directory (``adapter_config.json``)."""
+    return Path(str(path)).expanduser().joinpath(ADAPTER_CONFIG).is_file()
+
+
+def adapter_base(path: str | Path) -> str:
+    """The base model an adapter directory was trained on (``base_model_name_or_path``)."""
+    file = Path(str(path)).expanduser() / ADAPTER_CONFIG
+    try:
+        base = json.loads(file.read_text()).get("base_model_name_or_path")
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{file}: not a readable adapter config ({e})") from None
+    if not base:
+        raise UserError(f"{file}: names no base_model_name_or_path; cannot tell which model the adapter belongs to")
+    return str(base)
+
+
+def _apply_adapter(base_model: Any, path: str | Path, trainable: bool) -> Any:
+    from peft import PeftModel
+
+    try:
+        return PeftModel.from_pretrained(base_model, str(path), is_trainable=trainable)
+    except (OSError, ValueError, RuntimeError, KeyError) as e:
+        raise UserError(f"adapter {path}: could not be applied to its base ({str(e).splitlines()[0]})") from None
+
+
+def load_causal_lm_any(name: str, tokenizer: Any | None = None, *, dtype: Any = None, trainable: bool = False) -> Any:
+    """A causal LM from a plain model directory / hub id, or from an adapter directory (base + adapter).
+
+    The tokenizer should be the adapter directory's own (it is saved there), so a pad token added in
+    training exists again and the embeddings are resized before the saved rows are loaded."""
+    if not is_adapter_dir(name):
+        return load_causal_lm(name, tokenizer, dtype=dtype)
+    base = load_causal_lm(adapter_base(name), tokenizer, dtype=dtype)
+    return _apply_adapter(base, name, trainable)
+
+
+def load_reward_model_any(name: str, tokenizer: Any | None = None, *, dtype: Any = None,
+                          trainable: bool = False) -> Any:
+    """A reward model (sequence classification, one label) from a plain directory or an adapter directory."""
+    if not is_adapter_dir(name):
+        return load_reward_model(name, tokenizer, dtype=dtype)
+    base = load_reward_model(adapter_base(name), tokenizer, dtype=dtype)
+    return _apply_adapter(base, name, trainable)
+
+
+def save_adapter(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
+    """Write a PEFT adapter directory (adapter config and weights) with the tokenizer beside it."""
+    import warnings
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        # PEFT announces that it saves the resized embedding rows; saving them is what makes the reload exact
+        warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
+        model.save_pretrained(str(out))
+    tokenizer.save_pretrained(str(out))
+    return out
+
+
+def merge(model: Any) -> Any:
+    """The plain model with the adapter folded into its weights (``merge_and_unload``)."""
+    return model.merge_and_unload() if is_peft_model(model) else model
+
+
+def merge_to_dir(adapter_dir: str | Path, out_dir: str | Path, *, kind: Literal["auto", "causal_lm", "reward"] = "auto"
+                 ) -> Path:
+    """Merge the adapter of ``adapter_dir`` into its base and save a plain Hugging Face directory."""
+    from rlhf.models import save_model
+
+    if not is_adapter_dir(adapter_dir):
+        raise UserError(f"{adapter_dir}: not an adapter directory (no {ADAPTER_CONFIG})")
+    if kind == "auto":
+        task = json.loads((Path(adapter_dir) / ADAPTER_CONFIG).read_text()).get("task_type")
+        kind = "reward" if task == "SEQ_CLS" else "causal_lm"
+    tokenizer = load_tokenizer(str(adapter_dir), padding_side="right")
+    load = load_reward_model_any if kind == "reward" else load_causal_lm_any
+    model = merge(load(str(adapter_dir), tokenizer))
+    return save_model(model, tokenizer, out_dir)
+
+
+# ----------------------------------------------------------------------------- reporting
+def parameter_report(model: Any, label: str = "model") -> str:
+    """``label: T trainable of N parameters (P%), weights M MB (dtype)`` for the start-of-stage print."""
+    params = {id(p): p for p in model.parameters()}.values()
+    trainable = sum(p.numel() for p in params if p.requires_grad)
+    total = count_parameters(model)
+    nbytes = sum(p.numel() * p.element_size() for p in params) + sum(
+        b.numel() * b.element_size() for b in model.buffers())
+    dtypes = sorted({str(p.dtype).replace("torch.", "") for p in params})
+    return (f"{label}: {trainable:,} trainable of {total:,} parameters ({100 * trainable / max(total, 1):.2f}%), "
+            f"weights {nbytes / 2**20:.1f} MiB ({', '.join(dtypes)})")
