@@ -181,6 +181,75 @@ def time_to_reach(curve: list[dict[str, float]], target: float, key: str = "trai
     return None
 
 
+# The frontier measures: a degenerate policy cannot win them. Gold is compared at matched KL (a policy that buys
+# gold with KL is read at the same KL as one that does not), and the best gold is taken only over evaluations where
+# at least FLUENT of the samples are grammatical (reward hacking that breaks the language does not count).
+MATCHED_KL = (1.0, 2.0, 3.0, 5.0)
+FLUENT = 0.9
+
+
+def gold_at_kl(curve: list[dict[str, float]], kl: float) -> float | None:
+    """Gold score where the training curve first reaches KL ``kl`` (linear between evaluations), or None.
+
+    The curve is walked in step order; the crossing is the first pair of consecutive evaluations with
+    ``prev.kl < kl <= p.kl``. A run whose KL never reaches ``kl`` has no value there (it is not extrapolated).
+    """
+    prev = None
+    for p in curve:
+        if p["kl"] >= kl:
+            if prev is None:
+                return p["gold"]
+            frac = (kl - prev["kl"]) / max(p["kl"] - prev["kl"], 1e-12)
+            return prev["gold"] + frac * (p["gold"] - prev["gold"])
+        prev = p
+    return None
+
+
+def best_fluent_gold(curve: list[dict[str, float]], min_grammatical: float = FLUENT) -> float | None:
+    """The highest gold score among evaluations with at least ``min_grammatical`` grammatical samples, or None."""
+    golds = [p["gold"] for p in curve if p["grammatical"] >= min_grammatical]
+    return max(golds) if golds else None
+
+
+def frontier_row(result: dict[str, Any]) -> dict[str, float | None]:
+    row: dict[str, float | None] = {f"gold@kl{k:g}": gold_at_kl(result["curve"], k) for k in MATCHED_KL}
+    row[f"best_gold@gram>={FLUENT:g}"] = best_fluent_gold(result["curve"])
+    row["sft_gold"] = result["curve"][0]["gold"]
+    return row
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:+.3f}"
+
+
+def frontier_table(rows: dict[str, dict[str, float | None]]) -> list[str]:
+    keys = [f"gold@kl{k:g}" for k in MATCHED_KL] + [f"best_gold@gram>={FLUENT:g}"]
+    lines = ["| run | " + " | ".join(f"gold at KL {k:g}" for k in MATCHED_KL)
+             + f" | best gold while >= {FLUENT:.0%} grammatical |", "|---" * (len(keys) + 1) + "|"]
+    for name, row in rows.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(row[k]) for k in keys) + " |")
+    return lines
+
+
+def summarize(paths: list[str]) -> str:
+    """Median over seeds (one results.json per seed) of each run's frontier measures; '-' where fewer than half
+    the seeds reach that KL (a median over the seeds that do would flatter a run that rarely gets there)."""
+    import statistics
+
+    per_run: dict[str, list[dict[str, float | None]]] = {}
+    for path in paths:
+        for r in json.loads(Path(path).read_text())["results"]:
+            per_run.setdefault(r["name"], []).append(frontier_row(r))
+    rows: dict[str, dict[str, float | None]] = {}
+    for name, seeds in per_run.items():
+        rows[name] = {}
+        for key in seeds[0]:
+            vals = [s[key] for s in seeds if s[key] is not None]
+            rows[name][key] = statistics.median(vals) if 2 * len(vals) >= len(seeds) else None
+    lines = [f"Median over {len(paths)} seed(s): " + ", ".join(paths), ""] + frontier_table(rows)
+    return "\n".join(lines) + "\n"
+
+
 def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
     trl = next(r for r in results if r["name"] == "TRL GRPOTrainer")
     # TRL's "final" gold: the mean of its last two evaluations (one 200-prompt evaluation is noisy, +-0.02).
@@ -203,6 +272,9 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
         lines.append(f"| {r['name']} | {r['train_cpu_s']:.1f} | {r['train_time_s']:.1f} | "
                      f"{r['train_cpu_s'] / args.steps:.2f} | {c1['gold']:+.3f} | {c1['kl']:.2f} | {gain_per_kl:.3f} | "
                      f"{c1['grammatical']:.2f} | {reach_s} | {ratio} |")
+    lines += ["", "Frontier (degeneration cannot win these): gold at matched KL, interpolated along each run's "
+              f"curve, and the best gold while at least {FLUENT:.0%} of the samples are grammatical.", ""]
+    lines += frontier_table({r["name"]: frontier_row(r) for r in results})
     for r in results:
         lines += ["", f"{r['name']}: gold score vs KL through training", "",
                   "| step | train CPU s | gold | KL (nats) | reward | grammatical | gold gain per CPU s |",
@@ -217,10 +289,11 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sft", default="runs/sentiment/sft")
-    ap.add_argument("--reward", default="runs/sentiment/reward")
-    ap.add_argument("--train_prompts", default="runs/sentiment/task/rl_prompts_train.jsonl")
-    ap.add_argument("--test_prompts", default="runs/sentiment/task/rl_prompts_test.jsonl")
+    # Defaults: the chain `make demo` builds (runs/demo); the fluent chain is runs/sentiment/{sft_long,reward_long}.
+    ap.add_argument("--sft", default="runs/demo/sft")
+    ap.add_argument("--reward", default="runs/demo/reward")
+    ap.add_argument("--train_prompts", default="runs/demo/task/rl_prompts_train.jsonl")
+    ap.add_argument("--test_prompts", default="runs/demo/task/rl_prompts_test.jsonl")
     ap.add_argument("--num_eval_prompts", type=int, default=200)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--eval_every", type=int, default=10)
@@ -236,7 +309,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench/ppo_vs_trl_grpo")
+    ap.add_argument("--summarize", nargs="+", metavar="RESULTS_JSON",
+                    help="print the median frontier over several runs' results.json (one per seed) and exit")
     args = ap.parse_args()
+    if args.summarize:
+        print(summarize(args.summarize))
+        return
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
