@@ -53,10 +53,14 @@ Losses return ``(loss, stats)``; stats are detached python floats named ``policy
 Modules
 -------
 ``masked``      masked_sum / masked_mean / masked_var / masked_whiten / explained_variance
-``advantages``  reward_to_go, gae, group_advantages (GRPO), leave_one_out_advantages (RLOO)
-``kl``          kl_estimate (k1/k2/k3), kl_shaped_rewards, Fixed/AdaptiveKLController,
+``advantages``  reward_to_go, gae, group_advantages (GRPO), leave_one_out_advantages (RLOO),
+                scaled_group_advantages (scale_rewards group|batch|none), combine_rewards (several rewards)
+``kl``          kl_estimate (k1/k2/k3), kl_loss_terms / kl_loss (KL in the loss, optionally
+                importance-corrected), kl_shaped_rewards, Fixed/AdaptiveKLController,
                 ppo_penalty_coef_update
-``losses``      policy_gradient_loss, ppo_clip_loss, ppo_kl_penalty_loss, value_loss, entropy_loss
+``losses``      policy_gradient_loss, ppo_clip_loss, ppo_kl_penalty_loss, value_loss, entropy_loss,
+                grpo_loss, aggregate_token_loss (grpo|dapo|dr_grpo|bnpo)
+``preference``  bradley_terry_loss, dpo_loss, cpo_loss, simpo_loss, orpo_loss, kto_loss
 ``ppo``         ppo_update
 
 This package only re-exports, lazily: ``import rl_core`` imports nothing heavy (not even torch);
@@ -78,8 +82,12 @@ _EXPORTS = {
     "gae": "rl_core.advantages",
     "group_advantages": "rl_core.advantages",
     "leave_one_out_advantages": "rl_core.advantages",
+    "scaled_group_advantages": "rl_core.advantages",
+    "combine_rewards": "rl_core.advantages",
     "kl_estimate": "rl_core.kl",
     "kl_shaped_rewards": "rl_core.kl",
+    "kl_loss_terms": "rl_core.kl",
+    "kl_loss": "rl_core.kl",
     "FixedKLController": "rl_core.kl",
     "AdaptiveKLController": "rl_core.kl",
     "ppo_penalty_coef_update": "rl_core.kl",
@@ -88,6 +96,8 @@ _EXPORTS = {
     "ppo_kl_penalty_loss": "rl_core.losses",
     "value_loss": "rl_core.losses",
     "entropy_loss": "rl_core.losses",
+    "grpo_loss": "rl_core.losses",
+    "aggregate_token_loss": "rl_core.losses",
     "ppo_update": "rl_core.ppo",
 }
 

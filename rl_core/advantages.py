@@ -20,7 +20,16 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["reward_to_go", "gae", "group_advantages", "leave_one_out_advantages"]
+__all__ = [
+    "reward_to_go",
+    "gae",
+    "group_advantages",
+    "leave_one_out_advantages",
+    "scaled_group_advantages",
+    "combine_rewards",
+    "REWARD_SCALINGS",
+    "REWARD_AGGREGATIONS",
+]
 
 
 def _as_float(flag: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
@@ -215,3 +224,92 @@ def leave_one_out_advantages(scores: torch.Tensor, group_size: int) -> torch.Ten
     s = _groups(scores, group_size)
     baseline = (s.sum(dim=1, keepdim=True) - s) / (group_size - 1)
     return (s - baseline).reshape(scores.shape)
+
+
+REWARD_SCALINGS = ("group", "batch", "none")
+
+
+def scaled_group_advantages(
+    scores: torch.Tensor, group_size: int, scale: str = "group", eps: float = 1e-4
+) -> torch.Tensor:
+    """GRPO advantages with TRL 1.20's ``scale_rewards``: centre on the group mean, then scale.
+
+    ``A_i = (s_i - mean_group(s)) / (sd + eps)`` where ``sd`` is, by ``scale``:
+
+    * ``group``: the group's std (GRPO, Shao et al. 2024) -- :func:`group_advantages` with TRL's eps;
+    * ``batch``: the std of ALL scores in the batch ("Lite PPO", Liu et al. 2025, "Tricks or Traps? A Deep
+      Dive into RL for LLM Reasoning"), which keeps the group baseline but does not blow up near-uniform
+      groups;
+    * ``none``: no scaling, ``A_i = s_i - mean_group`` (Dr. GRPO, Liu et al. 2025: the std divides in a
+      question-difficulty bias).
+
+    Stds are unbiased (Bessel), as TRL's ``nanstd``. ``scores``: ``[N * group_size]`` consecutive groups.
+
+    Naive loop::
+
+        sd_all = sqrt(sum((x - mean(scores)) ** 2 for x in scores) / (len(scores) - 1))
+        for g in range(N):
+            s = scores[g * G:(g + 1) * G]; mu = sum(s) / G
+            sd = {"group": sqrt(sum((x - mu) ** 2 for x in s) / (G - 1)), "batch": sd_all}.get(scale)
+            adv[g * G + i] = (s[i] - mu) / (sd + eps) if sd is not None else s[i] - mu
+    """
+    if scale not in REWARD_SCALINGS:
+        raise ValueError(f"scale must be one of {'|'.join(REWARD_SCALINGS)}, got {scale!r}")
+    if scale == "group":
+        return group_advantages(scores, group_size, normalize_std=True, eps=eps)
+    s = _groups(scores, group_size)
+    adv = (s - s.mean(dim=1, keepdim=True)).reshape(scores.shape)
+    if scale == "batch":
+        sd = scores.std(unbiased=True) if scores.numel() > 1 else torch.zeros((), dtype=scores.dtype)
+        adv = adv / (sd + eps)
+    return adv
+
+
+REWARD_AGGREGATIONS = ("sum_then_normalize", "normalize_then_sum")
+
+
+def combine_rewards(
+    rewards: torch.Tensor,
+    weights: torch.Tensor | list[float] | None = None,
+    aggregation: str = "sum_then_normalize",
+    group_size: int | None = None,
+    eps: float = 1e-4,
+) -> torch.Tensor:
+    """Several rewards per sample into one score: a weighted sum, before or after normalising each.
+
+    Args:
+        rewards: ``[N, K]``, column k = reward function / model k for the N samples.
+        weights: ``[K]`` (default all 1).
+        aggregation: ``sum_then_normalize`` -- ``sum_k w_k r_k``, the raw weighted sum (the algorithm's
+            own baseline / scaling comes after, TRL 1.20's default); ``normalize_then_sum`` -- each column
+            first standardised, ``(r_k - mean) / (std + eps)``, then weighted and summed, so a reward's
+            weight does not depend on its scale (GDPO, "Group reward-Decoupled Normalization Policy
+            Optimization", as TRL 1.20's ``normalize_then_sum``).
+        group_size: with ``normalize_then_sum``, standardise within consecutive groups of this size
+            (GRPO/RLOO prompts); ``None`` standardises over the whole batch (PPO). Stds are unbiased.
+
+    Returns ``[N]``. TRL follows ``normalize_then_sum`` with a batch whitening of the sum when forming
+    advantages: that is ``scaled_group_advantages(combined, N, "group")``.
+
+    Naive loop::
+
+        for i in range(N):
+            out[i] = sum(w[k] * (z(rewards[:, k])[i] if normalize_then_sum else rewards[i][k]) for k in range(K))
+        # z(col): (col - mean) / (std + eps) over col's group (or the whole column)
+    """
+    if rewards.dim() != 2:
+        raise ValueError(f"rewards must be [N, K], got {tuple(rewards.shape)}")
+    if aggregation not in REWARD_AGGREGATIONS:
+        raise ValueError(f"aggregation must be one of {'|'.join(REWARD_AGGREGATIONS)}, got {aggregation!r}")
+    n, k = rewards.shape
+    w = torch.ones(k, dtype=rewards.dtype, device=rewards.device) if weights is None else torch.as_tensor(
+        weights, dtype=rewards.dtype, device=rewards.device)
+    if w.shape != (k,):
+        raise ValueError(f"weights must have one entry per reward ({k}), got {tuple(w.shape)}")
+    if aggregation == "normalize_then_sum":
+        g = n if group_size is None else group_size
+        if g < 2:
+            raise ValueError("normalize_then_sum needs at least 2 samples per group")
+        cols = [group_advantages(rewards[:, j].contiguous(), g, normalize_std=True, eps=eps) for j in range(k)]
+        rewards = torch.stack(cols, dim=1)
+    return (rewards * w).sum(dim=1)

@@ -11,6 +11,18 @@ Estimators (Schulman, "Approximating KL divergence", 2020): for samples x ~ pi a
 * ``k2 = logr**2 / 2``               biased (low bias when pi ~ ref), low variance, >= 0;
 * ``k3 = (exp(logr) - 1) - logr``    unbiased (E_pi[exp(logr)] = 1), low variance, >= 0.
 
+Those are properties of the VALUE. What a trainer needs is the GRADIENT of KL(pi_theta || ref), and that
+depends on where the estimator goes (see docs/kl.md for the measured table):
+
+* in the reward (:func:`kl_shaped_rewards`; a constant that weights grad log pi, the score-function
+  gradient): k1 gives the exact gradient in expectation; k2 and k3 are biased.
+* in the loss (:func:`kl_loss_terms` / :func:`kl_loss`, backpropagated through log pi at fixed samples,
+  the pathwise use): k1 has zero expected gradient; k2 gives the exact gradient; k3 gives the gradient of
+  the FORWARD KL(ref || pi), not of KL(pi || ref); k3 times the importance ratio ``pi / sg(pi_old)``
+  (``importance_correction=True``; TRL 1.20's ``use_bias_correction_kl``, default on, after DeepSeek-AI
+  2025, "DeepSeek-V3.2", arXiv:2512.02556, its unbiased KL estimate) gives the exact gradient, on- and
+  off-policy.
+
 Shapes: ``logprobs``, ``ref_logprobs``, ``mask`` are ``[B, T]`` (time last); ``scores`` is ``[B]``.
 """
 
@@ -20,10 +32,12 @@ from typing import Literal
 
 import torch
 
-from rl_core.masked import masked_sum
+from rl_core.masked import masked_mean, masked_sum
 
 __all__ = [
     "kl_estimate",
+    "kl_loss_terms",
+    "kl_loss",
     "kl_shaped_rewards",
     "FixedKLController",
     "AdaptiveKLController",
@@ -56,6 +70,58 @@ def kl_estimate(
         # expm1 is exact near logr = 0, where the policy starts (pi == ref).
         return torch.expm1(logr) - logr
     raise ValueError(f"kind must be one of 'k1', 'k2', 'k3', got {kind!r}")
+
+
+def kl_loss_terms(
+    logprobs: torch.Tensor,
+    ref_logprobs: torch.Tensor,
+    kind: KLKind = "k3",
+    *,
+    old_logprobs: torch.Tensor | None = None,
+    importance_correction: bool = False,
+) -> torch.Tensor:
+    """Per-token KL penalty for the LOSS: differentiable in ``logprobs`` (the samples held fixed).
+
+    ``kl_estimate(logprobs, ref_logprobs, kind)``, times ``exp(logprobs - sg(old_logprobs))`` when
+    ``importance_correction`` (``old_logprobs`` defaults to ``logprobs`` itself, the on-policy case, where
+    the ratio's value is 1 but its gradient is ``grad log pi``). The reference is a constant (detached).
+
+    Expected gradients for samples x ~ pi_old (exact enumeration in ``tests/rl_core/test_kl.py``):
+
+    * ``k1``: ``E[grad log pi] = 0`` on-policy -- no signal at all;
+    * ``k2``: ``E[(log pi - log ref) grad log pi] = grad KL(pi || ref)`` on-policy;
+    * ``k3``: ``E[(1 - ref / pi) grad log pi] = grad KL(ref || pi)`` (the forward KL) on-policy;
+    * ``k3`` with ``importance_correction``: ``E_old[grad (pi / pi_old * k3)] = grad E_pi[k3] = grad
+      KL(pi || ref)`` for any pi_old (k3 is unbiased, and the ratio moves the expectation to pi).
+
+    Shapes: any, all three alike (``[B, T]`` for tokens). Returns the elementwise terms.
+    """
+    kl = kl_estimate(logprobs, ref_logprobs.detach(), kind)
+    if importance_correction:
+        old = logprobs if old_logprobs is None else old_logprobs
+        kl = kl * torch.exp(logprobs - old.detach())
+    return kl
+
+
+def kl_loss(
+    logprobs: torch.Tensor,
+    ref_logprobs: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    kind: KLKind = "k3",
+    *,
+    old_logprobs: torch.Tensor | None = None,
+    importance_correction: bool = False,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Token-level masked mean of :func:`kl_loss_terms`; add ``kl_coef * loss`` to a policy loss.
+
+    stats: ``kl`` (the same mean, a float).
+    """
+    loss = masked_mean(
+        kl_loss_terms(logprobs, ref_logprobs, kind, old_logprobs=old_logprobs,
+                      importance_correction=importance_correction),
+        mask,
+    )
+    return loss, {"kl": float(loss.detach())}
 
 
 def kl_shaped_rewards(

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import torch
 
-from rl_core.masked import masked_mean
+from rl_core.kl import KLKind, kl_loss_terms
+from rl_core.masked import masked_mean, masked_sum
 
 __all__ = [
     "policy_gradient_loss",
@@ -27,6 +28,9 @@ __all__ = [
     "ppo_kl_penalty_loss",
     "value_loss",
     "entropy_loss",
+    "aggregate_token_loss",
+    "grpo_loss",
+    "GRPO_LOSS_TYPES",
 ]
 
 
@@ -88,6 +92,21 @@ def policy_gradient_loss(
     return loss, {"policy_loss": _f(loss)}
 
 
+def _clipped_surrogate(
+    logprobs: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    clip_low: float,
+    clip_high: float,
+) -> torch.Tensor:
+    """Per-element ``-min(r A, clip(r, 1 - clip_low, 1 + clip_high) A)``, ``r = exp(logprobs - old)``."""
+    advantages = advantages.detach()
+    ratio = torch.exp(logprobs - old_logprobs.detach())
+    pg_losses = -advantages * ratio
+    pg_losses_clipped = -advantages * torch.clamp(ratio, 1.0 - clip_low, 1.0 + clip_high)
+    return torch.maximum(pg_losses, pg_losses_clipped)
+
+
 def ppo_clip_loss(
     logprobs: torch.Tensor,
     old_logprobs: torch.Tensor,
@@ -109,11 +128,7 @@ def ppo_clip_loss(
     _check_like("old_logprobs", old_logprobs, logprobs, "logprobs")
     _check_like("advantages", advantages, logprobs, "logprobs")
     _check_like("mask", mask, logprobs, "logprobs")
-    advantages = advantages.detach()
-    ratio = torch.exp(logprobs - old_logprobs.detach())
-    pg_losses = -advantages * ratio
-    pg_losses_clipped = -advantages * torch.clamp(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
-    loss = masked_mean(torch.maximum(pg_losses, pg_losses_clipped), mask)
+    loss = masked_mean(_clipped_surrogate(logprobs, old_logprobs, advantages, clip_eps, clip_eps), mask)
     stats = {"policy_loss": _f(loss), **_ratio_stats(logprobs, old_logprobs, mask, clip_eps)}
     return loss, stats
 
@@ -192,3 +207,125 @@ def entropy_loss(
     _check_like("mask", mask, entropy, "entropy")
     mean_entropy = masked_mean(entropy, mask)
     return -mean_entropy, {"entropy": _f(mean_entropy)}
+
+
+# --------------------------------------------------------------------------------------------- GRPO
+GRPO_LOSS_TYPES = ("grpo", "dapo", "dr_grpo", "bnpo")
+
+
+def aggregate_token_loss(
+    per_token: torch.Tensor,
+    mask: torch.Tensor | None,
+    loss_type: str,
+    *,
+    max_completion_length: int | None = None,
+    num_items: float | torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Reduce a ``[B, T]`` per-token loss to a scalar the way TRL 1.20's ``GRPOTrainer`` names them.
+
+    * ``grpo``: mean over sequences of each sequence's mean over its tokens (Shao et al. 2024, eq. 3).
+      A long sequence's tokens weigh less, the length bias Dr. GRPO points out.
+    * ``bnpo``: sum over real tokens / number of real tokens in THIS batch (a token-level mean).
+    * ``dapo``: sum over real tokens / ``num_items``, the number of real tokens in the whole batch the
+      optimizer step spans, across gradient-accumulation micro-batches (Yu et al. 2025, DAPO, eq. 8);
+      ``None`` is this batch's count (then it equals ``bnpo``). TRL's default.
+    * ``dr_grpo``: sum over real tokens / (B * ``max_completion_length``), a constant normaliser (Liu et
+      al. 2025, Dr. GRPO, sec. 3.1). ``max_completion_length`` is required.
+
+    A further division by the number of accumulation steps (TRL does it for grpo, bnpo, dr_grpo) is the
+    caller's business. Empty rows / an empty batch give 0, never nan.
+
+    Naive loop::
+
+        real = [[t for t in range(T) if mask[b][t]] for b in range(B)]
+        grpo:    sum(sum(x[b][t] for t in real[b]) / max(len(real[b]), 1) for b in range(B)) / B
+        bnpo:    sum(x[b][t] for b, t in every real) / max(count of real, 1)
+        dapo:    sum(x[b][t] for b, t in every real) / max(num_items, 1)
+        dr_grpo: sum(x[b][t] for b, t in every real) / (B * max_completion_length)
+    """
+    _check_like("mask", mask, per_token, "per_token")
+    if per_token.dim() != 2:
+        raise ValueError(f"per_token must be [B, T], got {tuple(per_token.shape)}")
+    if loss_type == "grpo":
+        return masked_mean(per_token, mask, dim=-1).mean()
+    total = masked_sum(per_token, mask)
+    if loss_type == "bnpo":
+        return masked_mean(per_token, mask)
+    if loss_type == "dapo":
+        if num_items is None:
+            return masked_mean(per_token, mask)
+        return total / torch.as_tensor(num_items, dtype=total.dtype, device=total.device).clamp(min=1.0)
+    if loss_type == "dr_grpo":
+        if not max_completion_length or max_completion_length < 1:
+            raise ValueError("loss_type='dr_grpo' needs max_completion_length >= 1")
+        return total / (per_token.shape[0] * max_completion_length)
+    raise ValueError(f"loss_type must be one of {'|'.join(GRPO_LOSS_TYPES)}, got {loss_type!r}")
+
+
+def grpo_loss(
+    logprobs: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    loss_type: str = "dapo",
+    clip_eps: float = 0.2,
+    clip_eps_high: float | None = None,
+    ref_logprobs: torch.Tensor | None = None,
+    kl_coef: float = 0.0,
+    kl_kind: KLKind = "k3",
+    kl_importance_correction: bool = True,
+    max_completion_length: int | None = None,
+    num_items: float | torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """GRPO's clipped surrogate with its KL-in-the-loss term and a choice of token aggregation.
+
+    Per token (Shao et al. 2024, eq. 3; TRL 1.20 ``GRPOTrainer._compute_loss``, token-level importance
+    sampling, no vLLM correction):
+
+        ``l_t = -min(r_t A, clip(r_t, 1 - clip_eps, 1 + clip_eps_high) A) + kl_coef * kl_t``
+
+    with ``r_t = exp(logprobs - old_logprobs)``, ``clip_eps_high`` defaulting to ``clip_eps`` (DAPO's
+    "clip-higher" sets it larger), and ``kl_t = kl_loss_terms(logprobs, ref_logprobs, kl_kind,
+    old_logprobs=old_logprobs, importance_correction=kl_importance_correction)``: TRL's k3 times the ratio
+    (``use_bias_correction_kl=True``, its default), the choice whose expected gradient is the exact
+    gradient of KL(pi || ref) (docs/kl.md). Then :func:`aggregate_token_loss` with ``loss_type``.
+
+    Args:
+        logprobs, old_logprobs, ref_logprobs, mask: ``[B, T]``.
+        advantages: ``[B, 1]`` (one per sequence, as GRPO) or ``[B, T]``.
+        kl_coef: TRL's ``beta``; 0 = no KL term (then ``ref_logprobs`` is not needed).
+
+    stats: ``policy_loss`` (the aggregated loss), ``approx_kl``, ``ratio``, ``clipfrac`` (as
+    :func:`ppo_clip_loss`, with ``clip_eps``), ``clip_ratio/low_mean``, ``clip_ratio/high_mean``,
+    ``clip_ratio/region_mean`` (TRL's: token fraction with ``r < 1 - clip_eps`` and ``A < 0``, resp.
+    ``r > 1 + clip_eps_high`` and ``A > 0``, and either), ``kl`` (masked token mean of ``kl_t``; only
+    when ``kl_coef != 0``).
+    """
+    _check_like("old_logprobs", old_logprobs, logprobs, "logprobs")
+    _check_like("advantages", advantages, logprobs, "logprobs")
+    _check_like("mask", mask, logprobs, "logprobs")
+    clip_high = clip_eps if clip_eps_high is None else clip_eps_high
+    per_token = _clipped_surrogate(logprobs, old_logprobs, advantages, clip_eps, clip_high)
+    kl = None
+    if kl_coef != 0.0:
+        if ref_logprobs is None:
+            raise ValueError("kl_coef != 0 needs ref_logprobs")
+        _check_like("ref_logprobs", ref_logprobs, logprobs, "logprobs")
+        kl = kl_loss_terms(logprobs, ref_logprobs, kl_kind, old_logprobs=old_logprobs,
+                           importance_correction=kl_importance_correction)
+        per_token = per_token + kl_coef * kl
+    loss = aggregate_token_loss(per_token, mask, loss_type, max_completion_length=max_completion_length,
+                                num_items=num_items)
+    stats = {"policy_loss": _f(loss), **_ratio_stats(logprobs, old_logprobs, mask, clip_eps)}
+    with torch.no_grad():
+        ratio = torch.exp(logprobs.detach() - old_logprobs.detach())
+        adv = torch.broadcast_to(advantages.detach(), ratio.shape)
+        low = (ratio < 1.0 - clip_eps) & (adv < 0)
+        high = (ratio > 1.0 + clip_high) & (adv > 0)
+        stats["clip_ratio/low_mean"] = _f(masked_mean(low.to(ratio.dtype), mask))
+        stats["clip_ratio/high_mean"] = _f(masked_mean(high.to(ratio.dtype), mask))
+        stats["clip_ratio/region_mean"] = _f(masked_mean((low | high).to(ratio.dtype), mask))
+        if kl is not None:
+            stats["kl"] = _f(masked_mean(kl.detach(), mask))
+    return loss, stats

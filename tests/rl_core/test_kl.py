@@ -158,3 +158,159 @@ def test_adaptive_controller_direction():
 )
 def test_ppo_penalty_coef_update(kl, want):
     assert ppo_penalty_coef_update(1.0, kl, 0.01) == want
+
+
+# ------------------------------------------------------------------ estimators: value AND gradient, exactly
+# A tiny categorical policy pi = softmax(theta) over K outcomes against a fixed ref. Expectations over x ~ pi
+# (or x ~ pi_old) are computed by exact enumeration; the "true" values are KL(pi || ref) and its autograd
+# gradient. Two uses of an estimator k(x):
+#   in the reward (score function): per-sample gradient g(x) = k(x) * grad log pi(x), k a constant;
+#   in the loss (pathwise):        per-sample gradient g(x) = grad_theta k(x; theta) with x held fixed.
+# Variances are per-sample: Var[k(x)] and E||g(x) - E g||^2.
+from rl_core.kl import kl_loss, kl_loss_terms  # noqa: E402
+from rl_core.losses import policy_gradient_loss  # noqa: E402
+
+ESTIMATORS = [("k1", False), ("k2", False), ("k3", False), ("k3", True)]  # (kind, importance_correction)
+
+
+def _name(kind, corr):
+    return f"{kind}+ratio" if corr else kind
+
+
+def _policy(seed, near):
+    g = torch.Generator().manual_seed(seed)
+    ref_logits = torch.randn(6, generator=g, dtype=torch.float64)
+    theta0 = ref_logits + (0.3 if near else 1.5) * torch.randn(6, generator=g, dtype=torch.float64)
+    old_logits = theta0 + 0.5 * torch.randn(6, generator=g, dtype=torch.float64)
+    return theta0, torch.log_softmax(ref_logits, 0), torch.log_softmax(old_logits, 0)
+
+
+def _exact_kl_and_grad(theta0, ref_lp):
+    theta = theta0.clone().requires_grad_()
+    lp = torch.log_softmax(theta, 0)
+    kl = (lp.exp() * (lp - ref_lp)).sum()
+    (grad,) = torch.autograd.grad(kl, theta)
+    return float(kl.detach()), grad
+
+
+def _per_sample(theta0, ref_lp, kind, corr, use, sample_lp=None):
+    """Per-outcome value k(x) and gradient g(x) [K, K] (row x), samples from exp(sample_lp) (default pi)."""
+    K = theta0.numel()
+    values, grads = [], []
+    for x in range(K):
+        theta = theta0.clone().requires_grad_()
+        lp = torch.log_softmax(theta, 0)
+        old = None if sample_lp is None else sample_lp[x : x + 1]
+        k = kl_loss_terms(lp[x : x + 1], ref_lp[x : x + 1], kind, old_logprobs=old, importance_correction=corr)
+        if use == "loss":
+            (g,) = torch.autograd.grad(k.sum(), theta)
+        else:  # reward: the estimator is a number; its gradient is through log pi alone
+            (g,) = torch.autograd.grad(k.detach().sum() * lp[x], theta)
+        values.append(float(k.detach()))
+        grads.append(g)
+    return torch.tensor(values, dtype=torch.float64), torch.stack(grads)
+
+
+def kl_estimator_table(seed=0, near=False):
+    """Rows (estimator, use, sampling) -> value bias, |grad bias| / |grad KL|, value var, grad var."""
+    theta0, ref_lp, old_lp = _policy(seed, near)
+    kl, grad = _exact_kl_and_grad(theta0, ref_lp)
+    pi = torch.softmax(theta0, 0)
+    rows = []
+    for sampling, w, sample_lp in (("on-policy", pi, None), ("off-policy", old_lp.exp(), old_lp)):
+        for kind, corr in ESTIMATORS:
+            for use in ("reward", "loss"):
+                if use == "reward" and (corr or sampling == "off-policy"):
+                    continue  # the ratio only matters through its gradient; reward use is on-policy (RLHF)
+                values, grads = _per_sample(theta0, ref_lp, kind, corr, use, sample_lp)
+                mean_v = float((w * values).sum())
+                mean_g = (w[:, None] * grads).sum(0)
+                rows.append({
+                    "estimator": _name(kind, corr), "use": use, "sampling": sampling,
+                    "value_bias": mean_v - kl,
+                    "grad_bias": float((mean_g - grad).norm() / grad.norm()),
+                    "value_var": float((w * (values - mean_v) ** 2).sum()),
+                    "grad_var": float((w * ((grads - mean_g) ** 2).sum(1)).sum()),
+                    "mean_grad": mean_g,
+                })
+    return {"kl": kl, "grad_norm": float(grad.norm()), "rows": rows, "theta0": theta0, "ref_lp": ref_lp}
+
+
+def format_table(t):
+    lines = [f"KL(pi||ref) = {t['kl']:.4f}, |grad KL| = {t['grad_norm']:.4f}",
+             "| estimator | use | sampling | value bias | grad bias (rel.) | value var | grad var |",
+             "|---|---|---|---|---|---|---|"]
+    for r in t["rows"]:
+        lines.append(f"| {r['estimator']} | {r['use']} | {r['sampling']} | {r['value_bias']:+.4f} | "
+                     f"{r['grad_bias']:.4f} | {r['value_var']:.4f} | {r['grad_var']:.4f} |")
+    return "\n".join(lines)
+
+
+def _row(t, est, use, sampling="on-policy"):
+    return next(r for r in t["rows"] if (r["estimator"], r["use"], r["sampling"]) == (est, use, sampling))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("near", [True, False])
+def test_estimator_value_and_gradient_bias_exact(seed, near):
+    t = kl_estimator_table(seed, near)
+    tol = 1e-10
+    # values (on-policy): k1 and k3 unbiased, k2 biased (it is the second-order term only)
+    assert abs(_row(t, "k1", "reward")["value_bias"]) < tol
+    assert abs(_row(t, "k3", "reward")["value_bias"]) < tol
+    assert abs(_row(t, "k2", "reward")["value_bias"]) > 1e-4
+    # gradients. In the reward: only k1 is the exact gradient.
+    assert _row(t, "k1", "reward")["grad_bias"] < tol
+    assert _row(t, "k2", "reward")["grad_bias"] > 1e-3
+    assert _row(t, "k3", "reward")["grad_bias"] > 1e-3
+    # In the loss: k1 has expected gradient exactly 0 (E[grad log pi] = 0): bias 100%
+    assert _row(t, "k1", "loss")["mean_grad"].abs().max() < tol
+    assert _row(t, "k1", "loss")["grad_bias"] == pytest.approx(1.0, abs=1e-10)
+    # k2 in the loss is the exact gradient; k3 is not ...
+    assert _row(t, "k2", "loss")["grad_bias"] < tol
+    assert _row(t, "k3", "loss")["grad_bias"] > 1e-3
+    # ... it is exactly the gradient of the FORWARD KL(ref || pi) = sum ref (log ref - log pi)
+    theta = t["theta0"].clone().requires_grad_()
+    fwd = (t["ref_lp"].exp() * (t["ref_lp"] - torch.log_softmax(theta, 0))).sum()
+    (g_fwd,) = torch.autograd.grad(fwd, theta)
+    torch.testing.assert_close(_row(t, "k3", "loss")["mean_grad"], g_fwd, atol=1e-12, rtol=1e-10)
+    # k3 times the ratio: exact gradient on-policy AND from pi_old's samples; unbiased value off-policy too
+    assert _row(t, "k3+ratio", "loss")["grad_bias"] < tol
+    assert _row(t, "k3+ratio", "loss", "off-policy")["grad_bias"] < tol
+    assert abs(_row(t, "k3+ratio", "loss", "off-policy")["value_bias"]) < tol
+    # plain k3 on pi_old's samples is biased in value and gradient; k2 too
+    assert abs(_row(t, "k3", "loss", "off-policy")["value_bias"]) > 1e-4
+    assert _row(t, "k2", "loss", "off-policy")["grad_bias"] > 1e-3
+
+
+def test_estimator_gradients_by_sampling_through_the_library():
+    """The enumeration above agrees with actual sampling through kl_loss / policy_gradient_loss."""
+    t = kl_estimator_table(0, near=False)
+    theta0, ref_lp = t["theta0"], t["ref_lp"]
+    g = torch.Generator().manual_seed(7)
+    n = 400_000
+    x = torch.multinomial(torch.softmax(theta0, 0), n, replacement=True, generator=g)
+    for kind, corr in ESTIMATORS:
+        for use in ("loss", "reward"):
+            if use == "reward" and corr:
+                continue
+            theta = theta0.clone().requires_grad_()
+            lp = torch.log_softmax(theta, 0)[x]
+            if use == "loss":
+                loss, _ = kl_loss(lp, ref_lp[x], None, kind, importance_correction=corr)
+            else:  # KL as a (negative) reward: REINFORCE with advantage -k
+                k = kl_loss_terms(lp, ref_lp[x], kind)
+                loss, _ = policy_gradient_loss(lp, -k)
+            (grad,) = torch.autograd.grad(loss, theta)
+            want = _row(t, _name(kind, corr), use)
+            # standard error of the mean gradient from the exact per-sample variance
+            se = math.sqrt(want["grad_var"] / n)
+            assert float((grad - want["mean_grad"]).norm()) < 6 * se + 1e-9, (kind, corr, use)
+
+
+def test_print_kl_table(capsys):
+    """The table of docs/kl.md: `pytest tests/rl_core/test_kl.py -k print_kl_table -s`."""
+    for near in (True, False):
+        t = kl_estimator_table(0, near)
+        with capsys.disabled():
+            print(f"\n### pi {'near' if near else 'far from'} ref (seed 0)\n" + format_table(t))

@@ -219,3 +219,118 @@ def test_entropy_loss():
     assert loss.item() == pytest.approx(-7.0 / 3)
     assert stats == {"entropy": pytest.approx(7.0 / 3)}
     assert entropy_loss(ent)[0].item() == pytest.approx(-3.5)
+
+
+# ------------------------------------------------------------------------------------ GRPO aggregation
+from rl_core.losses import GRPO_LOSS_TYPES, aggregate_token_loss, grpo_loss  # noqa: E402
+
+
+def _naive_aggregate(x, mask, kind, max_len=None, num_items=None):
+    B, T = len(x), len(x[0])
+    rows = [[x[b][t] for t in range(T) if mask[b][t]] for b in range(B)]
+    every = [v for row in rows for v in row]
+    if kind == "grpo":
+        return sum(sum(r) / max(len(r), 1) for r in rows) / B
+    if kind == "bnpo" or (kind == "dapo" and num_items is None):
+        return sum(every) / max(len(every), 1)
+    if kind == "dapo":
+        return sum(every) / max(num_items, 1)
+    return sum(every) / (B * max_len)
+
+
+def _grpo_case(seed):
+    rng = np.random.default_rng(seed)
+    B, T = 4, 9
+    lp = rng.normal(size=(B, T)) * 0.5 - 1.5
+    old = lp + rng.normal(size=(B, T)) * 0.3
+    ref = lp + rng.normal(size=(B, T)) * 0.4
+    adv = rng.normal(size=(B, 1))
+    mask = np.ones((B, T))
+    mask[0, 3:] = 0  # a short response
+    mask[1, :] = 0  # an empty one (contributes 0 to every aggregation, no nan)
+    mask[2, 7:] = 0
+    return lp, old, ref, adv, mask
+
+
+@pytest.mark.parametrize("kind", GRPO_LOSS_TYPES)
+@pytest.mark.parametrize("num_items", [None, 40.0])
+def test_aggregate_token_loss_matches_loop(kind, num_items):
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(4, 9))
+    _, _, _, _, mask = _grpo_case(0)
+    got = aggregate_token_loss(torch.tensor(x), torch.tensor(mask), kind, max_completion_length=12,
+                               num_items=num_items)
+    want = _naive_aggregate(x.tolist(), mask.tolist(), kind, 12, num_items)
+    assert got.item() == pytest.approx(want, rel=1e-12)
+
+
+def test_aggregations_differ_by_length_weighting():
+    """grpo weighs each SEQUENCE equally; bnpo/dapo each TOKEN; dr_grpo divides by a constant."""
+    x = torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    x[1] = 3.0
+    mask = torch.tensor([[1, 0, 0, 0], [1, 1, 1, 1]])
+    assert aggregate_token_loss(x, mask, "grpo").item() == pytest.approx((1.0 + 3.0) / 2)
+    assert aggregate_token_loss(x, mask, "bnpo").item() == pytest.approx(13.0 / 5)
+    assert aggregate_token_loss(x, mask, "dr_grpo", max_completion_length=8).item() == pytest.approx(13.0 / 16)
+    with pytest.raises(ValueError, match="max_completion_length"):
+        aggregate_token_loss(x, mask, "dr_grpo")
+    with pytest.raises(ValueError, match="loss_type"):
+        aggregate_token_loss(x, mask, "luspo")
+
+
+def _naive_grpo_tokens(lp, old, ref, adv, mask, eps_lo, eps_hi, kl_coef, is_corr):
+    out = []
+    for b in range(len(lp)):
+        row = []
+        for t in range(len(lp[b])):
+            r = math.exp(lp[b][t] - old[b][t])
+            a = adv[b][0]
+            surr = -min(r * a, min(max(r, 1 - eps_lo), 1 + eps_hi) * a)
+            logr = ref[b][t] - lp[b][t]
+            k3 = math.exp(logr) - 1 - logr
+            row.append(surr + kl_coef * (k3 * r if is_corr else k3))
+        out.append(row)
+    return out
+
+
+@pytest.mark.parametrize("kind", GRPO_LOSS_TYPES)
+@pytest.mark.parametrize("kl_coef,is_corr", [(0.0, True), (0.04, True), (0.04, False)])
+@pytest.mark.parametrize("eps_hi", [None, 0.28])
+def test_grpo_loss_matches_loop(kind, kl_coef, is_corr, eps_hi):
+    lp, old, ref, adv, mask = _grpo_case(2)
+    tokens = _naive_grpo_tokens(lp.tolist(), old.tolist(), ref.tolist(), adv.tolist(), mask.tolist(), 0.2,
+                                eps_hi or 0.2, kl_coef, is_corr)
+    want = _naive_aggregate(tokens, mask.tolist(), kind, 16)
+    lpt = torch.tensor(lp, requires_grad=True)
+    loss, stats = grpo_loss(lpt, torch.tensor(old), torch.tensor(adv), torch.tensor(mask), loss_type=kind,
+                            clip_eps=0.2, clip_eps_high=eps_hi, ref_logprobs=torch.tensor(ref), kl_coef=kl_coef,
+                            kl_importance_correction=is_corr, max_completion_length=16)
+    assert loss.item() == pytest.approx(want, rel=1e-10)
+    assert ("kl" in stats) == (kl_coef != 0)
+    # gradient by central differences on the naive loop, at a few real tokens
+    loss.backward()
+    for b, t in [(0, 0), (2, 5), (3, 8)]:
+        h = 1e-6
+        up, dn = lp.copy(), lp.copy()
+        up[b, t] += h
+        dn[b, t] -= h
+        f = [_naive_aggregate(_naive_grpo_tokens(z.tolist(), old.tolist(), ref.tolist(), adv.tolist(),
+                                                 mask.tolist(), 0.2, eps_hi or 0.2, kl_coef, is_corr),
+                              mask.tolist(), kind, 16) for z in (up, dn)]
+        assert lpt.grad[b, t].item() == pytest.approx((f[0] - f[1]) / (2 * h), rel=1e-5, abs=1e-9)
+    assert lpt.grad[1].abs().sum() == 0  # the empty response gets no gradient
+
+
+def test_grpo_loss_on_policy_is_minus_mean_advantage_and_clip_stats():
+    lp = torch.full((2, 3), -1.0)
+    adv = torch.tensor([[1.0], [-2.0]])
+    loss, stats = grpo_loss(lp, lp, adv, loss_type="bnpo")
+    assert loss.item() == pytest.approx(0.5)
+    assert stats["clip_ratio/region_mean"] == 0.0
+    # ratio 1.5 on row 0 (A > 0): above 1 + 0.28, high-clipped; row 1 (A < 0) ratio 0.5: low-clipped
+    new = torch.tensor([[math.log(1.5) - 1.0] * 3, [math.log(0.5) - 1.0] * 3])
+    _, stats = grpo_loss(new, lp, adv, loss_type="bnpo", clip_eps=0.2, clip_eps_high=0.28)
+    assert stats["clip_ratio/high_mean"] == 0.5 and stats["clip_ratio/low_mean"] == 0.5
+    assert stats["clip_ratio/region_mean"] == 1.0
+    with pytest.raises(ValueError, match="ref_logprobs"):
+        grpo_loss(lp, lp, adv, kl_coef=0.1)

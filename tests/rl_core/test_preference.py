@@ -109,3 +109,199 @@ def test_math_module_imports_only_torch():
     code = ("import sys, rl_core.preference; bad = [m for m in ('transformers', 'rlhf', 'trl') if m in sys.modules];"
             " sys.exit(1 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# --------------------------------------------------------------------- CPO / SimPO / ORPO / KTO, naive loops
+from rl_core.preference import CPO_KINDS, cpo_loss, kto_loss, orpo_loss, simpo_loss  # noqa: E402
+
+
+def _lsig(x):
+    return -math.log1p(math.exp(-x)) if x >= 0 else x - math.log1p(math.exp(x))
+
+
+def _pairs(n, seed):
+    rng = np.random.default_rng(seed)
+    nc = [int(k) for k in rng.integers(1, 15, size=n)]
+    nr = [int(k) for k in rng.integers(1, 15, size=n)]
+    # summed log-probs: about -1.5 nats per token, so the averages lie in (-inf, 0) as real ones do
+    pc = [-abs(v) for v in rng.normal(1.5, 0.8, size=n) * np.array(nc)]
+    pr = [-abs(v) for v in rng.normal(1.8, 0.8, size=n) * np.array(nr)]
+    return pc, pr, nc, nr
+
+
+def _t64(x):
+    return torch.tensor(x, dtype=torch.float64)
+
+
+def naive_cpo(pc, pr, nc, nr, beta, kind, eps, gamma, nll_coef):
+    n = len(pc)
+    losses, lcs, lrs = [], [], []
+    for i in range(n):
+        lc, lr = (pc[i] / nc[i], pr[i] / nr[i]) if kind in ("ipo", "simpo") else (pc[i], pr[i])
+        d = lc - lr
+        if kind == "sigmoid":
+            losses.append(-(1 - eps) * _lsig(beta * d) - eps * _lsig(-beta * d))
+        elif kind == "simpo":
+            z = beta * d - gamma
+            losses.append(-(1 - eps) * _lsig(z) - eps * _lsig(-z))
+        elif kind == "hinge":
+            losses.append(max(0.0, 1 - beta * d))
+        else:
+            losses.append((d - 1 / (2 * beta)) ** 2)
+        lcs.append(lc)
+        lrs.append(lr)
+    nll = -sum(pc) / sum(nc)
+    return sum(losses) / n + nll_coef * nll, nll, lcs, lrs
+
+
+@pytest.mark.parametrize("kind", CPO_KINDS)
+@pytest.mark.parametrize("beta", [0.1, 2.0])
+@pytest.mark.parametrize("nll_coef", [0.0, 1.0])
+def test_cpo_kinds_match_naive(kind, beta, nll_coef):
+    pc, pr, nc, nr = _pairs(7, seed=1)
+    eps = 0.1 if kind in ("sigmoid", "simpo") else 0.0
+    loss, stats = cpo_loss(_t64(pc), _t64(pr), beta, kind, eps, chosen_lengths=_t64(nc),
+                           rejected_lengths=_t64(nr), gamma=0.7, nll_coef=nll_coef)
+    want, nll, lcs, lrs = naive_cpo(pc, pr, nc, nr, beta, kind, eps, 0.7, nll_coef)
+    assert loss.item() == pytest.approx(want, rel=1e-10)
+    assert stats["loss"] == pytest.approx(want, rel=1e-10)
+    assert stats["rewards/chosen"] == pytest.approx(beta * sum(lcs) / 7, rel=1e-10)
+    assert stats["rewards/accuracies"] == pytest.approx(sum(c > r for c, r in zip(lcs, lrs)) / 7)
+    assert stats["logps/rejected"] == pytest.approx(sum(lrs) / 7, rel=1e-10)
+    assert stats["nll_loss"] == (pytest.approx(nll, rel=1e-10) if nll_coef else 0.0)
+
+
+def test_simpo_is_cpo_simpo_without_nll_and_gradient():
+    pc, pr, nc, nr = _pairs(5, seed=2)
+    a, b = _t64(pc).requires_grad_(), _t64(pr).requires_grad_()
+    loss, _ = simpo_loss(a, b, _t64(nc), _t64(nr), beta=2.0, gamma=0.5)
+    want, _, _, _ = naive_cpo(pc, pr, nc, nr, 2.0, "simpo", 0.0, 0.5, 0.0)
+    assert loss.item() == pytest.approx(want, rel=1e-12)
+    loss.backward()
+    # d/d pc_i of mean(-log sigmoid(beta (pc/nc - pr/nr) - gamma)) = -beta / nc_i * sigmoid(-z_i) / B
+    for i in range(5):
+        z = 2.0 * (pc[i] / nc[i] - pr[i] / nr[i]) - 0.5
+        g = -2.0 / nc[i] / (1 + math.exp(z)) / 5
+        assert a.grad[i].item() == pytest.approx(g, rel=1e-10)
+        assert b.grad[i].item() == pytest.approx(-g * nc[i] / nr[i], rel=1e-10)
+
+
+def test_simpo_length_normalisation_matters():
+    """Doubling a response (same per-token log-prob, twice the tokens) leaves SimPO unchanged; CPO moves."""
+    pc, pr, nc, nr = _t64([-6.0]), _t64([-9.0]), _t64([3.0]), _t64([3.0])
+    base = simpo_loss(pc, pr, nc, nr)[0].item()
+    assert simpo_loss(2 * pc, pr, 2 * nc, nr)[0].item() == pytest.approx(base, rel=1e-14)
+    assert cpo_loss(2 * pc, pr, 0.5, nll_coef=0.0)[0].item() != pytest.approx(
+        cpo_loss(pc, pr, 0.5, nll_coef=0.0)[0].item())
+
+
+def naive_orpo(pc, pr, nc, nr, lam):
+    ors, lo = [], []
+    for i in range(len(pc)):
+        ac, ar = pc[i] / nc[i], pr[i] / nr[i]
+        log_odds = (ac - ar) - (math.log(1 - math.exp(ac)) - math.log(1 - math.exp(ar)))
+        lo.append(log_odds)
+        ors.append(_lsig(log_odds))
+    nll = -sum(pc) / sum(nc)
+    return nll - lam * sum(ors) / len(pc), nll, sum(ors) / len(pc), sum(lo) / len(pc)
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.1, 1.0])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_orpo_matches_naive(lam, seed):
+    pc, pr, nc, nr = _pairs(6, seed)
+    nc[0], pc[0] = 1, -0.2  # a short likely response: a = -0.2 > -ln 2, the other log1mexp branch
+    loss, stats = orpo_loss(_t64(pc), _t64(pr), _t64(nc), _t64(nr), lam)
+    want, nll, ratio, log_odds = naive_orpo(pc, pr, nc, nr, lam)
+    assert loss.item() == pytest.approx(want, rel=1e-10)
+    assert stats["nll_loss"] == pytest.approx(nll, rel=1e-10)
+    assert stats["log_odds_ratio"] == pytest.approx(ratio, rel=1e-10)
+    assert stats["log_odds_chosen"] == pytest.approx(log_odds, rel=1e-10)
+    # an explicit NLL replaces the default one
+    loss2, _ = orpo_loss(_t64(pc), _t64(pr), _t64(nc), _t64(nr), lam, chosen_nll=torch.tensor(3.0, dtype=torch.float64))
+    assert loss2.item() == pytest.approx(want - nll + 3.0, rel=1e-10)
+
+
+def test_orpo_gradient_by_finite_differences():
+    pc, pr, nc, nr = _pairs(4, seed=5)
+    a = _t64(pc).requires_grad_()
+    orpo_loss(a, _t64(pr), _t64(nc), _t64(nr), 0.5)[0].backward()
+    for i in range(4):
+        h = 1e-6
+        up, dn = list(pc), list(pc)
+        up[i] += h
+        dn[i] -= h
+        fd = (naive_orpo(up, pr, nc, nr, 0.5)[0] - naive_orpo(dn, pr, nc, nr, 0.5)[0]) / (2 * h)
+        assert a.grad[i].item() == pytest.approx(fd, rel=1e-6)
+
+
+def naive_kto(p, r, y, pk, rk, beta, wd, wu, kind):
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    z0 = max(0.0, sum(a - b for a, b in zip(pk, rk)) / len(pk)) if pk is not None else 0.0
+    losses = []
+    for pi, ri, yi in zip(p, r, y):
+        h = pi - ri
+        if kind == "kto":
+            losses.append(wd * (1 - sig(beta * (h - z0))) if yi else wu * (1 - sig(beta * (z0 - h))))
+        else:
+            losses.append(wd * (1 - sig(beta * h)) if yi else wu * sig(beta * h))
+    good = [beta * (a - b) for a, b, c in zip(p, r, y) if c]
+    bad = [beta * (a - b) for a, b, c in zip(p, r, y) if not c]
+    return sum(losses) / len(losses), z0, sum(good) / max(len(good), 1), sum(bad) / max(len(bad), 1)
+
+
+@pytest.mark.parametrize("kind", ["kto", "apo_zero_unpaired"])
+@pytest.mark.parametrize("weights", [(1.0, 1.0), (1.0, 1.33), (0.7, 1.0)])
+@pytest.mark.parametrize("with_kl", [True, False])
+def test_kto_matches_naive(kind, weights, with_kl):
+    rng = np.random.default_rng(4)
+    n = 9
+    p = list(rng.normal(-20, 5, size=n))
+    r = [v + d for v, d in zip(p, rng.normal(0, 3, size=n))]
+    y = [bool(v) for v in rng.integers(0, 2, size=n)]
+    pk = list(rng.normal(-25, 5, size=n))
+    rk = [v - abs(d) for v, d in zip(pk, rng.normal(0, 2, size=n))]  # policy above ref: z0 > 0
+    kl = {"policy_kl_logps": _t64(pk), "ref_kl_logps": _t64(rk)} if with_kl else {}
+    loss, stats = kto_loss(_t64(p), _t64(r), torch.tensor(y), 0.3, desirable_weight=weights[0],
+                           undesirable_weight=weights[1], kind=kind, **kl)
+    want, z0, rc, rr = naive_kto(p, r, y, pk if with_kl else None, rk, 0.3, *weights, kind)
+    assert loss.item() == pytest.approx(want, rel=1e-10)
+    assert stats["kl"] == pytest.approx(z0, rel=1e-10, abs=1e-15)
+    assert (stats["kl"] > 0) == with_kl
+    assert stats["rewards/chosen"] == pytest.approx(rc, rel=1e-10)
+    assert stats["rewards/rejected"] == pytest.approx(rr, rel=1e-10)
+    assert stats["n_desirable"] == sum(y)
+
+
+def test_kto_reference_point_clamped_and_detached():
+    p = _t64([-3.0, -4.0]).requires_grad_()
+    pk = _t64([-10.0, -10.0]).requires_grad_()
+    rk = _t64([-8.0, -8.0])  # policy BELOW ref on mismatched pairs: z0 = max(0, -2) = 0
+    loss, stats = kto_loss(p, _t64([-3.0, -4.0]), torch.tensor([1, 0]), 0.5, policy_kl_logps=pk, ref_kl_logps=rk)
+    assert stats["kl"] == 0.0
+    assert loss.item() == pytest.approx(0.5)  # at r = z0 = 0 each loss is 1 - sigmoid(0)
+    loss.backward()
+    assert pk.grad is None  # z0 is a constant of the loss
+    # one-sided batches: the absent side reports 0, margins 0
+    _, s = kto_loss(_t64([-1.0]), _t64([-2.0]), torch.tensor([True]), 0.1)
+    assert s["rewards/rejected"] == 0.0 and s["rewards/margins"] == 0.0 and s["n_undesirable"] == 0.0
+
+
+def test_new_losses_argument_checks():
+    z = torch.zeros(3)
+    with pytest.raises(ValueError, match="kind"):
+        cpo_loss(z, z, 0.1, "robust")
+    with pytest.raises(ValueError, match="length"):
+        cpo_loss(z, z, 0.1, "simpo")
+    with pytest.raises(ValueError, match="label_smoothing"):
+        cpo_loss(z, z, 0.1, "hinge", 0.1, nll_coef=0.0)
+    with pytest.raises(ValueError, match="nll"):
+        cpo_loss(z, z, 0.1, "sigmoid")  # nll_coef=1 needs lengths or an explicit NLL
+    with pytest.raises(ValueError, match="length"):
+        orpo_loss(z, z, None, None)
+    with pytest.raises(ValueError, match="labels"):
+        kto_loss(z, z, torch.zeros(4), 0.1)
+    with pytest.raises(ValueError, match="both"):
+        kto_loss(z, z, torch.zeros(3), 0.1, policy_kl_logps=z)
+    with pytest.raises(ValueError, match="kind"):
+        kto_loss(z, z, torch.zeros(3), 0.1, kind="bco")
