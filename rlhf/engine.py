@@ -67,29 +67,30 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.infra.config import UserError, check, check_positive, check_range, option
-from rl_core.infra.runs import (
-    MANIFEST_FILE,
-    SUMMARY_FILE,
-    MetricsLogger,
-    StopRequested,
-    StopSignals,
-    manifest_problem,
-    write_json,
-    write_manifest,
+from rl_core.infra.checkpoint import (
+    CHECKPOINT_DIR,
+    begin_checkpoint,
+    discard_partial,
+    io_errors,
+    io_reason,
+    prune_checkpoints,
+    seal_checkpoint,
+    step_dir,
+    usable_checkpoint,
+    write_failure,
 )
+from rl_core.infra.checkpoint import latest_checkpoint as _latest_in
+from rl_core.infra.config import UserError, check, check_positive, check_range, option
+from rl_core.infra.guard import MAX_CONSECUTIVE_NONFINITE, NonFiniteError, NonFiniteGuard, check_finite_parameters
+from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, write_json
 
 LengthOrder = Literal["transformers", "shuffled_batches"]  # EpochSampler's length-grouped orders
-CHECKPOINT_DIR = "checkpoints"
 TRAINER_STATE = "trainer_state.json"
 TOKENS_KEY = "train/num_tokens"
 PROCESS_GROUP_TIMEOUT = datetime.timedelta(hours=3)  # see run_on_main
 MAX_FLOAT32 = 3.4028234663852886e38
-MAX_CONSECUTIVE_NONFINITE = 10  # a run that only produces non-finite steps is stopped, whatever on_nonfinite says
-
-
-class NonFiniteError(UserError):
-    """A loss or gradient was NaN/inf and ``on_nonfinite`` is ``stop`` (or too many steps in a row were)."""
+__all__ = ["TrainConfig", "EpochSampler", "Run", "start_run", "run_on_main", "end_processes", "resume_position",
+           "latest_checkpoint", "NonFiniteError", "MAX_CONSECUTIVE_NONFINITE", "TOKENS_KEY", "CHECKPOINT_DIR"]
 
 
 # ----------------------------------------------------------------------------- the common config
@@ -225,11 +226,11 @@ class Run:
         self.total_steps = cfg.max_steps
         self.epoch = 0
         self.batch_in_epoch = 0
-        self.skipped_steps = 0
         self.extra_state: dict[str, Any] = {}
         self.resumed_from: Path | None = None
         self._resume_dir, self._resume_state = resume_dir, resume_state
-        self._consecutive_bad = 0
+        # one optimizer step's NaN/inf loss or gradient: skipped or stopped (rl_core.infra.guard)
+        self.guard = NonFiniteGuard(stage, cfg.on_nonfinite, warn=self.print)
         self._nonfinite_loss = False
         self._window: dict[str, list[float]] = {}
         self._window_tokens = 0.0
@@ -248,6 +249,19 @@ class Run:
         self._bar = None
         self._models: list[torch.nn.Module] = []  # prepared models: checked for NaN/inf before each save
         self._epoch_len = 0
+
+    @property
+    def skipped_steps(self) -> int:
+        """Optimizer steps skipped by the non-finite guard (their data counts as consumed)."""
+        return self.guard.skipped
+
+    @skipped_steps.setter
+    def skipped_steps(self, n: int) -> None:
+        self.guard.skipped = n
+
+    def latest_checkpoint(self) -> Path | None:
+        """This run's newest checkpoint directory (None before the first)."""
+        return _latest_in(self.out / CHECKPOINT_DIR, TRAINER_STATE)
 
     # ------------------------------------------------------------------ building blocks
     def dataloader(self, dataset: Sequence[Any], collate_fn: Callable[[list[Any]], Any], *,
@@ -405,7 +419,7 @@ class Run:
             signum = signum or (15 if float(flag) > 0 else 0)
         if not signum:
             return
-        path = self.save_checkpoint() or _latest_checkpoint(self.out / CHECKPOINT_DIR)
+        path = self.save_checkpoint() or self.latest_checkpoint()
         self._signals.restore()
         if self._bar is not None:
             self._bar.close()
@@ -484,19 +498,10 @@ class Run:
             what = "loss" if bad_loss.item() > 0 else f"gradient norm ({grad_norm})"
             where = f"step {self.step} (epoch {self.epoch}, batches up to {self.batch_in_epoch} of that epoch)"
             optimizer.zero_grad(set_to_none=True)
-            self.skipped_steps += 1
-            self._consecutive_bad += 1
-            last = _latest_checkpoint(self.out / CHECKPOINT_DIR)
-            hint = f"; the last good checkpoint is {last}" if last else ""
-            if self.cfg.on_nonfinite == "stop":
-                raise NonFiniteError(f"{self.stage}: non-finite {what} at {where}{hint}; "
-                                     "lower lr or set on_nonfinite: skip")
-            if self._consecutive_bad >= MAX_CONSECUTIVE_NONFINITE:
-                raise NonFiniteError(f"{self.stage}: {self._consecutive_bad} non-finite steps in a row, the last at "
-                                     f"{where}{hint}; lower lr or check the data")
-            self.print(f"warning: non-finite {what} at {where}; update skipped")
+            last = self.latest_checkpoint()
+            self.guard.skip_or_stop(what, where=where, hint=f"; the last good checkpoint is {last}" if last else "")
         else:
-            self._consecutive_bad = 0
+            self.guard.ok()
             optimizer.step()
             if scheduler is not None:
                 scheduler.step()
@@ -650,17 +655,13 @@ class Run:
         if self._saved_step == self.step:
             return None
         acc = self.accelerator
-        for name, p in ((n, p) for m in self._models for n, p in acc.unwrap_model(m).named_parameters()):
-            if not torch.isfinite(p).all():
-                raise NonFiniteError(f"{self.stage}: parameter {name} is non-finite at step {self.step}; "
-                                     "checkpoint not written")
+        check_finite_parameters(((n, p) for m in self._models for n, p in acc.unwrap_model(m).named_parameters()),
+                                self.stage, f"step {self.step}")
         root = self.out / CHECKPOINT_DIR
-        final = root / f"step-{self.step:07d}"
-        tmp = root / f".tmp-step-{self.step:07d}"
-        if self.is_main:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
+        final = step_dir(root, self.step)
+        tmp = begin_checkpoint(root, self.step) if self.is_main else None
         acc.wait_for_everyone()
+        tmp = tmp or root / f".tmp-{final.name}"  # the other processes write into the main process's directory
         try:
             acc.save_state(str(tmp))
             acc.wait_for_everyone()  # every process's files are in tmp before it is sealed and renamed
@@ -676,20 +677,13 @@ class Run:
                          # metrics.jsonl rows written so far: a resumed run keeps exactly these
                          "metrics_rows": self.logger.rows}
                 write_json(tmp / TRAINER_STATE, state)
-                write_manifest(tmp / MANIFEST_FILE)  # last: sizes and sha256 of every file, checked on resume
-                if final.exists():
-                    shutil.rmtree(final)
-                os.replace(tmp, final)
-        except (*_io_errors(), UserError) as e:  # a full disk: the earlier checkpoints are untouched
+                seal_checkpoint(tmp, final)  # the manifest last, then the atomic rename
+        except (*io_errors(), UserError) as e:  # a full disk: the earlier checkpoints are untouched
             if self.is_main:
                 shutil.rmtree(tmp, ignore_errors=True)
-            last = _latest_checkpoint(root)
-            raise UserError(f"{self.stage}: could not write checkpoint {final} ({_io_reason(e)}); "
-                            + (f"the last checkpoint {last} is intact" if last else "no earlier checkpoint exists")
-                            ) from None
+            raise write_failure(self.stage, final, root, e, marker=TRAINER_STATE) from None
         if self.is_main:
-            for old in _checkpoints(root)[:-self.cfg.keep_checkpoints]:
-                shutil.rmtree(old, ignore_errors=True)
+            prune_checkpoints(root, self.cfg.keep_checkpoints, marker=TRAINER_STATE)
         acc.wait_for_everyone()
         self._saved_step = self.step
         return final
@@ -724,9 +718,9 @@ class Run:
                 if model is not None:
                     save_model(acc.unwrap_model(model), tokenizer, self.out, state_dict=state_dict)
                 write_json(self.out / SUMMARY_FILE, full)
-            except (*_io_errors(), UserError) as e:
-                last = _latest_checkpoint(self.out / CHECKPOINT_DIR)
-                raise UserError(f"{self.stage}: could not save the final model in {self.out} ({_io_reason(e)}); "
+            except (*io_errors(), UserError) as e:
+                last = self.latest_checkpoint()
+                raise UserError(f"{self.stage}: could not save the final model in {self.out} ({io_reason(e)}); "
                                 f"the trained state is in {last}: free space and rerun with --resume") from None
         acc.wait_for_everyone()
         self.logger.close()
@@ -831,14 +825,13 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     resume_dir, resume_state = None, None
     root = out / CHECKPOINT_DIR
     if resume:
-        resume_dir = _usable_checkpoint(root, report=accelerator.is_main_process)
+        resume_dir = usable_checkpoint(root, report=accelerator.is_main_process)
         if resume_dir is not None:
             resume_state = json.loads((resume_dir / TRAINER_STATE).read_text())
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         # Half-written checkpoints of a killed run are never resumed from; a fresh run drops old ones.
-        for tmp in root.glob(".tmp-*") if root.is_dir() else []:
-            shutil.rmtree(tmp, ignore_errors=True)
+        discard_partial(root)
         if not resume and root.is_dir():
             shutil.rmtree(root)
     accelerator.wait_for_everyone()
@@ -883,62 +876,9 @@ def resume_position(epoch: int, batch_in_epoch: int, epoch_batches: int, saved_p
     return epoch, consumed // processes
 
 
-def _checkpoints(root: Path) -> list[Path]:
-    if not root.is_dir():
-        return []
-    found = [p for p in root.iterdir() if p.is_dir() and p.name.startswith("step-") and (p / TRAINER_STATE).is_file()]
-    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
-
-
-def _latest_checkpoint(root: Path) -> Path | None:
-    found = _checkpoints(root)
-    return found[-1] if found else None
-
-
-def _usable_checkpoint(root: Path, report: bool = True) -> Path | None:
-    """The newest checkpoint whose files match its manifest (sizes and sha256); None when there is none.
-
-    Each newer damaged or incomplete checkpoint is reported in one line on stderr and passed over; when none
-    is usable the run starts from scratch, as a run killed before its first checkpoint does."""
-    import sys
-
-    # every step-N directory, also those missing trainer_state.json (the manifest names what is missing)
-    found = sorted((p for p in (root.iterdir() if root.is_dir() else []) if p.is_dir() and p.name.startswith("step-")
-                    and p.name[5:].isdigit()), key=lambda p: int(p.name[5:]))
-    usable = None
-    bad: list[tuple[Path, str]] = []
-    for ckpt in reversed(found):
-        problem = manifest_problem(ckpt / MANIFEST_FILE)
-        if problem is None:
-            usable = ckpt
-            break
-        bad.append((ckpt, problem))
-    if report:
-        then = f"resuming from {usable.name}" if usable else "starting from scratch"
-        for b, why in bad:
-            print(f"warning: checkpoint {b} is damaged or incomplete ({why}); {then}", file=sys.stderr, flush=True)
-    return usable
-
-
-def _io_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions a failed write raises (safetensors reports a full disk as SafetensorError, not OSError)."""
-    try:
-        from safetensors import SafetensorError
-
-        return (OSError, SafetensorError)
-    except ImportError:  # pragma: no cover
-        return (OSError,)
-
-
-def _io_reason(e: BaseException) -> str:
-    if isinstance(e, OSError) and e.strerror:
-        return e.strerror
-    return str(e).splitlines()[0] if str(e) else type(e).__name__
-
-
 def latest_checkpoint(output_dir: str | Path) -> Path | None:
     """The newest complete checkpoint directory of a run (None when there is none)."""
-    return _latest_checkpoint(Path(output_dir) / CHECKPOINT_DIR)
+    return _latest_in(Path(output_dir) / CHECKPOINT_DIR, TRAINER_STATE)
 
 
 def _set_epoch(loader: Any, epoch: int) -> None:

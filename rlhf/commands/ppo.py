@@ -73,6 +73,7 @@ from typing import Any, Literal
 import torch
 
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
+from rl_core.infra.guard import NonFiniteGuard, guarded_clip_grad_norm
 from rlhf.engine import TrainConfig
 
 Algo = Literal["ppo", "rloo", "grpo", "reinforce"]
@@ -284,7 +285,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_rewards
     from rl_core.masked import masked_mean, masked_whiten
     from rl_core.ppo import ppo_update
-    from rlhf.engine import NonFiniteError, start_run
+    from rlhf.engine import start_run
     from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
     from rlhf.rollout import decode_responses, encode_prompts, sample
     from rlhf.scorers import call_scorer, load_function, load_scorer
@@ -338,23 +339,12 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     if test_prompts and run.step == 0:
         evaluate_now()
 
-    skipped = int(run.extra_state.get("skipped_minibatches", 0))  # checkpointed, so a resumed run counts on
-
-    def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> float:
-        # The engine's non-finite guard, for the optimizer steps ppo_update takes: a NaN/inf gradient is dropped
-        # (AdamW skips parameters whose grad is None), or stops the run under on_nonfinite: stop.
-        nonlocal skipped
-        norm = float(run.accelerator.clip_grad_norm_(params, max_norm))
-        if not math.isfinite(norm):
-            if cfg.on_nonfinite == "stop":
-                raise NonFiniteError(f"{cfg.algo}: non-finite gradient norm at step {run.step + 1}; lower lr or "
-                                     "set on_nonfinite: skip")
-            run.print(f"warning: {cfg.algo}: non-finite loss or gradient (grad norm {norm}) at step {run.step + 1}; "
-                      "minibatch update skipped")
-            skipped += 1
-            for p in params:
-                p.grad = None
-        return norm
+    # The non-finite guard of the optimizer steps ppo_update takes: a NaN/inf gradient is dropped (AdamW skips
+    # parameters whose grad is None), or stops the run under on_nonfinite: stop. Checkpointed, so a resumed run
+    # counts on.
+    guard = NonFiniteGuard(cfg.algo, cfg.on_nonfinite, update="minibatch update", warn=run.print)
+    guard.skipped = int(run.extra_state.get("skipped_minibatches", 0))
+    clip_grad_norm = guarded_clip_grad_norm(guard, run.accelerator.clip_grad_norm_, where=lambda: f"step {run.step + 1}")
 
     for prompt_groups in run.train_steps(prompt_dl):
         prompts = [p for group in prompt_groups for p in group for _ in range(k)]  # k consecutive copies each
@@ -440,7 +430,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         kl_ctl.update(run.mean_over_processes(shaped["kl"]), len(prompts) * run.accelerator.num_processes)
         run.advance_step()  # one rollout step done (ppo_update took the optimizer steps): run.step == step
         run.extra_state["kl_coef"] = kl_ctl.value
-        run.extra_state["skipped_minibatches"] = skipped
+        run.extra_state["skipped_minibatches"] = guard.skipped
 
         t_end = time.perf_counter()
         critic_metrics = {"loss/value": update["value_loss"], "val/clipfrac": update.get("value_clipfrac", 0.0),
@@ -466,7 +456,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             "train/grad_norm": update["grad_norm"],
             "train/learning_rate": float(optimizer.param_groups[0]["lr"]),
             "train/early_stopped": update["early_stopped"],
-            "train/skipped_minibatches": float(skipped),
+            "train/skipped_minibatches": float(guard.skipped),
             "time/rollout_s": t_generated - t_start,
             "time/step_s": t_end - t_start,
             "time/step_cpu_s": time.process_time() - cpu_start,  # CPU seconds: comparable on a shared machine

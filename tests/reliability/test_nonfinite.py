@@ -78,7 +78,7 @@ def test_nonfinite_loss_skips_the_update(stage, value, stage_argv, tmp_path, mon
         rows = [r for r in read_metrics(run) if "train/skipped_minibatches" in r]
         assert rows[-1]["train/skipped_minibatches"] >= 1  # the poisoned minibatch's update was dropped
     else:
-        assert f"warning: non-finite loss at step 2 (epoch" in err and "update skipped" in err, err[-2000:]
+        assert f"warning: {stage}: non-finite loss at step 2 (epoch" in err and "update skipped" in err, err[-2000:]
         row = next(r for r in read_metrics(run) if r["step"] == 2 and "train/skipped_steps" in r)
         assert row["train/skipped_steps"] == 1
         # step 2 changed nothing: its checkpoint holds step 1's weights
@@ -99,7 +99,7 @@ def test_nonfinite_loss_stops_with_where(stage, stage_argv, tmp_path, monkeypatc
     assert main([*stage_argv[stage], "--output_dir", str(run), "--on_nonfinite", "stop"]) == 2
     line = _error_line(capsys)
     if stage == "ppo":
-        assert line.startswith("error: ppo: non-finite gradient norm at step 2"), line
+        assert line.startswith("error: ppo: non-finite loss or gradient (grad norm nan) at step 2"), line
     else:
         assert line.startswith(f"error: {stage}: non-finite loss at step 2 (epoch 0"), line
     assert "on_nonfinite: skip" in line

@@ -1,0 +1,122 @@
+"""rl_core.infra.checkpoint (atomic, verified, rotated checkpoint directories) and rl_core.infra.guard (the one
+non-finite guard), on their own: no model, no accelerate."""
+
+from __future__ import annotations
+
+import errno
+import math
+
+import pytest
+import torch
+
+from rl_core.infra.checkpoint import (
+    begin_checkpoint,
+    checkpoint_step,
+    discard_partial,
+    latest_checkpoint,
+    list_checkpoints,
+    prune_checkpoints,
+    seal_checkpoint,
+    step_dir,
+    usable_checkpoint,
+    write_checkpoint,
+)
+from rl_core.infra.config import UserError
+from rl_core.infra.guard import NonFiniteError, NonFiniteGuard, check_finite_parameters, guarded_clip_grad_norm
+from rl_core.infra.runs import MANIFEST_FILE
+
+
+def _write(text: str):
+    return lambda d: (d / "state.txt").write_text(text)
+
+
+def test_write_checkpoint_seals_renames_and_prunes(tmp_path):
+    root = tmp_path / "checkpoints"
+    paths = [write_checkpoint(root, s, _write(f"step {s}"), keep=2, what="t") for s in (1, 2, 3)]
+    assert paths[-1] == step_dir(root, 3) and paths[-1].name == "step-0000003"
+    assert [checkpoint_step(p) for p in list_checkpoints(root)] == [2, 3]  # rotated to the newest two
+    assert (paths[-1] / MANIFEST_FILE).is_file() and (paths[-1] / "state.txt").read_text() == "step 3"
+    assert not list(root.glob(".tmp-*"))
+    assert latest_checkpoint(root) == paths[-1] == usable_checkpoint(root)
+    # the same step again replaces it
+    write_checkpoint(root, 3, _write("again"), keep=2, what="t")
+    assert (step_dir(root, 3) / "state.txt").read_text() == "again"
+
+
+def test_usable_checkpoint_passes_over_damaged_ones(tmp_path, capsys):
+    root = tmp_path / "checkpoints"
+    for s in (1, 2, 3):
+        write_checkpoint(root, s, _write(f"step {s}"), keep=5, what="t")
+    (step_dir(root, 3) / "state.txt").write_text("step 9")  # same size, other bytes
+    (step_dir(root, 2) / MANIFEST_FILE).unlink()  # never sealed
+    assert usable_checkpoint(root) == step_dir(root, 1)
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(line.startswith("warning: checkpoint ") for line in err)
+    assert "does not match its sha256" in err[0] and "no manifest.json" in err[1]
+    assert usable_checkpoint(tmp_path / "none") is None
+
+
+def test_a_failed_write_leaves_earlier_checkpoints_and_says_so(tmp_path):
+    root = tmp_path / "checkpoints"
+    write_checkpoint(root, 1, _write("one"), keep=2, what="t")
+
+    def full_disk(d):
+        (d / "half").write_text("x")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(UserError, match=r"^t: could not write checkpoint .*step-0000002 \(No space left on device\); "
+                                        r"the last checkpoint .*step-0000001 is intact$"):
+        write_checkpoint(root, 2, full_disk, keep=2, what="t")
+    assert [p.name for p in root.iterdir()] == ["step-0000001"]
+
+
+def test_partial_directories_are_discarded_and_never_listed(tmp_path):
+    root = tmp_path / "checkpoints"
+    tmp = begin_checkpoint(root, 4)
+    (tmp / "x").write_text("x")
+    assert list_checkpoints(root) == [] and usable_checkpoint(root) is None
+    discard_partial(root)
+    assert not tmp.exists()
+    # the step-by-step API gives the same result as write_checkpoint
+    tmp = begin_checkpoint(root, 5)
+    (tmp / "x").write_text("x")
+    final = seal_checkpoint(tmp, step_dir(root, 5))
+    prune_checkpoints(root, 1)
+    assert usable_checkpoint(root) == final and not tmp.exists()
+
+
+def test_guard_skips_counts_and_stops():
+    warnings: list[str] = []
+    guard = NonFiniteGuard("sft", "skip", max_consecutive=3, warn=warnings.append)
+    guard.skip_or_stop("loss", where="step 1")
+    guard.ok()
+    guard.skip_or_stop("loss", where="step 3")
+    guard.skip_or_stop("loss", where="step 4")
+    assert guard.skipped == 3 and guard.consecutive == 2
+    assert warnings == [f"warning: sft: non-finite loss at step {s}; update skipped" for s in (1, 3, 4)]
+    with pytest.raises(NonFiniteError, match=r"^sft: 3 non-finite updates in a row, the last at step 5; lower lr"):
+        guard.skip_or_stop("loss", where="step 5")
+    stop = NonFiniteGuard("dpo", "stop", warn=warnings.append)
+    with pytest.raises(NonFiniteError, match=r"^dpo: non-finite loss at step 2; the last good checkpoint is c; "
+                                             r"lower lr or set on_nonfinite: skip$"):
+        stop.skip_or_stop("loss", where="step 2", hint="; the last good checkpoint is c")
+    restored = NonFiniteGuard("sft")
+    restored.load_state_dict(guard.state_dict())
+    assert restored.skipped == 4 and restored.consecutive == 3
+
+
+def test_guarded_clip_drops_non_finite_gradients_only():
+    w = torch.nn.Parameter(torch.ones(3))
+    guard = NonFiniteGuard("ppo", "skip", update="minibatch update", warn=lambda m: None)
+    clip = guarded_clip_grad_norm(guard, where=lambda: "step 7")
+    (w * torch.tensor([1.0, 2.0, 2.0])).sum().backward()
+    assert clip([w], 1.0) == pytest.approx(3.0) and w.grad is not None
+    assert float(w.grad.norm()) == pytest.approx(1.0)  # clipped to max_norm
+    w.grad = torch.tensor([math.nan, 0.0, 0.0])
+    assert math.isnan(clip([w], 1.0)) and w.grad is None and guard.skipped == 1
+
+
+def test_check_finite_parameters_names_the_tensor():
+    check_finite_parameters([("a", torch.ones(2)), ("steps", torch.tensor([1]))], "control", "env step 8")
+    with pytest.raises(NonFiniteError, match=r"^control: parameter b is non-finite at env step 8; checkpoint not"):
+        check_finite_parameters([("a", torch.ones(2)), ("b", torch.tensor([1.0, math.inf]))], "control", "env step 8")
