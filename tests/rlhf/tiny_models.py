@@ -258,3 +258,24 @@ def datasets_for(root: Path, n: int = 16, seed: int = 0) -> dict[str, Path]:
     paths["sft_messages_disk"] = write_rows(root / "sft_messages_disk", out["sft_messages"])
     paths["prefs_chat_disk"] = write_rows(root / "prefs_chat_disk", out["prefs_chat"])
     return paths
+
+
+def build_end_of_turn_model(tokenizer: Any, out: Path) -> Path:
+    """A GPT-2 that emits the end-of-turn token ``<|im_end|>`` at every step (probability ~1 - 1e-6): its
+    hidden state is constant (the final norm's weight is zero, so only its bias is left) and only the
+    ``<|im_end|>`` row of the untied output head is non-zero. A sampler that stops on the end of turn
+    returns one token; one that stops only on EOS (``<|endoftext|>`` here) never stops."""
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    build_model("gpt2", tokenizer, out, tie_word_embeddings=False)
+    model = AutoModelForCausalLM.from_pretrained(str(out))
+    eot = tokenizer.convert_tokens_to_ids(IM_END)
+    with torch.no_grad():
+        v = torch.randn(HIDDEN, generator=torch.Generator().manual_seed(0))
+        model.transformer.ln_f.weight.zero_()
+        model.transformer.ln_f.bias.copy_(v)
+        model.lm_head.weight.zero_()
+        model.lm_head.weight[eot] = 30.0 * v / v.dot(v)  # logit 30 for <|im_end|>, 0 for every other token
+    model.save_pretrained(str(out))
+    return out
