@@ -18,14 +18,16 @@ from typing import Literal
 import torch
 
 from rl_core.losses import (
+    GRPO_LOSS_TYPES,
     _ratio_stats,
     entropy_loss,
+    grpo_loss,
     policy_gradient_loss,
     ppo_clip_loss,
     ppo_kl_penalty_loss,
     value_loss,
 )
-from rl_core.kl import kl_estimate
+from rl_core.kl import kl_loss_terms
 from rl_core.masked import explained_variance, masked_mean, masked_whiten
 
 __all__ = ["ppo_update"]
@@ -73,6 +75,10 @@ def ppo_update(
     loss_kind: LossKind = "clip",
     kl_coef: float = 0.0,
     ref_kl_coef: float = 0.0,
+    ref_kl_importance_correction: bool = True,
+    loss_aggregation: str = "dapo",
+    clip_eps_high: float | None = None,
+    max_completion_length: int | None = None,
     normalize_advantages: bool = False,
     micro_batch_size: int | None = None,
     lr: float | None = None,
@@ -113,9 +119,22 @@ def ppo_update(
             ``n_epochs=1`` and ``minibatch_size=N``).
         kl_coef: penalty coefficient for ``"kl_penalty"`` (adapt with ``ppo_penalty_coef_update``).
         ref_kl_coef: GRPO's KL-to-reference penalty in the loss (Shao et al. 2024, eq. 3; TRL's ``beta``):
-            adds ``ref_kl_coef * masked_mean(k3(logprobs, batch["ref_logprobs"]))``, the k3 estimator of
-            KL(pi || ref) of :func:`rl_core.kl.kl_estimate`, reported as ``ref_kl``. 0 = off (no
-            ``ref_logprobs`` needed).
+            adds ``ref_kl_coef`` times the token mean of :func:`rl_core.kl.kl_loss_terms` (k3 of
+            KL(pi || ref)), reported as ``ref_kl``. 0 = off (no ``ref_logprobs`` needed).
+        ref_kl_importance_correction: multiply that k3 by ``pi / pi_old`` (TRL 1.20's
+            ``use_bias_correction_kl``, its default): plain k3 in a loss has the gradient of the FORWARD
+            KL(ref || pi); with the ratio the expected gradient is that of KL(pi || ref), on- and
+            off-policy (docs/kl.md).
+        loss_aggregation: how a minibatch's per-token clipped loss (``loss_kind="clip"``) becomes one
+            number, TRL's GRPO ``loss_type`` (:func:`rl_core.losses.aggregate_token_loss`), the optimizer
+            step spanning one minibatch: ``dapo`` (default) -- sum over the minibatch's real tokens / their
+            count, whatever the micro-batching; ``bnpo`` -- each micro-batch's own token mean, micro-batches
+            weighted equally; ``grpo`` -- the mean over sequences of each sequence's token mean; ``dr_grpo``
+            -- the sum / (rows * ``max_completion_length``). Value and entropy terms stay token means.
+        clip_eps_high: upper ratio clip ``1 + clip_eps_high`` (DAPO's clip-higher); ``None`` = ``clip_eps``.
+            With it, or with an aggregation other than ``dapo``, the policy loss is
+            :func:`rl_core.losses.grpo_loss` (the KL term joins the per-token loss before aggregating).
+        max_completion_length: the ``dr_grpo`` constant.
         normalize_advantages: whiten advantages per minibatch (masked, over real elements).
         micro_batch_size: split each minibatch into micro-batches of this many rows, backward each
             (gradient accumulation) and step once. Each micro-batch's loss (a masked mean over its own
@@ -170,6 +189,10 @@ def ppo_update(
         raise ValueError("value_clip_eps needs batch['old_values']")
     if ref_kl_coef and "ref_logprobs" not in batch:
         raise KeyError("ref_kl_coef needs batch['ref_logprobs']")
+    if loss_aggregation not in GRPO_LOSS_TYPES:
+        raise ValueError(f"loss_aggregation must be one of {'|'.join(GRPO_LOSS_TYPES)}, got {loss_aggregation!r}")
+    if loss_aggregation == "dr_grpo" and not max_completion_length:
+        raise ValueError("loss_aggregation='dr_grpo' needs max_completion_length")
     params = list(params)
     backward = backward if backward is not None else (lambda loss: loss.backward())
     clip_grad_norm = clip_grad_norm if clip_grad_norm is not None else torch.nn.utils.clip_grad_norm_
@@ -204,12 +227,22 @@ def ppo_update(
                 keep = torch.broadcast_to(mask != 0, old_logprobs.shape)
                 counts = keep.reshape(keep.shape[0], -1).sum(dim=1).to(torch.float64).cpu()
             total_count = max(float(counts.sum()), 1.0)
+            rows = old_logprobs.shape[0]
+            n_micro = -(-rows // micro)
 
             optimizer.zero_grad(set_to_none=True)
             acc: dict[str, float] = {}
             for m0 in range(0, old_logprobs.shape[0], micro):
                 sl = slice(m0, m0 + micro)
-                weight = float(counts[sl].sum()) / total_count
+                # Each micro-batch's share of the minibatch's loss, so that the summed gradient is the
+                # aggregation's over the whole minibatch: by real tokens (dapo), by rows (grpo, dr_grpo:
+                # each micro loss averages over its own rows), or equal (bnpo).
+                if loss_aggregation == "dapo":
+                    weight = float(counts[sl].sum()) / total_count
+                elif loss_aggregation == "bnpo":
+                    weight = 1.0 / n_micro
+                else:
+                    weight = len(range(rows)[sl]) / rows
                 stats = _micro_step(
                     evaluate,
                     {k: v[sl] for k, v in mb.items()},
@@ -221,6 +254,10 @@ def ppo_update(
                     clip_eps=clip_eps,
                     kl_coef=kl_coef,
                     ref_kl_coef=ref_kl_coef,
+                    ref_kl_importance_correction=ref_kl_importance_correction,
+                    loss_aggregation=loss_aggregation,
+                    clip_eps_high=clip_eps_high,
+                    max_completion_length=max_completion_length,
                     vf_coef=vf_coef,
                     ent_coef=ent_coef,
                     value_clip_eps=value_clip_eps,
@@ -265,6 +302,10 @@ def _micro_step(
     clip_eps: float,
     kl_coef: float,
     ref_kl_coef: float,
+    ref_kl_importance_correction: bool,
+    loss_aggregation: str,
+    clip_eps_high: float | None,
+    max_completion_length: int | None,
     vf_coef: float,
     ent_coef: float,
     value_clip_eps: float | None,
@@ -279,7 +320,19 @@ def _micro_step(
                 f"shape {tuple(old_logprobs.shape)}"
             )
 
-    if loss_kind == "clip":
+    ref_kl_used = False
+    if loss_kind == "clip" and (loss_aggregation != "dapo" or clip_eps_high is not None):
+        # GRPO-style: the KL term joins the per-token loss before the aggregation, as in TRL.
+        loss, stats = grpo_loss(
+            logprobs, old_logprobs, advantages, mask, loss_type=loss_aggregation, clip_eps=clip_eps,
+            clip_eps_high=clip_eps_high, ref_logprobs=micro.get("ref_logprobs") if ref_kl_coef else None,
+            kl_coef=ref_kl_coef, kl_importance_correction=ref_kl_importance_correction,
+            max_completion_length=max_completion_length,
+        )
+        if ref_kl_coef:
+            stats["ref_kl"] = stats.pop("kl")
+        ref_kl_used = True
+    elif loss_kind == "clip":
         loss, stats = ppo_clip_loss(logprobs, old_logprobs, advantages, clip_eps, mask)
     elif loss_kind == "kl_penalty":
         loss, stats = ppo_kl_penalty_loss(logprobs, old_logprobs, advantages, kl_coef, mask)
@@ -287,8 +340,12 @@ def _micro_step(
         loss, stats = policy_gradient_loss(logprobs, advantages, mask)
         stats.update(_ratio_stats(logprobs, old_logprobs, mask))
 
-    if ref_kl_coef:
-        ref_kl = masked_mean(kl_estimate(logprobs, micro["ref_logprobs"].detach(), "k3"), mask)
+    if ref_kl_coef and not ref_kl_used:
+        ref_kl = masked_mean(
+            kl_loss_terms(logprobs, micro["ref_logprobs"], "k3", old_logprobs=old_logprobs,
+                          importance_correction=ref_kl_importance_correction),
+            mask,
+        )
         loss = loss + ref_kl_coef * ref_kl
         stats["ref_kl"] = float(ref_kl.detach())
 
