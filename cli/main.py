@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from rl_core.infra.config import UserError
+from rl_core.infra.runs import end_runs, os_error_line
 
 
 @dataclass(frozen=True)
@@ -248,18 +249,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name = argv[0]
     previous_handlers = _terminate_as_interrupt()
+    ok = False
     try:
         if name not in COMMANDS:
             close = difflib.get_close_matches(name, list(COMMANDS), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else f"; commands: {', '.join(COMMANDS)}"
             raise UserError(f"unknown command '{name}'{hint}")
         result = run_command(name, argv[1:])
-        return result.returncode if isinstance(result, Relaunched) else 0
+        code = result.returncode if isinstance(result, Relaunched) else 0
+        ok = code == 0
+        return code
     except UserError as e:
         if debug:
             raise
         _close_progress_bars()
-        print(error_line(e), file=sys.stderr)
+        print(error_line(f"{e}{end_runs(False)}"), file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         # rl_core.infra.runs.StopRequested: a run stopped by SIGINT/SIGTERM (after its checkpoint), 128 + signal
@@ -267,18 +271,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
         return getattr(e, "exit_code", 130)
     except OSError as e:
-        import errno
-
-        if debug or e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        # permission, full disk, read-only or network file system...: the file and the reason, in one line
+        if debug:
             raise
         _close_progress_bars()
-        print(f"error: could not write {e.filename or 'a file'}: {e.strerror}", file=sys.stderr)
+        print(error_line(os_error_line(e) + end_runs(False)), file=sys.stderr)
         return 2
     finally:
+        # an --overwrite's old run is deleted if this run went well, put back if it failed before it started;
+        # the output-directory locks are released
+        end_runs(ok)
         _restore_handlers(previous_handlers)
 
 
-def error_line(e: BaseException) -> str:
+def error_line(e: BaseException | str) -> str:
     """``error: <message>`` on one line, whatever the message quotes (a value or key holding a newline)."""
     return "error: " + str(e).replace("\r", "\\r").replace("\n", "\\n")
 

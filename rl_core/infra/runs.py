@@ -1,15 +1,33 @@
-"""Run directories: refuse to clobber, save the resolved config, log metrics, write atomically.
+"""Run directories: refuse to clobber, one run per directory, save the resolved config, log metrics, write
+atomically.
 
 Shared by `rlhf control` and every language-model stage. This is I/O plumbing, kept
 apart from the math modules (which import only torch).
+
+An output directory is guarded three ways (docs/reliability.md):
+
+* **one run at a time**: the run holds an exclusive ``flock`` on ``output_dir/.lock`` (which names its PID) for
+  as long as it runs; a second run is refused in one line naming the holder. The kernel drops the lock when the
+  holder dies, however it dies, so a stale ``.lock`` left by a killed run is simply taken over. Under
+  ``accelerate launch`` only the main process takes it; a launcher that takes it and then starts the launched
+  processes passes it on through the environment (:data:`LOCKS_ENV`).
+* **nothing that is an input is deleted**: every config field whose value is an existing path (model,
+  reference, reward model, data) and the config file itself must lie outside ``output_dir`` when ``--overwrite``
+  would replace it, and no input may BE ``output_dir`` whatever the mode (the run writes there).
+* **``--overwrite`` is undoable until the new run has started**: the old run is moved aside into
+  ``output_dir/.overwritten-run`` and deleted only when the new run logs its first metrics row (or ends
+  cleanly); a new run that fails before that gets the old one back (:func:`end_runs`), and a run killed in
+  between gets it back at the next start in that directory.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -19,28 +37,53 @@ from rl_core.infra.config import UserError, to_dict
 CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.jsonl"
 SUMMARY_FILE = "summary.json"
+LOCK_FILE = ".lock"
+ASIDE_DIR = ".overwritten-run"  # the run --overwrite replaces, until the new one has started
+_ASIDE_PARTIAL = ".overwritten-run.partial"  # being filled: a kill part-way leaves it, restored at next start
+LOCKS_ENV = "RLHF_OUTPUT_DIR_LOCKS"  # JSON {output dir: pid}: the locks a launcher holds for the processes it starts
+_NOT_RUN = {CONFIG_FILE, LOCK_FILE}
+
+_held: dict[str, int] = {}  # resolved output dir -> fd of its flock'ed .lock, held by this process
+_pending: set[Path] = set()  # resolved output dirs whose old run this process moved aside
 
 
 def holds_run(path: Path) -> bool:
-    """A directory holds a run when it has anything beyond a saved config."""
-    return path.is_dir() and any(p.name != CONFIG_FILE for p in path.iterdir())
+    """A directory holds a run when it has anything beyond a saved config (and a lock file)."""
+    return path.is_dir() and any(p.name not in _NOT_RUN for p in path.iterdir())
 
 
 def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = False, resume: bool = False,
-                       check_config: bool = True) -> Path:
-    """Create the output directory, refusing to mix runs.
+                       check_config: bool = True, inputs: dict[str, str | Path | None] | None = None) -> Path:
+    """Create and lock the output directory, refusing to mix runs or to destroy inputs.
 
-    - a directory that already holds a run is refused unless ``overwrite`` (delete it
-      first) or ``resume`` (continue it: its saved config must match ``cfg``, unless
+    - no input path (every config field whose value is an existing path, plus ``inputs``, e.g. the config
+      file) may be the output directory, nor, with ``overwrite``, lie inside it;
+    - ``output_dir/.lock`` is taken (:func:`lock_output_dir`): a directory another live run holds is refused;
+    - a directory that already holds a run is refused unless ``overwrite`` (move it aside, delete it once the
+      new run has started) or ``resume`` (continue it: its saved config must match ``cfg``, unless
       ``check_config`` is False: `rlhf pipeline` re-runs the stages whose config changed);
     - the resolved config is saved as ``config.yaml``.
-    Nothing is deleted or written before every check has passed.
+    Nothing is moved or written before every check has passed.
     """
     out = Path(output_dir)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"output_dir {out} exists and is not a directory")
+    try:
+        if out.exists() and not out.is_dir():
+            raise UserError(f"output_dir {out} exists and is not a directory")
+    except OSError as e:  # a name too long, a directory above it that may not be read
+        raise UserError(f"cannot create output_dir {out}: {os_error_text(e)}") from None
     if overwrite and resume:
         raise UserError("--overwrite and --resume are mutually exclusive")
+    check_inputs_outside(out, cfg, inputs, overwrite=overwrite)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create output_dir {out}: {os_error_text(e)}") from None
+    if lock_output_dir(out) == "inherited":
+        # a launcher (`--accelerate_config`) prepared this directory and holds its lock for us: the checks,
+        # and an --overwrite's moving aside, are done
+        save_config(cfg, out / CONFIG_FILE)
+        return out
+    restore_aside(out)  # an --overwrite killed before its new run started: the old run comes back first
     if holds_run(out):
         if resume:
             saved = out / CONFIG_FILE
@@ -50,13 +93,286 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
                     raise UserError(f"--resume: the config differs from the one saved in {saved}: "
                                     + ", ".join(diff[:5]) + ("" if len(diff) <= 5 else f" (+{len(diff) - 5} more)"))
         elif overwrite:
-            shutil.rmtree(out)
+            _move_aside(out)
         else:
             raise UserError(f"output_dir {out} already holds a run; pass --resume to continue it "
                             "or --overwrite to replace it")
-    out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / CONFIG_FILE)
     return out
+
+
+# ----------------------------------------------------------------------------- inputs are never destroyed
+def input_paths(cfg: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """``(field, value)`` for every field of ``cfg`` (nested sections and lists included) whose value names an
+    existing file or directory; ``output_dir`` fields are the outputs, not inputs."""
+    import dataclasses
+
+    found: list[tuple[str, str]] = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name, None)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            found += input_paths(value, f"{name}.")
+            continue
+        if f.name == "output_dir":
+            continue
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if isinstance(v, (str, Path)) and str(v).strip() and _exists(v):
+                found.append((name, str(v)))
+    return found
+
+
+def _exists(path: str | Path) -> bool:
+    try:
+        return os.path.exists(path)
+    except (ValueError, OSError):  # a NUL byte, a name too long: not a path
+        return False
+
+
+def _within(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def check_inputs_outside(out: Path, cfg: Any, inputs: dict[str, str | Path | None] | None = None, *,
+                         overwrite: bool = False) -> None:
+    """Refuse (one line) an input path that IS ``out`` (the run writes there), or, when ``overwrite`` would
+    replace ``out``, one that lies inside it."""
+    root = out.resolve()
+    named = input_paths(cfg) + [(k, str(v)) for k, v in (inputs or {}).items() if v and _exists(v)]
+    for name, value in named:
+        p = Path(value).resolve()
+        if p == root:
+            raise UserError(f"{name} {value} is the output_dir: the run would write over it; choose another "
+                            "output_dir")
+        if overwrite and _within(p, root):
+            raise UserError(f"--overwrite would delete {name} {value}: it lies inside output_dir {out}; choose "
+                            "another output_dir or move it out first")
+
+
+# ----------------------------------------------------------------------------- one run per output directory
+def lock_output_dir(out: str | Path) -> str:
+    """Take the exclusive lock ``out/.lock`` for this process, until :func:`release_output_dirs` or exit.
+
+    Returns ``"taken"``, ``"held"`` (this process already holds it: the pipeline's stages, tests that run
+    several commands in one process) or ``"inherited"`` (held by the launcher that started this process,
+    :data:`LOCKS_ENV`). Raises UserError naming the holder's PID when another run holds it.
+
+    ``flock`` locks belong to the open file, so the kernel releases them when the holder exits or is killed:
+    a ``.lock`` file left behind by a dead run is stale and is simply locked again. Where the file system
+    offers no ``flock`` (some network file systems) the PID in the file decides: a live process holds it.
+    """
+    out = Path(out)
+    key = str(out.resolve())
+    if key in _held:
+        return "held"
+    path = out / LOCK_FILE
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise UserError(f"cannot lock output_dir {out} ({path}: {os_error_text(e)})") from None
+        try:
+            holder = _flock_or_holder(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        if holder is not None:
+            os.close(fd)
+            if holder in _inherited_pids(key):
+                return "inherited"
+            raise UserError(f"output_dir {out} is in use by another run (pid {holder}, see {path}); wait for it "
+                            "to finish or stop it, or choose another output_dir")
+        # the holder may have released and unlinked the file between our open and our flock: lock the new one
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+    except OSError:  # a full disk: the lock holds all the same, only the PID it shows is missing
+        pass
+    _held[key] = fd
+    _set_env_locks({**_env_locks(), key: os.getpid()})
+    return "taken"
+
+
+def _flock_or_holder(fd: int) -> int | str | None:
+    """Lock ``fd`` (None) or return who holds it: a PID, or '?' when the file does not say."""
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return None
+    except BlockingIOError:
+        return _pid_in(fd) or "?"
+    except OSError as e:
+        if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            raise
+    pid = _pid_in(fd)  # no flock here: a live PID in the file holds the directory
+    return pid if pid and pid != os.getpid() and _alive(pid) else None
+
+
+def _pid_in(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 64, 0).decode(errors="replace").strip()
+        return int(text) if text.isdigit() else None
+    except OSError:
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def _env_locks() -> dict[str, int]:
+    """The locks held by this process and the processes that started it ({output dir: pid})."""
+    try:
+        locks = json.loads(os.environ.get(LOCKS_ENV, "") or "{}")
+        return {str(k): int(v) for k, v in locks.items()} if isinstance(locks, dict) else {}
+    except (ValueError, TypeError):
+        return {}
+
+
+def _set_env_locks(locks: dict[str, int]) -> None:
+    if locks:
+        os.environ[LOCKS_ENV] = json.dumps(locks)
+    else:
+        os.environ.pop(LOCKS_ENV, None)
+
+
+def _inherited_pids(key: str) -> set[int]:
+    pid = _env_locks().get(key)
+    return {pid} if pid is not None and pid != os.getpid() else set()
+
+
+def release_output_dirs() -> None:
+    """Release every output-directory lock this process holds (and remove the lock files)."""
+    for key, fd in list(_held.items()):
+        try:
+            os.unlink(Path(key) / LOCK_FILE)  # first, so a run waiting on the old file sees it go
+        except OSError:
+            pass
+        os.close(fd)
+        del _held[key]
+    _set_env_locks({k: v for k, v in _env_locks().items() if v != os.getpid()})
+
+
+# ----------------------------------------------------------------------------- --overwrite, undoable
+def _move_aside(out: Path) -> None:
+    """Move everything in ``out`` (but its lock) into ``out/.overwritten-run``: renames, so no space is needed
+    and nothing is copied; the partial directory is renamed into place only once it holds everything."""
+    partial = out / _ASIDE_PARTIAL
+    partial.mkdir()
+    for p in list(out.iterdir()):
+        if p.name not in (LOCK_FILE, _ASIDE_PARTIAL):
+            os.rename(p, partial / p.name)
+    os.rename(partial, out / ASIDE_DIR)
+    _pending.add(out.resolve())
+
+
+def restore_aside(out: Path) -> bool:
+    """Put back a run that an interrupted ``--overwrite`` moved aside (the new run never started: its files
+    go). True when there was one."""
+    aside, partial = out / ASIDE_DIR, out / _ASIDE_PARTIAL
+    if aside.is_dir():
+        for p in list(out.iterdir()):  # what the new run wrote before it failed (config.yaml, tensorboard/)
+            if p.name not in (LOCK_FILE, ASIDE_DIR, _ASIDE_PARTIAL):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        src = aside
+    elif partial.is_dir():  # killed while moving: the rest of the old run is still in place
+        src = partial
+    else:
+        return False
+    for p in list(src.iterdir()):
+        os.rename(p, out / p.name)
+    src.rmdir()
+    _pending.discard(out.resolve())
+    return True
+
+
+def run_started(run_dir: str | Path) -> None:
+    """The run writing ``run_dir`` has started cleanly (it logged its first row): the run an ``--overwrite``
+    of ``run_dir`` or of a directory above it (the pipeline's) moved aside is deleted now."""
+    d = Path(run_dir).resolve()
+    for out in _pending | {Path(k) for k in _env_locks()}:
+        if _within(d, out) and (out / ASIDE_DIR).is_dir():
+            shutil.rmtree(out / ASIDE_DIR, ignore_errors=True)
+            _pending.discard(out)
+
+
+def end_runs(ok: bool) -> str:
+    """At the end of a command: the old runs its ``--overwrite`` moved aside are deleted (``ok``) or, when
+    the new run failed before it started, put back; then the output-directory locks are released. Returns what
+    a failure's error line should add ('' when nothing was put back)."""
+    restored = []
+    for out in list(_pending):
+        if (out / ASIDE_DIR).is_dir():
+            try:
+                if ok:
+                    shutil.rmtree(out / ASIDE_DIR, ignore_errors=True)
+                elif restore_aside(out):
+                    restored.append(str(out))
+            except OSError:
+                pass  # left aside: the next run in that directory restores it
+        _pending.discard(out)
+    release_output_dirs()
+    return f" (the previous run in {', '.join(restored)} is back in place)" if restored else ""
+
+
+# ----------------------------------------------------------------------------- OS errors in one line
+def os_error_text(e: OSError) -> str:
+    """``strerror`` plus what helps: the free space for a full disk, a hint for a permission error."""
+    reason = e.strerror or str(e) or type(e).__name__
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = free_space(e.filename)
+        if free is not None:
+            reason += f"; {free} free there"
+    elif e.errno in (errno.EACCES, errno.EPERM):
+        reason += f" (user {_user()} may not access it)"
+    return reason
+
+
+def os_error_line(e: OSError) -> str:
+    """A whole one-line message for an OSError the CLI did not expect: the file, what went wrong."""
+    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+    if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        return f"could not write {where or 'a file'}: {os_error_text(e)}"
+    return f"{where}: {os_error_text(e)}" if where else os_error_text(e)
+
+
+def free_space(path: str | Path | None) -> str | None:
+    """Free space on the file system holding ``path`` (its nearest existing parent), e.g. '12.3 MiB'."""
+    p = Path(path or ".").absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        free = shutil.disk_usage(p).free
+    except OSError:
+        return None
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if free < 1024 or unit == "GiB":
+            return f"{free} bytes" if unit == "bytes" else f"{free:.1f} {unit}"
+        free /= 1024
+    return None
+
+
+def _user() -> str:
+    try:
+        import pwd
+
+        return pwd.getpwuid(os.geteuid()).pw_name
+    except (ImportError, KeyError, OSError):
+        return str(os.geteuid()) if hasattr(os, "geteuid") else "?"
 
 
 def config_yaml(cfg: Any) -> str:
@@ -91,17 +407,20 @@ def atomic_write_text(path: Path, text: str) -> None:
     """Write via a temporary file in the same directory and rename, so a crash or a
     full disk never leaves a half-written file in place of a good one."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise UserError(f"could not write {path}: {e.strerror or e}") from None
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        e.filename = e.filename or str(path)
+        raise UserError(f"could not write {path}: {os_error_text(e)}") from None
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -137,6 +456,7 @@ class MetricsLogger:
         self.enabled = enabled
         self.rows = 0  # rows in the file: a checkpoint records it, so a resume keeps exactly those (keep_rows)
         self._pending: str | None = None  # the truncated file, written with the first new row (see below)
+        self._started = False  # the first row says the run has started cleanly (run_started)
         self._tb = None
         if not enabled:
             return
@@ -166,6 +486,9 @@ class MetricsLogger:
         if not self.enabled:
             return
         row = {"step": int(step), **{k: _jsonable(v) for k, v in metrics.items()}}
+        if not self._started:
+            self._started = True
+            run_started(self.path.parent)
         self._apply_pending()
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
