@@ -126,3 +126,105 @@ class ActorCritic(nn.Module):
     def _gaussian_logprob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         z = (actions - mean) * torch.exp(-self.log_std)
         return (-0.5 * z * z - self.log_std - _HALF_LOG_2PI).sum(dim=-1)
+
+
+# ------------------------------------------------------------------------- off-policy agents
+class EnsembleMLP(nn.Module):
+    """K independent MLPs evaluated as one batched matmul per layer (``torch.baddbmm``): TD3's and SAC's
+    twin critics cost one kernel per layer instead of two. Init as ``nn.Linear``'s default (uniform
+    in +-1/sqrt(fan_in), weights and biases), what SB3 uses for these critics.
+
+    ``forward(x)``: ``x`` ``[B, in]`` (shared by all members) -> ``[K, B, out]``.
+    """
+
+    def __init__(self, k: int, sizes: list[int], activation: str):
+        super().__init__()
+        self.act = {"tanh": torch.tanh, "relu": torch.relu}[activation]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(k, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(k, 1, fan_out).uniform_(-bound, bound)))
+        self.k = k
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.unsqueeze(0).expand(self.k, *x.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = self.act(h)
+        return h
+
+
+class QNetwork(nn.Module):
+    """DQN's action-value network ``Q(s, .)``: ``[N, obs_dim] -> [N, n_actions]`` (Mnih et al. 2015).
+
+    ``act`` is the greedy policy (the evaluator's deterministic policy); exploration is the trainer's.
+    """
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden_sizes: list[int], activation: str = "relu"):
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden_sizes, n_actions], activation, ortho_init=False, out_gain=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = True
+            ) -> tuple[torch.Tensor, None, None]:
+        return self.net(obs).argmax(dim=-1), None, None
+
+
+class ContinuousActor(nn.Module):
+    """Actor for Box actions in ``[low, high]``, acting in the normalised box ``[-1, 1]^D``.
+
+    * ``kind="deterministic"``: ``a = tanh(mu(s))`` (DDPG, Lillicrap et al. 2016; TD3, Fujimoto et al. 2018).
+    * ``kind="squashed_gaussian"``: ``u ~ N(mu(s), sigma(s)^2)``, ``a = tanh(u)`` (SAC, Haarnoja et al. 2018,
+      Appendix C), with the change-of-variables log-density
+      ``log pi(a|s) = sum_d [log N(u_d; mu_d, sigma_d) - log(1 - tanh(u_d)^2)]``, the last term written
+      stably as ``2 (log 2 - u - softplus(-2u))``; log sigma is clamped to [-20, 2] as in SB3.
+
+    ``sample(obs, generator)`` returns ``(actions, logprobs)`` (reparameterised: differentiable in the
+    actor's parameters); ``act`` returns ENV-scale actions for the evaluator and the rollout.
+    """
+
+    LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+    def __init__(self, obs_dim: int, spec: dict[str, Any], hidden_sizes: list[int], activation: str = "relu",
+                 kind: str = "deterministic"):
+        super().__init__()
+        self.kind = kind
+        dim = spec["dim"]
+        out = dim if kind == "deterministic" else 2 * dim
+        self.net = mlp([obs_dim, *hidden_sizes, out], activation, ortho_init=False, out_gain=1.0)
+        low, high = torch.as_tensor(spec["low"]), torch.as_tensor(spec["high"])
+        self.register_buffer("scale", (high - low) / 2.0)
+        self.register_buffer("offset", (high + low) / 2.0)
+
+    def _mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action in [-1, 1]^D (the mean's tanh for the squashed Gaussian)."""
+        if self.kind == "deterministic":
+            return torch.tanh(self.net(obs))
+        return torch.tanh(self._mean_log_std(obs)[0])
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self._mean_log_std(obs)
+        eps = torch.randn(mean.shape, generator=generator)
+        u = mean + log_std.exp() * eps
+        logprobs = (-0.5 * eps * eps - log_std - _HALF_LOG_2PI
+                    - 2.0 * (math.log(2.0) - u - torch.nn.functional.softplus(-2.0 * u))).sum(dim=-1)
+        return torch.tanh(u), logprobs
+
+    def to_env(self, actions: torch.Tensor) -> torch.Tensor:
+        """[-1, 1]^D -> [low, high]."""
+        return actions * self.scale + self.offset
+
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = True
+            ) -> tuple[torch.Tensor, None, None]:
+        return self.to_env(self(obs)), None, None

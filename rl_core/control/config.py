@@ -11,7 +11,11 @@ from typing import Literal
 
 from rl_core.infra.config import check, check_positive, check_range, option
 
-Algo = Literal["reinforce", "reinforce_baseline", "a2c", "ppo", "ppo_kl"]
+Algo = Literal["reinforce", "reinforce_baseline", "a2c", "ppo", "ppo_kl", "trpo", "npg", "dqn", "ddpg", "td3", "sac"]
+OFF_POLICY = ("dqn", "ddpg", "td3", "sac")
+TRUST_REGION = ("trpo", "npg")
+DISCRETE_ONLY = ("dqn",)
+CONTINUOUS_ONLY = ("ddpg", "td3", "sac")
 
 
 @dataclass
@@ -19,7 +23,8 @@ class ControlConfig:
     # ---- run
     env_id: str = option("CartPole-v1", "Gymnasium environment id (Discrete or Box action space)")
     algo: Algo = option("ppo", "reinforce (reward-to-go) | reinforce_baseline (learned value baseline) | "
-                               "a2c (actor-critic with GAE) | ppo (clipped) | ppo_kl (adaptive KL penalty)")
+                               "a2c (actor-critic with GAE) | ppo (clipped) | ppo_kl (adaptive KL penalty) | "
+                               "trpo | npg (natural gradient) | dqn (Discrete) | ddpg | td3 | sac (Box)")
     output_dir: str = option("runs/control", "run directory: config.yaml, metrics.jsonl, checkpoints, summary.json")
     seed: int = option(1, "seed of torch, the environments and the evaluation episodes (same seed, same run)")
     total_env_steps: int = option(100_000, "stop after this many environment transitions")
@@ -63,6 +68,34 @@ class ControlConfig:
                                            "ppo_kl: the KL target d_targ of the adaptive penalty (default 0.01)")
     kl_coef: float = option(1.0, "ppo_kl: initial KL-penalty coefficient (halved/doubled around target_kl)")
 
+    # ---- trpo / npg (target_kl is the trust-region radius delta, default 0.01)
+    cg_iters: int = option(10, "trpo/npg: conjugate-gradient iterations for F^-1 g")
+    cg_damping: float = option(0.1, "trpo/npg: damping added to the Fisher-vector product")
+    line_search_shrink: float = option(0.8, "trpo: backtracking factor of the line search")
+    line_search_max_iter: int = option(10, "trpo: backtracking steps before the update is rejected")
+    critic_lr: float | None = option(None, "trpo/npg: Adam lr of the critic (null: lr); the critic takes n_epochs "
+                                           "passes of minibatch_size rows per rollout")
+
+    # ---- off-policy: dqn, ddpg, td3, sac (minibatch_size is the replay batch; n_steps is unused)
+    buffer_size: int = option(1_000_000, "off-policy: replay buffer capacity (transitions)")
+    learning_starts: int = option(100, "off-policy: env steps collected (at random) before the first update")
+    train_freq: int = option(1, "off-policy: vector-env steps between update phases")
+    gradient_steps: int = option(1, "off-policy: gradient steps per update phase")
+    tau: float = option(0.005, "off-policy: Polyak coefficient of the target networks (1: hard copy)")
+    target_update_interval: int = option(1, "off-policy: gradient steps between target-network updates")
+    double_q: bool = option(False, "dqn: double-DQN target (online net picks the action, target net values it)")
+    exploration_initial_eps: float = option(1.0, "dqn: initial epsilon of epsilon-greedy")
+    exploration_final_eps: float = option(0.05, "dqn: final epsilon")
+    exploration_fraction: float = option(0.1, "dqn: fraction of total_env_steps over which epsilon decays")
+    action_noise: float = option(0.1, "ddpg/td3: std of the Gaussian exploration noise, in [-1, 1] action units")
+    policy_delay: int = option(2, "td3: critic updates per actor (and target) update (ddpg: 1)")
+    target_policy_noise: float = option(0.2, "td3: std of the target policy smoothing noise")
+    target_noise_clip: float = option(0.5, "td3: clip of the target policy smoothing noise")
+    sac_alpha: float | None = option(None, "sac: fixed entropy temperature (null: learned, automatic)")
+    init_alpha: float = option(1.0, "sac: initial temperature when it is learned")
+    target_entropy: float | None = option(None, "sac: entropy target of the automatic temperature (null: -dim(A))")
+    log_every: int = option(1000, "off-policy: env steps between metrics rows")
+
     # ---- evaluation, logging, checkpoints
     eval_every: int = option(10_000, "evaluate every this many env steps (0: only at the end)")
     eval_episodes: int = option(10, "deterministic episodes per evaluation, on a separate eval env")
@@ -96,6 +129,18 @@ class ControlConfig:
         check(self.kl_coef >= 0, f"kl_coef must be >= 0, got {self.kl_coef!r}")
         check(not self.stop_on_solve or self.solve_threshold is not None,
               "stop_on_solve needs solve_threshold")
+        check_positive(self, "cg_iters", "line_search_max_iter", "buffer_size", "train_freq", "gradient_steps",
+                       "target_update_interval", "policy_delay", "log_every", "init_alpha")
+        check_positive(self, "learning_starts", "cg_damping", "action_noise", "target_policy_noise",
+                       "target_noise_clip", allow_zero=True)
+        check(0.0 < self.line_search_shrink < 1.0, f"line_search_shrink must be in (0, 1), got {self.line_search_shrink!r}")
+        check(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau!r}")
+        for name in ("exploration_initial_eps", "exploration_final_eps", "exploration_fraction"):
+            check_range(self, name, 0.0, 1.0)
+        check(self.critic_lr is None or self.critic_lr > 0, f"critic_lr must be > 0 or null, got {self.critic_lr!r}")
+        check(self.sac_alpha is None or self.sac_alpha >= 0, f"sac_alpha must be >= 0 or null, got {self.sac_alpha!r}")
+        check(not (self.is_off_policy and (self.norm_obs or self.norm_reward)),
+              f"{self.algo} takes raw observations and rewards: set norm_obs and norm_reward to false")
         check(not self.eval_only or self.checkpoint is not None,
               "eval_only needs checkpoint (a checkpoint file or a run directory)")
 
@@ -108,6 +153,15 @@ class ControlConfig:
     @property
     def has_critic(self) -> bool:
         return self.algo != "reinforce"
+
+    @property
+    def is_off_policy(self) -> bool:
+        return self.algo in OFF_POLICY
+
+    @property
+    def max_kl(self) -> float:
+        """trpo/npg's trust-region radius delta: target_kl, or 0.01 (Schulman et al. 2015) when not given."""
+        return 0.01 if self.target_kl is None else self.target_kl
 
     @property
     def penalty_target_kl(self) -> float:

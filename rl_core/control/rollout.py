@@ -26,7 +26,10 @@ clipped to the env's bounds (clipping the stored action would make log pi(a|s) w
 from __future__ import annotations
 
 import functools
+import importlib
+import os
 import pickle
+import sys
 from typing import Any, Callable
 
 import numpy as np
@@ -45,6 +48,7 @@ def make_vec_env(env_id: str, num_envs: int, vectorization: str = "sync") -> Any
     """
     import gymnasium as gym
 
+    env_id = import_env_module(env_id)
     try:
         if vectorization == "vector_entry_point":
             return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
@@ -54,6 +58,29 @@ def make_vec_env(env_id: str, num_envs: int, vectorization: str = "sync") -> Any
     except gym.error.Error as e:
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"cannot make environment {env_id!r}: {message}") from None
+
+
+def import_env_module(env_id: str) -> str:
+    """Gymnasium's ``module:EnvId`` syntax (as in ``gymnasium.make``): import ``module`` (which registers
+    the env) and return ``EnvId``. The current directory is searched too, as ``python -m`` would, since
+    the ``rlhf`` console script does not put it on ``sys.path``."""
+    if ":" not in env_id:
+        return env_id
+    module, _, name = env_id.partition(":")
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module.split(".")[0] or os.getcwd() in sys.path:
+            raise UserError(f"cannot make environment {env_id!r}: importing {module!r} failed ({e})") from None
+        sys.path.append(os.getcwd())
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as e2:
+            raise UserError(f"cannot make environment {env_id!r}: no module {module!r} ({e2})") from None
+    except Exception as e:  # noqa: BLE001 - the user's module failed while importing: one line, its error
+        raise UserError(f"cannot make environment {env_id!r}: importing {module!r} raised "
+                        f"{type(e).__name__}: {e}") from None
+    return name
 
 
 def autoreset_mode(envs: Any) -> str:
@@ -169,6 +196,11 @@ class RolloutCollector:
         self.autoreset = np.zeros(self.num_envs, bool)  # NEXT_STEP: the next step of env i is a reset
         self.episode_return = np.zeros(self.num_envs, np.float64)
         self.episode_length = np.zeros(self.num_envs, np.int64)
+        self.nonfinite_steps = 0  # vector steps whose observations or rewards held a NaN/inf (the env's fault)
+
+    def _check_finite(self, obs: np.ndarray, rewards: np.ndarray) -> None:
+        if not (np.isfinite(rewards).all() and np.isfinite(obs).all()):
+            self.nonfinite_steps += 1
 
     def _env_actions(self, actions: torch.Tensor) -> np.ndarray:
         a = actions.numpy()
@@ -197,6 +229,7 @@ class RolloutCollector:
                 actions, logprobs, values = agent.act(obs_t, generator)
             next_obs, rewards, terminated, truncated, infos = self.envs.step(self._env_actions(actions))
             terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+            self._check_finite(next_obs, rewards)
             # NEXT_STEP: a sub-env that ended last step was only reset now -- not a transition.
             mask = ~self.autoreset if self.mode == "next_step" else np.ones(N, bool)
             rewards = np.where(mask, np.asarray(rewards, np.float64), 0.0)
@@ -261,6 +294,38 @@ class RolloutCollector:
             "env_steps": int(mask.sum()),
         }
 
+    def step(self, env_actions: np.ndarray) -> dict[str, Any]:
+        """One vector step for an off-policy learner: the transitions it produced, for a replay buffer.
+
+        Returns ``obs`` (raw s), ``next_obs`` (the TRUE s', final observation at an episode end),
+        ``rewards``, ``terminated`` -- all restricted to the real transitions (``valid``: a NEXT_STEP
+        reset slot is none) -- ``valid`` ``[N]``, and ``episode_returns``/``episode_lengths`` of the
+        episodes that ended. Observations are not normalised here (off-policy learners take raw ones).
+        """
+        obs = self.obs
+        next_obs, rewards, terminated, truncated, infos = self.envs.step(env_actions)
+        terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        self._check_finite(next_obs, rewards)
+        valid = ~self.autoreset if self.mode == "next_step" else np.ones(self.num_envs, bool)
+        rewards = np.where(valid, np.asarray(rewards, np.float64), 0.0)
+        done = (terminated | truncated) & valid
+        true_next = np.array(next_obs, dtype=np.float32, copy=True)
+        if self.mode == "same_step":
+            for i in np.flatnonzero(done):
+                true_next[i] = infos["final_obs"][i]
+        self.episode_return += rewards
+        self.episode_length += valid
+        ended = np.flatnonzero(done)
+        episode_returns = [float(self.episode_return[i]) for i in ended]
+        episode_lengths = [int(self.episode_length[i]) for i in ended]
+        self.episode_return[done] = 0.0
+        self.episode_length[done] = 0
+        self.obs = np.ascontiguousarray(next_obs)
+        self.autoreset = done if self.mode == "next_step" else np.zeros(self.num_envs, bool)
+        return {"obs": obs[valid], "next_obs": true_next[valid], "rewards": rewards[valid],
+                "terminated": terminated[valid], "valid": valid, "env_steps": int(valid.sum()),
+                "episode_returns": episode_returns, "episode_lengths": episode_lengths}
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bit-for-bit: the pickled env (its sub-envs' states and RNGs)
         and the collector's per-env bookkeeping. Envs that cannot be pickled raise UserError."""
@@ -269,7 +334,8 @@ class RolloutCollector:
         except Exception as e:  # noqa: BLE001 - any env-specific pickling failure
             raise UserError(f"cannot checkpoint environment {self.envs}: {e}") from None
         return {"envs": env_bytes, "obs": self.obs.copy(), "autoreset": self.autoreset.copy(),
-                "episode_return": self.episode_return.copy(), "episode_length": self.episode_length.copy()}
+                "episode_return": self.episode_return.copy(), "episode_length": self.episode_length.copy(),
+                "nonfinite_steps": self.nonfinite_steps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.envs.close()
@@ -277,6 +343,7 @@ class RolloutCollector:
         self.obs, self.autoreset = np.array(state["obs"]), np.array(state["autoreset"])
         self.episode_return = np.array(state["episode_return"])
         self.episode_length = np.array(state["episode_length"])
+        self.nonfinite_steps = int(state.get("nonfinite_steps", 0))
 
 
 # -------------------------------------------------------------------------------- evaluation

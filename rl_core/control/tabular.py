@@ -21,12 +21,26 @@ which the caller measures error against the exact values as the number of sample
 
 from __future__ import annotations
 
+import sys
+import time
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from rl_core.control.tabular_config import CONTROL_METHODS, EVALUATION_METHODS, TabularConfig
 from rl_core.infra.config import UserError
+from rl_core.infra.runs import SUMMARY_FILE, write_json
 from rl_core.offpolicy import linear_schedule
+from rl_core.tabular import (
+    evaluate_exact,
+    greedy_policy,
+    optimal_actions,
+    policy_evaluation,
+    policy_iteration,
+    q_from_v,
+    value_iteration,
+)
 
 # The toy-text environments with a transition table, as (env_id, is_slippery) pairs (None: the env has
 # no such option). FrozenLake's default is slippery; CliffWalking-v1's and Taxi's are not.
@@ -251,3 +265,187 @@ def q_learning(env: Any, gamma: float, episodes: int, alpha: float = 0.5, alpha_
     acting epsilon-greedily; off-policy, so it learns Q* whatever the exploration."""
     return _control(env, gamma, episodes, alpha, alpha_power, epsilon_start, epsilon_end, epsilon_decay_episodes,
                     seed, record_at, "q_learning", q_init)
+
+
+# ---------------------------------------------------------------------------- `rlhf tabular`
+TABLES_FILE = "tables.npz"
+ERROR_PLOT = "error_vs_samples.png"
+
+
+def _errors(V: np.ndarray, V_exact: np.ndarray, reach: np.ndarray) -> dict[str, float]:
+    """RMS and max error over the states the evaluated policy reaches (the others are never sampled)."""
+    d = (V - V_exact)[reach]
+    return {"rmse": float(np.sqrt((d**2).mean())), "max_abs_error": float(np.abs(d).max())}
+
+
+def run_tabular(cfg: TabularConfig, resume: bool = False) -> dict[str, Any]:
+    """Dynamic programming, sample-based evaluation and control on one toy-text environment; write
+    summary.json, tables.npz (every value table and policy) and error_vs_samples.png.
+
+    A run takes seconds and holds no state worth resuming: ``resume`` simply runs it again.
+    """
+    del resume
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    methods = set(cfg.methods)
+    arrays: dict[str, np.ndarray] = {}
+    summary: dict[str, Any] = {"env_id": cfg.env_id, "is_slippery": cfg.is_slippery, "gamma": cfg.gamma,
+                               "seed": cfg.seed}
+
+    # ---- 1. the model, from the environment's transition table
+    env = make_env(cfg.env_id, cfg.is_slippery, cfg.max_episode_steps)
+    t = transition_tables(env)
+    P, R, initial = t["P"], t["R"], t["initial"]
+    summary.update(n_states=t["n_states"], n_actions=t["n_actions"])
+
+    # ---- 2. dynamic programming: policy iteration (the reference), value iteration, the linear solve
+    t0 = time.perf_counter()
+    pi_star, V_star, pi_stats = policy_iteration(P, R, cfg.gamma, tol=cfg.dp_tol)
+    dp: dict[str, Any] = {"policy_iteration": {**pi_stats, "start_value": float(initial @ V_star)}}
+    arrays.update(V_star=V_star, Q_star=q_from_v(V_star, P, R, cfg.gamma), policy_star=pi_star)
+    if "value_iteration" in methods:
+        pi_vi, V_vi, vi_stats = value_iteration(P, R, cfg.gamma, tol=cfg.dp_tol)
+        V_lin = evaluate_exact(pi_vi, P, R, cfg.gamma)
+        dp["value_iteration"] = {**vi_stats, "max_abs_diff_vs_policy_iteration": float(np.abs(V_vi - V_star).max()),
+                                 "linear_solve_of_its_policy_max_abs_diff": float(np.abs(V_lin - V_star).max())}
+        arrays["V_value_iteration"] = V_vi
+    if "policy_evaluation" in methods:
+        V_it, pe_stats = policy_evaluation(pi_star, P, R, cfg.gamma, tol=cfg.dp_tol)
+        dp["policy_evaluation"] = {**pe_stats, "max_abs_diff_vs_linear_solve": float(np.abs(V_it - V_star).max())}
+    dp["seconds"] = time.perf_counter() - t0
+    summary["dp"] = dp
+
+    # ---- 3. sample-based evaluation of a fixed policy against its exact values
+    policy = pi_star if cfg.eval_policy == "optimal" else np.full_like(R, 1.0 / t["n_actions"])
+    V_exact = evaluate_exact(policy, P, R, cfg.gamma)
+    reach = reachable_states(P, initial, policy)
+    arrays.update(V_eval_exact=V_exact, eval_policy=policy)
+    record_at = tuple(sorted({n for n in cfg.record_at if n <= cfg.eval_episodes} | {cfg.eval_episodes}))
+    evaluation: dict[str, Any] = {}
+    eval_env = make_env(cfg.env_id, cfg.is_slippery, cfg.eval_max_episode_steps)
+    for name in EVALUATION_METHODS:
+        if name not in methods:
+            continue
+        t0 = time.perf_counter()
+        if name == "td0":
+            V, history = td0_evaluation(eval_env, policy, cfg.gamma, cfg.eval_episodes, cfg.td_alpha,
+                                        cfg.td_alpha_power, cfg.seed, record_at)
+        else:
+            V, history = mc_evaluation(eval_env, policy, cfg.gamma, cfg.eval_episodes, name == "mc_first_visit",
+                                       cfg.seed, record_at)
+        evaluation[name] = {"seconds": time.perf_counter() - t0, "curve": [
+            {"episodes": h["episodes"], "steps": h["steps"], **_errors(h["table"], V_exact, reach)} for h in history]}
+        arrays[f"V_{name}"] = V
+    if evaluation:
+        summary["evaluation"] = {"policy": cfg.eval_policy, "reachable_states": int(reach.sum()),
+                                 "exact_start_value": float(initial @ V_exact), **evaluation}
+
+    # ---- 4. control from samples: is the learned greedy policy optimal?
+    control: dict[str, Any] = {}
+    optimal_start = float(initial @ V_star)
+    steps_at = tuple(sorted({n for n in cfg.record_at if n <= cfg.control_episodes} | {cfg.control_episodes}))
+    for name in CONTROL_METHODS:
+        if name not in methods:
+            continue
+        t0 = time.perf_counter()
+        algo = sarsa if name == "sarsa" else q_learning
+        Q, history = algo(env, cfg.gamma, cfg.control_episodes, cfg.alpha, cfg.alpha_power, cfg.epsilon_start,
+                          cfg.epsilon_end, cfg.epsilon_decay_episodes, cfg.seed, steps_at, cfg.q_init)
+        curve = []
+        for h in history:
+            greedy = greedy_policy(h["table"])
+            curve.append({"episodes": h["episodes"], "steps": h["steps"],
+                          "greedy_start_value": float(initial @ evaluate_exact(greedy, P, R, cfg.gamma))})
+        greedy = greedy_policy(Q)
+        on_path = reachable_states(P, initial, greedy)
+        best = optimal_actions(arrays["Q_star"], atol=1e-8)
+        control[name] = {
+            "seconds": time.perf_counter() - t0, "greedy_start_value": curve[-1]["greedy_start_value"],
+            "optimal_start_value": optimal_start,
+            "optimal": bool(abs(curve[-1]["greedy_start_value"] - optimal_start) < 1e-6),
+            # where the greedy policy goes, does it take an optimal action?
+            "optimal_actions_on_its_path": float(best[on_path, greedy[on_path].argmax(axis=1)].mean()),
+            "curve": curve}
+        arrays[f"Q_{name}"] = Q
+    if control:
+        summary["control"] = control
+    env.close()
+    eval_env.close()
+
+    # ---- 5. outputs
+    np.savez(out / TABLES_FILE, **arrays)
+    write_json(out / SUMMARY_FILE, summary)
+    if cfg.plot and (evaluation or control):
+        plot_tabular(out, cfg, summary)
+    print(format_summary(cfg, summary), file=sys.stderr, flush=True)
+    return summary
+
+
+def format_summary(cfg: TabularConfig, summary: dict[str, Any]) -> str:
+    """The run's figures as Markdown tables (printed at the end; the docs quote them)."""
+    lines = [f"## {cfg.env_label}, gamma {cfg.gamma}", ""]
+    dp = summary["dp"]
+    lines.append(f"policy iteration: {dp['policy_iteration']['iterations']} iterations, "
+                 f"V*(start) = {dp['policy_iteration']['start_value']:.6f}")
+    if "value_iteration" in dp:
+        vi = dp["value_iteration"]
+        lines.append(f"value iteration: {vi['iterations']} sweeps, max |V_VI - V_PI| = "
+                     f"{vi['max_abs_diff_vs_policy_iteration']:.2e}, linear solve of its policy vs V_PI: "
+                     f"{vi['linear_solve_of_its_policy_max_abs_diff']:.2e}")
+    if "policy_evaluation" in dp:
+        pe = dp["policy_evaluation"]
+        lines.append(f"iterative policy evaluation: {pe['iterations']} sweeps, max |V_iter - V_linear| = "
+                     f"{pe['max_abs_diff_vs_linear_solve']:.2e}")
+    ev = summary.get("evaluation")
+    if ev:
+        names = [m for m in EVALUATION_METHODS if m in ev]
+        lines += ["", f"evaluation of the {ev['policy']} policy (V(start) = {ev['exact_start_value']:.4f}); RMS error "
+                  f"over its {ev['reachable_states']} reachable states:", "",
+                  "| episodes | steps | " + " | ".join(names) + " |", "|---:|---:|" + "---:|" * len(names)]
+        for i, row in enumerate(ev[names[0]]["curve"]):
+            lines.append(f"| {row['episodes']} | {row['steps']} | "
+                         + " | ".join(f"{ev[n]['curve'][i]['rmse']:.4f}" for n in names) + " |")
+    for name, c in summary.get("control", {}).items():
+        lines.append(f"{name}: greedy policy's V(start) = {c['greedy_start_value']:.6f} vs V* = "
+                     f"{c['optimal_start_value']:.6f} -> {'optimal' if c['optimal'] else 'NOT optimal'} "
+                     f"({c['seconds']:.1f}s)")
+    return "\n".join(lines)
+
+
+def plot_tabular(out: Path, cfg: TabularConfig, summary: dict[str, Any]) -> Path | None:
+    """error_vs_samples.png: MC/TD(0) RMS error vs episodes (log-log) and the control methods' greedy value."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no plot", file=sys.stderr)
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    ev = summary.get("evaluation", {})
+    for name in EVALUATION_METHODS:
+        if name in ev:
+            curve = ev[name]["curve"]
+            axes[0].loglog([r["episodes"] for r in curve], [max(r["rmse"], 1e-12) for r in curve], "o-", ms=3,
+                           label=name)
+    axes[0].set_xlabel("episodes")
+    axes[0].set_ylabel("RMS error vs exact V (reachable states)")
+    axes[0].set_title(f"evaluation of the {cfg.eval_policy} policy")
+    for name, c in summary.get("control", {}).items():
+        axes[1].semilogx([r["episodes"] for r in c["curve"]], [r["greedy_start_value"] for r in c["curve"]], "o-",
+                         ms=3, label=name)
+    if "control" in summary:
+        axes[1].axhline(summary["dp"]["policy_iteration"]["start_value"], color="gray", ls="--", lw=1, label="V*")
+    axes[1].set_xlabel("episodes")
+    axes[1].set_ylabel("exact V(start) of the greedy policy")
+    axes[1].set_title("control")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{cfg.env_label}, gamma {cfg.gamma}")
+    fig.tight_layout()
+    path = out / ERROR_PLOT
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -8,6 +8,8 @@ transition, its reward and its true next observation are known in closed form, w
 ``RlhfTest/Box-v0``: a 1-D Box action in [-0.1, 0.1]; remembers every action it receives.
 
 ``RlhfTest/MultiDiscrete-v0``: an action space the agents do not support.
+
+``RlhfTest/NaN-v0`` (Discrete) and ``RlhfTest/NaNBox-v0`` (Box): observations fine, every reward NaN.
 """
 
 from __future__ import annotations
@@ -72,6 +74,24 @@ class MultiDiscreteEnv(gym.Env):
         return np.zeros(2, np.float32), 0.0, True, False, {}
 
 
+class NaNEnv(gym.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, 2).astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.np_random.uniform(-1, 1, 2).astype(np.float32), float("nan"), False, self.t >= 20, {}
+
+
+class NaNBoxEnv(NaNEnv):
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
 def _register(env_id: str, entry_point: str, **kwargs) -> None:
     if env_id not in gym.registry:
         gym.register(id=env_id, entry_point=entry_point, **kwargs)
@@ -80,3 +100,5 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 _register("RlhfTest/Count-v0", f"{__name__}:CountEnv", max_episode_steps=TRUNCATE_AT)
 _register("RlhfTest/Box-v0", f"{__name__}:BoxEnv")
 _register("RlhfTest/MultiDiscrete-v0", f"{__name__}:MultiDiscreteEnv")
+_register("RlhfTest/NaN-v0", f"{__name__}:NaNEnv")
+_register("RlhfTest/NaNBox-v0", f"{__name__}:NaNBoxEnv")
