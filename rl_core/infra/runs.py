@@ -38,10 +38,11 @@ CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.jsonl"
 SUMMARY_FILE = "summary.json"
 LOCK_FILE = ".lock"
+INPUTS_FILE = "inputs.json"  # size and sha256 of the files the run reads, checked by --resume
 ASIDE_DIR = ".overwritten-run"  # the run --overwrite replaces, until the new one has started
 _ASIDE_PARTIAL = ".overwritten-run.partial"  # being filled: a kill part-way leaves it, restored at next start
 LOCKS_ENV = "RLHF_OUTPUT_DIR_LOCKS"  # JSON {output dir: pid}: the locks a launcher holds for the processes it starts
-_NOT_RUN = {CONFIG_FILE, LOCK_FILE}
+_NOT_RUN = {CONFIG_FILE, LOCK_FILE, INPUTS_FILE}
 
 _held: dict[str, int] = {}  # resolved output dir -> fd of its flock'ed .lock, held by this process
 _pending: set[Path] = set()  # resolved output dirs whose old run this process moved aside
@@ -53,7 +54,8 @@ def holds_run(path: Path) -> bool:
 
 
 def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = False, resume: bool = False,
-                       check_config: bool = True, inputs: dict[str, str | Path | None] | None = None) -> Path:
+                       check_config: bool = True, inputs: dict[str, str | Path | None] | None = None,
+                       record_inputs: bool = False, accept_changed_inputs: bool = False) -> Path:
     """Create and lock the output directory, refusing to mix runs or to destroy inputs.
 
     - no input path (every config field whose value is an existing path, plus ``inputs``, e.g. the config
@@ -62,6 +64,9 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
     - a directory that already holds a run is refused unless ``overwrite`` (move it aside, delete it once the
       new run has started) or ``resume`` (continue it: its saved config must match ``cfg``, unless
       ``check_config`` is False: `rlhf pipeline` re-runs the stages whose config changed);
+    - with ``record_inputs``, the size and sha256 of every input file are saved as ``inputs.json``, and a
+      ``resume`` whose inputs have changed since is refused naming the changed file (unless
+      ``accept_changed_inputs``: then the new fingerprints are recorded);
     - the resolved config is saved as ``config.yaml``.
     Nothing is moved or written before every check has passed.
     """
@@ -84,6 +89,7 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
         save_config(cfg, out / CONFIG_FILE)
         return out
     restore_aside(out)  # an --overwrite killed before its new run started: the old run comes back first
+    prints = input_fingerprints(cfg, inputs) if record_inputs else None
     if holds_run(out):
         if resume:
             saved = out / CONFIG_FILE
@@ -92,13 +98,93 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
                 if diff:
                     raise UserError(f"--resume: the config differs from the one saved in {saved}: "
                                     + ", ".join(diff[:5]) + ("" if len(diff) <= 5 else f" (+{len(diff) - 5} more)"))
+            if prints is not None and (out / INPUTS_FILE).is_file():
+                change = inputs_change(_read_json(out / INPUTS_FILE).get("inputs", {}), prints)
+                if change and not accept_changed_inputs:
+                    raise UserError(f"--resume: {change} since the run started; resume on the changed input "
+                                    "with --resume_changed_inputs, or start a new run")
+                if change:
+                    print(f"warning: --resume_changed_inputs: {change}; continuing on it", file=sys.stderr,
+                          flush=True)
         elif overwrite:
             _move_aside(out)
         else:
             raise UserError(f"output_dir {out} already holds a run; pass --resume to continue it "
                             "or --overwrite to replace it")
+    if prints is not None:
+        write_json(out / INPUTS_FILE, {"format": "rlhf.inputs/1", "inputs": prints})
     save_config(cfg, out / CONFIG_FILE)
     return out
+
+
+# ----------------------------------------------------------------------------- what a run reads, fingerprinted
+# In an input that is itself a run directory (a model trained by an earlier stage) only the model counts
+_RUN_PARTS = {CONFIG_FILE, LOCK_FILE, INPUTS_FILE, METRICS_FILE, SUMMARY_FILE, "checkpoints", "tensorboard", "models",
+              ASIDE_DIR, _ASIDE_PARTIAL}
+
+
+def input_files(path: str | Path, depth: int = 3) -> list[Path]:
+    """The files an input path stands for: the file itself, or a directory's files (a model's weights,
+    config and tokenizer; a saved data set's shards), without the parts of a run directory that are not the
+    model (checkpoints, metrics, ...) and without hidden files."""
+    p = Path(path)
+    if p.is_file():
+        return [p]
+    found: list[Path] = []
+    if depth <= 0 or not p.is_dir():
+        return found
+    for q in sorted(p.iterdir()):
+        if q.name.startswith(".") or q.name in _RUN_PARTS:
+            continue
+        found += [q] if q.is_file() else input_files(q, depth - 1)
+    return found
+
+
+def input_fingerprints(cfg: Any, inputs: dict[str, str | Path | None] | None = None) -> dict[str, Any]:
+    """``{field: {"path": value, "files": {relative path: {"size", "sha256"}}}}`` of every input path."""
+    named = input_paths(cfg) + [(k, str(v)) for k, v in (inputs or {}).items() if v and _exists(v)]
+    prints: dict[str, Any] = {}
+    for name, value in named:
+        root = Path(value)
+        files = {}
+        for f in input_files(root):
+            try:
+                files[str(f.relative_to(root)) if f != root else f.name] = {"size": f.stat().st_size,
+                                                                            "sha256": _sha256(f)}
+            except OSError as e:
+                raise UserError(f"{name} {value}: cannot read {f}: {os_error_text(e)}") from None
+        prints[name] = {"path": value, "files": files}
+    return prints
+
+
+def inputs_change(saved: dict[str, Any], now: dict[str, Any]) -> str | None:
+    """What changed between two :func:`input_fingerprints` (the first difference, naming the file), or None."""
+    for name, before in saved.items():
+        after = now.get(name)
+        if after is None:
+            return f"{name} {before.get('path')} is gone"
+        root = Path(after["path"])
+        old, new = before.get("files", {}), after["files"]
+        for rel, want in old.items():
+            path = root / rel if root.is_dir() else root
+            got = new.get(rel)
+            if got is None:
+                return f"{name}: {path} is gone"
+            if got["size"] != want["size"]:
+                return f"{name}: {path} changed ({want['size']} -> {got['size']} bytes)"
+            if got["sha256"] != want["sha256"]:
+                return f"{name}: {path} changed (same size, different content)"
+        for rel in sorted(set(new) - set(old)):
+            return f"{name}: {root / rel} is new"
+    return None
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
 
 
 # ----------------------------------------------------------------------------- inputs are never destroyed

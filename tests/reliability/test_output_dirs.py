@@ -293,3 +293,60 @@ def test_sigkill_of_a_run_leaves_a_lock_the_next_run_takes_over(sft_argv, tmp_pa
     assert out.killed and (run / runs.LOCK_FILE).exists()
     assert main([*argv, "--resume"]) == 0
     no_leftovers(run)
+
+
+# ----------------------------------------------------------------------------- --resume checks its inputs
+@dataclass
+class ToyInputs:
+    output_dir: str = option("runs/toy", "where")
+    data: str = option("", "a data file")
+    model: str = option("", "a model directory")
+
+
+def test_resume_refuses_inputs_that_changed_since_the_run_started(tmp_path, capsys):
+    data = tmp_path / "d.jsonl"
+    data.write_text('{"text": "a"}\n')
+    model = tmp_path / "m"
+    (model / "checkpoints").mkdir(parents=True)
+    (model / "model.safetensors").write_bytes(b"w" * 10)
+    (model / "config.json").write_text("{}")
+    (model / "checkpoints" / "state.bin").write_text("a checkpoint of the run that made the model")
+    out = tmp_path / "run"
+    cfg = ToyInputs(str(out), str(data), str(model))
+
+    def resume(**kw):
+        try:
+            runs.prepare_output_dir(out, cfg, resume=True, record_inputs=True, **kw)
+        finally:
+            runs.end_runs(True)
+
+    runs.prepare_output_dir(out, cfg, record_inputs=True)
+    (out / "metrics.jsonl").write_text('{"step": 1}\n')
+    runs.end_runs(True)
+    assert sorted(runs._read_json(out / runs.INPUTS_FILE)["inputs"]["model"]["files"]) == ["config.json",
+                                                                                        "model.safetensors"]
+    resume()  # unchanged
+    (model / "checkpoints" / "state.bin").write_text("not part of the model")
+    resume()
+    data.write_text('{"text": "b"}\n')
+    with pytest.raises(UserError, match=f"--resume: data: {data} changed \\(same size, different content\\) since "
+                                        "the run started; resume on the changed input with --resume_changed_inputs"):
+        resume()
+    data.write_text('{"text": "bb"}\n')
+    with pytest.raises(UserError, match="changed \\(14 -> 15 bytes\\)"):
+        resume()
+    capsys.readouterr()
+    resume(accept_changed_inputs=True)  # deliberately: a warning, and the new fingerprints are recorded
+    assert "warning: --resume_changed_inputs: data:" in capsys.readouterr().err
+    resume()
+    (model / "model.safetensors").write_bytes(b"w" * 5)
+    with pytest.raises(UserError, match=f"model: {model / 'model.safetensors'} changed \\(10 -> 5 bytes\\)"):
+        resume()
+    (model / "model.safetensors").write_bytes(b"w" * 10)
+    (model / "model-00002.safetensors").write_bytes(b"w")
+    with pytest.raises(UserError, match="model-00002.safetensors is new"):
+        resume()
+    (model / "model-00002.safetensors").unlink()
+    data.unlink()
+    with pytest.raises(UserError, match="data .* is gone"):
+        resume()
