@@ -36,6 +36,10 @@ class Command:
 COMMANDS: dict[str, Command] = {
     "control": Command("rl_core.control.config:ControlConfig", "rl_core.control.train:train_control",
                        "Train an RL agent (REINFORCE, A2C, PPO) on a Gymnasium control environment."),
+    "tabular": Command("rl_core.control.tabular_config:TabularConfig", "rl_core.control.tabular:run_tabular",
+                       "Tabular RL on toy-text envs: policy/value iteration, MC, TD(0), SARSA, Q-learning."),
+    "offline": Command("rl_core.control.offline_config:OfflineConfig", "rl_core.control.offline:run_offline",
+                       "Offline RL: record Minari data sets from agents; BC, IQL, CQL trained on them."),
     "task": Command("rlhf.tasks.config:TaskConfig", "rlhf.tasks.config:write_task_files",
                     "Write an embedded offline task's data sets and tokenizer (e.g. `rlhf task sentiment`).",
                     positional="name"),

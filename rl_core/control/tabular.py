@@ -65,8 +65,8 @@ def make_env(env_id: str, is_slippery: bool | None = None, max_episode_steps: in
         kwargs["max_episode_steps"] = -1 if max_episode_steps == 0 else max_episode_steps
     try:
         env = gym.make(env_id, **kwargs)
-    except TypeError as e:  # an option the environment does not take, e.g. is_slippery for Taxi
-        raise UserError(f"environment {env_id!r} does not accept these options ({e})") from None
+    except TypeError:  # an option the environment does not take, e.g. is_slippery for Taxi
+        raise UserError(f"environment {env_id!r} does not accept is_slippery (set is_slippery: null)") from None
     except gym.error.Error as e:
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"cannot make environment {env_id!r}: {message}") from None
