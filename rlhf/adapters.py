@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rl_core.infra.config import UserError, check, check_positive, option
-from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer
+from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model
 
 ADAPTER_CONFIG = "adapter_config.json"
 TaskType = Literal["CAUSAL_LM", "SEQ_CLS"]
@@ -97,6 +97,75 @@ def adapter_disabled(model: Any) -> Iterator[None]:
             yield
     else:
         yield
+
+
+class AdapterDisabled:
+    """The base of a PEFT model as a callable model of its own: ``ref(**batch)`` runs ``model`` with its adapter
+    switched off and without gradients. The frozen reference of DPO and PPO at no memory cost. It holds no
+    parameters of its own (``.eval()`` or ``.requires_grad_(False)`` on it must not reach the trained policy)."""
+
+    def __init__(self, model: Any):
+        self.model = model
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        import torch
+
+        with torch.no_grad(), adapter_disabled(self.model):
+            return self.model(*args, **kwargs)
+
+    def eval(self) -> "AdapterDisabled":
+        return self
+
+    def requires_grad_(self, flag: bool = False) -> "AdapterDisabled":
+        return self
+
+    def to(self, *args: Any, **kwargs: Any) -> "AdapterDisabled":
+        return self
+
+    @property
+    def config(self) -> Any:
+        return self.model.config
+
+    @property
+    def device(self) -> Any:
+        return next(self.model.parameters()).device
+
+    def parameters(self) -> Any:  # for `next(ref.parameters()).device`; never trained through this object
+        return self.model.parameters()
+
+
+def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing: bool = False,
+                         task_type: TaskType = "CAUSAL_LM") -> Any:
+    """The model a stage trains: with activation (gradient) checkpointing when asked (non-reentrant, so the
+    frozen embeddings of a LoRA model need no input gradients; the KV cache off, which training never uses),
+    then wrapped with a fresh LoRA adapter when ``cfg.enabled``."""
+    if gradient_checkpointing:
+        inner = model.get_base_model() if is_peft_model(model) else model
+        if not getattr(inner, "supports_gradient_checkpointing", False):
+            raise UserError(f"gradient_checkpointing: {type(inner).__name__} does not support it")
+        inner.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        inner.config.use_cache = False
+    return wrap(model, cfg, task_type) if cfg.enabled else model
+
+
+def starting_model(model: Any, cfg: PeftConfig, save_dir: str | Path, tokenizer: Any, *, write: bool = True) -> Any:
+    """What a stage starts from when ``name`` (its ``--model``) may be an adapter directory: the adapter merged
+    into its base. With LoRA on, a fresh adapter goes on top of that merged model, so the merged model is written
+    to ``save_dir`` (a plain HF directory) and becomes the new adapter's base; the reference (adapter off) is then
+    exactly the starting model. ``model`` is what :func:`load_causal_lm_any` / :func:`load_reward_model_any`
+    returned; ``write`` is False on all but the main process (every process records the same base path)."""
+    if not is_peft_model(model):
+        return model
+    merged = merge(model)
+    if cfg.enabled:
+        from rlhf.models import save_model
+
+        if write:
+            save_model(merged, tokenizer, save_dir)
+        path = str(Path(save_dir).resolve())
+        merged.name_or_path = path
+        merged.config._name_or_path = path
+    return merged
 
 
 # ----------------------------------------------------------------------------- adapter directories
@@ -168,8 +237,6 @@ def merge(model: Any) -> Any:
 def merge_to_dir(adapter_dir: str | Path, out_dir: str | Path, *, kind: Literal["auto", "causal_lm", "reward"] = "auto"
                  ) -> Path:
     """Merge the adapter of ``adapter_dir`` into its base and save a plain Hugging Face directory."""
-    from rlhf.models import save_model
-
     if not is_adapter_dir(adapter_dir):
         raise UserError(f"{adapter_dir}: not an adapter directory (no {ADAPTER_CONFIG})")
     if kind == "auto":
