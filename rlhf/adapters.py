@@ -158,8 +158,6 @@ def starting_model(model: Any, cfg: PeftConfig, save_dir: str | Path, tokenizer:
         return model
     merged = merge(model)
     if cfg.enabled:
-        from rlhf.models import save_model
-
         if write:
             save_model(merged, tokenizer, save_dir)
         path = str(Path(save_dir).resolve())
