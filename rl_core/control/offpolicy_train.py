@@ -36,14 +36,15 @@ from rl_core.control.config import CONTINUOUS_ONLY, DISCRETE_ONLY, ControlConfig
 from rl_core.control.replay import ReplayBuffer
 from rl_core.control.rollout import Normalizer, RolloutCollector, make_vec_env, policy_fn
 from rl_core.control.run import (
-    NonFiniteCounter,
     Session,
     new_state,
+    nonfinite_guard,
     restore_rngs,
     resume_or_start,
     rng_state,
 )
 from rl_core.infra.config import UserError
+from rl_core.infra.guard import NonFiniteGuard
 from rl_core.offpolicy import (
     clipped_double_q_target,
     deterministic_actor_loss,
@@ -162,7 +163,7 @@ def train_offpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
 
     session = Session(cfg, out, state, eval_envs, lambda: policy_fn(acting, identity), payload,
                       {k: v for k, v in nets.items() if k != "acting"}, resumed=ckpt is not None)
-    guard = NonFiniteCounter(cfg, lambda: collector.nonfinite_steps)
+    guard, report_nonfinite = nonfinite_guard(cfg, lambda: collector.nonfinite_steps)
     low, high = (None, None) if discrete else (torch.as_tensor(spec["low"]), torch.as_tensor(spec["high"]))
 
     t_last = time.perf_counter()
@@ -226,8 +227,8 @@ def train_offpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
                         state["sums"][k] = state["sums"].get(k, 0.0) + v
                     state["n_updates"] += 1
                 else:
-                    guard.nonfinite("loss or gradient", f"gradient step {state['grad_steps']} "
-                                                        f"(env step {state['env_steps']})")
+                    report_nonfinite("loss or gradient", f"gradient step {state['grad_steps']} "
+                                                         f"(env step {state['env_steps']})")
 
         # ---- 4. log (a row every log_every env steps), 5. evaluate, checkpoint, signals
         now = time.perf_counter()
@@ -244,7 +245,7 @@ def train_offpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
     return session.finish([collector.envs])
 
 
-def log_row(state: dict[str, Any], guard: NonFiniteCounter, cfg: ControlConfig, buffer: ReplayBuffer
+def log_row(state: dict[str, Any], guard: NonFiniteGuard, cfg: ControlConfig, buffer: ReplayBuffer
             ) -> dict[str, Any]:
     """Means of the update stats since the last row, the episodes that ended, exploration, buffer size."""
     row: dict[str, Any] = {"optim/lr": cfg.lr, "optim/gradient_steps": state["grad_steps"],

@@ -1,10 +1,10 @@
 """What the on-policy loop (train.py) and the off-policy loop (offpolicy_train.py) share: the run's
 state record, evaluation, the summary, checkpoint files, the non-finite counter and the learning curve.
 
-A checkpoint is one ``torch.save`` file ``checkpoints/step_<env_steps>.pt`` holding a payload dict
-built by the loop (networks, optimisers, replay buffer, normaliser, pickled envs, every RNG) plus
-the config and the run state; its manifest ``step_<N>.json`` (size and sha256, written after the
-file) tells a complete file from a damaged one on resume.
+A checkpoint is a directory ``checkpoints/step-<env_steps>/`` of the shared checkpoint layer
+(:mod:`rl_core.infra.checkpoint`: written aside, sealed by a manifest, renamed into place, rotated) holding
+one ``torch.save`` file, ``state.pt``: a payload dict built by the loop (networks, optimisers, replay
+buffer, normaliser, pickled envs, every RNG) plus the config and the run state.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -24,24 +24,22 @@ import torch
 
 from rl_core.control.config import ControlConfig
 from rl_core.control.rollout import evaluate_episodes
-from rl_core.infra.config import UserError
-from rl_core.infra.runs import (
-    SUMMARY_FILE,
-    MetricsLogger,
-    StopRequested,
-    StopSignals,
-    manifest_problem,
-    read_metrics,
-    write_json,
-    write_manifest,
+from rl_core.infra.checkpoint import (
+    CHECKPOINT_DIR,
+    discard_partial,
+    latest_checkpoint,
+    usable_checkpoint,
+    write_checkpoint,
 )
+from rl_core.infra.config import UserError
+from rl_core.infra.guard import NonFiniteGuard, check_finite_parameters
+from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, read_metrics, write_json
 
-CHECKPOINT_DIR = "checkpoints"
-FINAL_CHECKPOINT = "checkpoint.pt"
+STATE_FILE = "state.pt"  # the one file inside a checkpoint directory
+FINAL_CHECKPOINT = "checkpoint.pt"  # a copy of the last checkpoint's state file, for eval_only and users
 CURVE_FILE = "learning_curve.png"
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training envs
 FORMAT = "rlhf.control/1"
-MAX_CONSECUTIVE_NONFINITE = 10
 
 
 def new_state(cfg: ControlConfig) -> dict[str, Any]:
@@ -64,43 +62,21 @@ def rng_state(gens: dict[str, torch.Generator]) -> dict[str, Any]:
             "numpy": np.random.get_state()}
 
 
-def resume_or_start(out: Path, resume: bool) -> dict[str, Any] | None:
-    """The checkpoint to resume from (loaded), or None after clearing stale periodic checkpoints."""
-    path = usable_checkpoint(out) if resume else None
-    if path is not None:
-        ckpt = load_checkpoint(path)
-        print(f"resuming from {path} at env step {ckpt['state']['env_steps']}", file=sys.stderr)
-        return ckpt
-    if resume:
-        print(f"--resume: no checkpoint in {out / CHECKPOINT_DIR}; starting from scratch", file=sys.stderr)
-    for stale in (out / CHECKPOINT_DIR).glob("step_*.pt"):  # a fresh run must not resume another's
-        stale.unlink()
-    return None
+def nonfinite_guard(cfg: ControlConfig, env_nonfinite: Callable[[], int], update: str = "update"
+                    ) -> tuple[NonFiniteGuard, Callable[[str, str], None]]:
+    """The shared non-finite guard (skip, or stop under ``on_nonfinite: stop``; stop after
+    ``MAX_CONSECUTIVE_NONFINITE`` in a row whatever the setting) and ``report(what, where)``, which calls it
+    with a hint naming the environment as the source when the environment itself has returned non-finite
+    observations or rewards (``env_nonfinite()`` counts those steps)."""
+    guard = NonFiniteGuard("control", cfg.on_nonfinite, update=update)
 
+    def report(what: str, where: str) -> None:
+        bad = env_nonfinite()
+        hint = (f"; the environment {cfg.env_id} returned non-finite observations or rewards ({bad} steps so "
+                "far): it is the source" if bad else "")
+        guard.skip_or_stop(what, where=where, hint=hint)
 
-class NonFiniteCounter:
-    """Skips (or, ``on_nonfinite: stop``, stops at) a non-finite update; stops after
-    ``MAX_CONSECUTIVE_NONFINITE`` in a row whatever the setting. When the environment itself has returned
-    non-finite observations or rewards, the error names it as the source."""
-
-    def __init__(self, cfg: ControlConfig, env_nonfinite: Callable[[], int]):
-        self.cfg, self.env_nonfinite = cfg, env_nonfinite
-        self.skipped, self.in_a_row = 0, 0
-
-    def ok(self) -> None:
-        self.in_a_row = 0
-
-    def nonfinite(self, what: str, where: str) -> None:
-        self.skipped += 1
-        self.in_a_row += 1
-        bad_env = self.env_nonfinite()
-        source = (f"; the environment {self.cfg.env_id} returned non-finite observations or rewards "
-                  f"({bad_env} steps so far): it is the source" if bad_env else "")
-        if self.cfg.on_nonfinite == "stop" or self.in_a_row >= MAX_CONSECUTIVE_NONFINITE:
-            many = f"{self.in_a_row} non-finite updates in a row, the last" if self.in_a_row > 1 else "non-finite"
-            raise UserError(f"control: {many} {what} at {where}{source}"
-                            + ("" if bad_env else "; lower lr or set on_nonfinite: skip"))
-        print(f"warning: control: non-finite {what} at {where}; update skipped{source}", file=sys.stderr, flush=True)
+    return guard, report
 
 
 def run_evaluation(policy: Callable[[np.ndarray], np.ndarray], eval_envs: Any, cfg: ControlConfig,
@@ -144,58 +120,46 @@ def make_summary(cfg: ControlConfig, state: dict[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- checkpoints
 def save_checkpoint(out: Path, cfg: ControlConfig, payload: dict[str, Any], state: dict[str, Any],
                     modules: dict[str, torch.nn.Module]) -> Path:
-    """Write checkpoints/step_<env_steps>.pt atomically and prune to the newest ``keep_checkpoints``.
-    ``modules`` are checked for non-finite parameters first (a NaN is never checkpointed)."""
+    """Write ``checkpoints/step-<env_steps>/state.pt`` through the shared checkpoint layer (atomic rename,
+    manifest last, the newest ``keep_checkpoints`` kept); returns the state file's path. ``modules`` are
+    checked for non-finite parameters first (a NaN is never checkpointed)."""
+    where = f"env step {state['env_steps']}"
     for module_name, module in modules.items():
-        for name, p in module.state_dict().items():
-            if p.is_floating_point() and not torch.isfinite(p).all():
-                raise UserError(f"control: parameter {module_name}.{name} is non-finite at env step "
-                                f"{state['env_steps']}; checkpoint not written")
+        check_finite_parameters(((f"{module_name}.{n}", p) for n, p in module.state_dict().items()), "control",
+                                where)
     ckpt = {"format": FORMAT, "config": dataclasses.asdict(cfg), **payload, "state": copy.deepcopy(state)}
-    folder = out / CHECKPOINT_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"step_{state['env_steps']:09d}.pt"
-    tmp = path.with_suffix(".pt.tmp")
-    try:
-        torch.save(ckpt, tmp)
-        _manifest(path).unlink(missing_ok=True)
-        os.replace(tmp, path)
-        write_manifest(_manifest(path), [path])  # last: size and sha256, checked on resume
-    except (OSError, UserError) as e:  # a full disk: the earlier checkpoints are untouched
-        tmp.unlink(missing_ok=True)
-        raise UserError(f"control: could not write checkpoint {path} ({getattr(e, 'strerror', None) or e}); "
-                        "the earlier checkpoints are intact") from None
-    older = [p for p in sorted(folder.glob("step_*.pt")) if p.name < path.name]
-    for old in older[:max(0, len(older) - (cfg.keep_checkpoints - 1))]:
-        old.unlink(missing_ok=True)
-        _manifest(old).unlink(missing_ok=True)
-    return path
+    folder = write_checkpoint(out / CHECKPOINT_DIR, state["env_steps"], lambda d: torch.save(ckpt, d / STATE_FILE),
+                              keep=cfg.keep_checkpoints, what="control")
+    return folder / STATE_FILE
 
 
-def _manifest(path: Path) -> Path:
-    """The manifest of checkpoint ``step_N.pt``: ``step_N.json`` (size and sha256, written after the file)."""
-    return path.with_suffix(".json")
+def resume_or_start(out: Path, resume: bool) -> dict[str, Any] | None:
+    """The checkpoint to resume from (loaded), or None after clearing a previous run's checkpoints (a fresh
+    run must not resume another's). Half-written temporary checkpoints are removed either way."""
+    root = out / CHECKPOINT_DIR
+    discard_partial(root)
+    folder = usable_checkpoint(root) if resume else None
+    if folder is not None:
+        ckpt = load_checkpoint(folder / STATE_FILE)
+        print(f"resuming from {folder} at env step {ckpt['state']['env_steps']}", file=sys.stderr)
+        return ckpt
+    if resume:
+        print(f"--resume: no checkpoint in {root}; starting from scratch", file=sys.stderr)
+    for stale in root.glob("step-*") if root.is_dir() else []:
+        shutil.rmtree(stale, ignore_errors=True)
+    return None
 
 
-def usable_checkpoint(out: Path) -> Path | None:
-    """The newest periodic checkpoint that matches its manifest (None when there is none); newer damaged or
-    incomplete ones are reported (one line each on stderr) and passed over."""
-    usable, bad = None, []
-    for path in sorted((out / CHECKPOINT_DIR).glob("step_*.pt"), reverse=True):
-        problem = manifest_problem(_manifest(path))
-        if problem is None:
-            usable = path
-            break
-        bad.append((path, problem))
-    then = f"resuming from {usable.name}" if usable else "starting from scratch"
-    for b, why in bad:
-        print(f"warning: checkpoint {b} is damaged or incomplete ({why}); {then}", file=sys.stderr, flush=True)
-    return usable
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    found = sorted((out / CHECKPOINT_DIR).glob("step_*.pt"))
-    return found[-1] if found else None
+def find_checkpoint(path: Path) -> Path | None:
+    """eval_only's source: a state file itself, a checkpoint directory, or a run directory (its final
+    checkpoint.pt, else its newest periodic checkpoint)."""
+    if path.is_file():
+        return path
+    for candidate in (path / STATE_FILE, path / FINAL_CHECKPOINT):
+        if candidate.is_file():
+            return candidate
+    latest = latest_checkpoint(path / CHECKPOINT_DIR)
+    return None if latest is None else latest / STATE_FILE
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -295,7 +259,7 @@ class Session:
                 state["next_checkpoint"] += cfg.checkpoint_every
             self.save()
         if self.signals.requested:
-            path = self.save() if not saved else latest_checkpoint(self.out)
+            path = self.save() if not saved else latest_checkpoint(self.out / CHECKPOINT_DIR)
             self.signals.restore()
             self.bar.close()
             raise StopRequested(f"control: stopped by {self.signals.name} at env step {env_steps}; checkpoint "

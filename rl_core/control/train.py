@@ -15,11 +15,11 @@ Each on-policy iteration:
 7. evaluate       every ``eval_every`` env steps, deterministic episodes on a separate env
 8. checkpoint     every ``checkpoint_every`` env steps, everything needed to resume bit-for-bit
 
-Outputs in ``output_dir``: metrics.jsonl, checkpoints/step_*.pt (periodic, resumable),
-checkpoint.pt (final), learning_curve.png, summary.json.
+Outputs in ``output_dir``: metrics.jsonl, checkpoints/step-N/ (periodic, resumable; the shared
+checkpoint layer of :mod:`rl_core.infra.checkpoint`), checkpoint.pt (final), learning_curve.png, summary.json.
 
-Resume (``resume=True``) continues from the newest checkpoints/step_*.pt that matches its manifest
-(step_*.json, size and sha256, written after the file; a damaged one is reported and passed over);
+Resume (``resume=True``) continues from the newest checkpoints/step-N that matches its manifest
+(size and sha256 of its files, written last; a damaged one is reported and passed over);
 SIGINT/SIGTERM checkpoint after the current update and stop (exit 130/143). The checkpoint holds the
 agent, the optimiser, the normaliser, the pickled training envs and every RNG (action sampling,
 minibatch shuffles, torch/numpy globals), and evaluation episodes are seeded by their index, so a
@@ -49,12 +49,11 @@ from rl_core.control.offpolicy_train import build_offpolicy_nets, train_offpolic
 from rl_core.control.rollout import Normalizer, RolloutCollector, evaluate_episodes, make_vec_env, policy_fn
 from rl_core.control.run import (
     EVAL_SEED_OFFSET,
-    FINAL_CHECKPOINT,
-    NonFiniteCounter,
     Session,
-    latest_checkpoint,
+    find_checkpoint,
     load_checkpoint,
     new_state,
+    nonfinite_guard,
     resume_or_start,
     restore_rngs,
     rng_state,
@@ -121,16 +120,18 @@ def train_onpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
 
     session = Session(cfg, out, state, eval_envs, lambda: policy_fn(agent, normalizer), payload,
                       {"agent": agent}, resumed=ckpt is not None)
-    guard = NonFiniteCounter(cfg, lambda: collector.nonfinite_steps)
+    guard, report_nonfinite = nonfinite_guard(cfg, lambda: collector.nonfinite_steps, "minibatch update")
+
+    def where() -> str:
+        return f"update {state['iteration'] + 1} (env step {state['env_steps']})"
 
     def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> float:
-        # Non-finite guard: a NaN/inf loss or gradient never reaches the weights (Adam skips grad-less params)
+        # the non-finite guard: a NaN/inf loss or gradient never reaches the weights (Adam skips grad-less params)
         norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
         if math.isfinite(norm):
             guard.ok()
         else:
-            guard.nonfinite(f"loss or gradient (grad norm {norm})",
-                            f"update {state['iteration'] + 1} (env step {state['env_steps']})")
+            report_nonfinite(f"loss or gradient (grad norm {norm})", where())
             for p in params:
                 p.grad = None
         return norm
@@ -165,7 +166,7 @@ def train_onpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
         if n_rows > 0 and trust_region:
             stats = trust_region_step(cfg, agent, batch, optimizer, lr, gens["shuffle"], clip_grad_norm)
             if not math.isfinite(stats["grad_norm"]):  # the policy was left unchanged
-                guard.nonfinite("policy gradient", f"update {state['iteration'] + 1} (env step {state['env_steps']})")
+                report_nonfinite("policy gradient", where())
         elif n_rows > 0:  # (plain REINFORCE: a rollout in which no episode finished has nothing to learn)
             stats = ppo_update(
                 lambda mb: agent.evaluate(mb["obs"], mb["actions"]), batch, optimizer, params,
@@ -244,7 +245,7 @@ def returns_and_advantages(cfg: ControlConfig, ro: dict[str, Any]
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(advantages, returns, mask)``, all ``[N, T]``; ``mask`` selects the rows trained on.
 
-    * reinforce: ``A_t = G_t`` (reward-to-go, seed notes sec. 2.4). With no critic the return of an
+    * reinforce: ``A_t = G_t`` (reward-to-go; Williams 1992; Sutton and Barto 2018, eq. 13.8). With no critic the return of an
       episode still running at the end of the window is unknown, so those steps are left out (mask
       0) rather than guessed; a time-limit truncation ends the episode like a termination.
     * reinforce_baseline: ``A_t = G_t - V(s_t)`` (sec. 2.5), G_t the reward-to-go bootstrapped with
@@ -300,12 +301,10 @@ def train_metrics(stats: dict[str, float], ro: dict[str, Any], lr: float, clip_e
 
 
 def evaluate_checkpoint(cfg: ControlConfig) -> dict[str, Any]:
-    """eval_only: load ``cfg.checkpoint`` (a file, or a run directory's checkpoint.pt / newest
-    periodic checkpoint), run ``eval_episodes`` deterministic episodes, write summary.json."""
-    src = Path(cfg.checkpoint or "")
-    if src.is_dir():
-        src = src / FINAL_CHECKPOINT if (src / FINAL_CHECKPOINT).is_file() else (latest_checkpoint(src) or src)
-    if not src.is_file():
+    """eval_only: load ``cfg.checkpoint`` (a state file, a checkpoint directory, or a run directory's
+    checkpoint.pt / newest periodic checkpoint), run ``eval_episodes`` deterministic episodes, write summary.json."""
+    src = find_checkpoint(Path(cfg.checkpoint or ""))
+    if src is None:
         raise UserError(f"checkpoint not found: {cfg.checkpoint}")
     ckpt = load_checkpoint(src)
     saved = ControlConfig(**{**ckpt["config"], "eval_only": False, "checkpoint": None})

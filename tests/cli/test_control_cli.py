@@ -48,3 +48,36 @@ def test_control_user_errors_are_one_line_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2, flags
         assert err[-1].startswith("error: ") and message in err[-1], (flags, err[-1])
+
+
+def test_off_policy_algorithms_and_trpo_through_the_cli(tmp_path, capsys):
+    tiny = ["--total_env_steps", "300", "--num_envs", "1", "--learning_starts", "100", "--minibatch_size", "32",
+            "--eval_every", "150", "--checkpoint_every", "150", "--log_every", "100", "--max_grad_norm", "null"]
+    for algo, env_id in [("sac", "Pendulum-v1"), ("dqn", "CartPole-v1"), ("trpo", "CartPole-v1")]:
+        out = tmp_path / algo
+        assert main(["control", "--config", SMOKE, "--algo", algo, "--env_id", env_id, "--output_dir", str(out),
+                     *tiny]) == 0, algo
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["algo"] == algo and summary["env_steps"] >= 300
+        assert (out / "learning_curve.png").is_file() and (out / "checkpoint.pt").is_file()
+    # an action space the algorithm cannot take: one line, exit 2
+    for algo, env_id, message in [("dqn", "Pendulum-v1", "needs a Discrete action space"),
+                                  ("sac", "CartPole-v1", "needs a Box (continuous) action space")]:
+        capsys.readouterr()
+        code = main(["control", "--config", SMOKE, "--algo", algo, "--env_id", env_id, "--output_dir",
+                     str(tmp_path / f"bad_{algo}"), *tiny])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and err[-1].startswith("error: ") and message in err[-1], err[-1]
+
+
+def test_user_environment_module_colon_id_through_the_cli(tmp_path, monkeypatch, capsys):
+    (tmp_path / "my_cli_envs.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='MyCliEnv-v0', entry_point='gymnasium.envs.classic_control.cartpole:CartPoleEnv',\n"
+        "             max_episode_steps=30)\n")
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "run"
+    assert main(["control", "--config", SMOKE, "--env_id", "my_cli_envs:MyCliEnv-v0", "--output_dir", str(out),
+                 "--total_env_steps", "256", "--eval_every", "128", "--checkpoint_every", "128"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_id"] == "my_cli_envs:MyCliEnv-v0" and max(e["mean_return"] for e in summary["evals"]) <= 30

@@ -376,7 +376,7 @@ def test_disk_full_during_a_control_checkpoint(stage_argv, references, tmp_path,
     real_save, calls = torch.save, {"n": 0}
 
     def full_on_second(obj, f, *a, **k):
-        if str(f).endswith(".pt.tmp"):
+        if str(f).endswith("state.pt") and ".tmp-" in str(f):  # a control checkpoint being written
             calls["n"] += 1
             if calls["n"] == 2:
                 Path(f).write_bytes(b"\0" * 100)
@@ -385,9 +385,9 @@ def test_disk_full_during_a_control_checkpoint(stage_argv, references, tmp_path,
 
     monkeypatch.setattr(train.torch, "save", full_on_second)
     one_line_error(main(argv), capsys, "control: could not write checkpoint", "No space left on device",
-                   "earlier checkpoints are intact")
+                   "is intact")
     monkeypatch.undo()
-    assert len(list((run / "checkpoints").glob("step_*.pt"))) == 1 and not list(run.rglob("*.tmp"))
+    assert len(list((run / "checkpoints").glob("step-*"))) == 1 and not list(run.rglob(".tmp-*"))
     assert main([*argv, "--resume"]) == 0
     assert_same_run(compare_runs(references("control").run, run, ["checkpoint.pt"], ["."]))
 

@@ -51,23 +51,20 @@ def test_engine_checkpoint_is_renamed_into_place_with_its_manifest_written_first
 
 
 def test_control_checkpoint_file_is_renamed_then_its_manifest_written(stage_argv, tmp_path, monkeypatch):
+    # control writes through the shared layer: each step-N directory is renamed into place after its manifest
     run = tmp_path / "run"
     events, real_replace = [], os.replace
 
     def spy(src, dst, *a, **k):
         if Path(dst).parent.name == "checkpoints":
-            events.append((Path(src).name, Path(dst).name))
+            events.append((Path(src).name, Path(dst).name, (Path(src) / "manifest.json").is_file()))
         return real_replace(src, dst, *a, **k)
 
     monkeypatch.setattr(os, "replace", spy)
     assert main([*stage_argv["control"], "--output_dir", str(run), "--total_env_steps", "512"]) == 0
-    pt = [e for e in events if e[1].endswith(".pt")]
-    assert pt and all(src == dst + ".tmp" for src, dst in pt)
-    for src, dst in pt:  # each .pt is in place before its manifest
-        i = events.index((src, dst))
-        assert any(d == dst.replace(".pt", ".json") for _, d in events[i + 1:])
-    for p in (run / "checkpoints").glob("step_*.pt"):
-        assert manifest_problem(p.with_suffix(".json")) is None
+    assert events and all(src == ".tmp-" + dst and sealed for src, dst, sealed in events)
+    for p in (run / "checkpoints").glob("step-*"):
+        assert (p / "state.pt").is_file() and manifest_problem(p / "manifest.json") is None
 
 
 def test_half_written_temporary_checkpoint_is_removed_and_never_resumed(stage_argv, references, tmp_path, capsys):
@@ -161,7 +158,7 @@ def test_every_checkpoint_damaged_starts_afresh_with_one_line_each(interrupted_s
 
 
 def test_control_damaged_latest_checkpoint_uses_the_previous(stage_argv, references, tmp_path, monkeypatch, capsys):
-    import rl_core.control.train as train
+    import rl_core.control.run as run_mod
 
     run = tmp_path / "run"
     argv = [*stage_argv["control"], "--output_dir", str(run)]
@@ -169,13 +166,13 @@ def test_control_damaged_latest_checkpoint_uses_the_previous(stage_argv, referen
     def killed(*a, **k):
         raise RuntimeError("killed")
 
-    monkeypatch.setattr(train, "make_summary", killed)  # dies after its final checkpoint
+    monkeypatch.setattr(run_mod, "make_summary", killed)  # dies after its final checkpoint
     with pytest.raises(RuntimeError, match="killed"):
         main(argv)
     monkeypatch.undo()
-    found = sorted((run / "checkpoints").glob("step_*.pt"))
+    found = sorted((run / "checkpoints").glob("step-*"))
     assert len(found) == 2
-    _truncate(found[-1])
+    _truncate(found[-1] / "state.pt")
     capsys.readouterr()
     assert main([*argv, "--resume"]) == 0
     warnings = _warnings(capsys.readouterr().err)

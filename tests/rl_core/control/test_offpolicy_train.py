@@ -139,7 +139,7 @@ def test_an_environment_returning_nan_stops_the_run_and_is_named(tmp_path, capsy
         train_control(cfg)
     message = str(e.value)
     assert "\n" not in message
-    assert "10 non-finite updates in a row" in message
+    assert "10 non-finite " in message and "updates in a row" in message
     assert f"the environment {env_id} returned non-finite observations or rewards" in message
     assert "warning: control: non-finite" in capsys.readouterr().err  # the first nine were skipped, with a word
 

@@ -50,7 +50,7 @@ def test_every_algorithm_runs_and_writes_its_outputs(tmp_path, algo):
     torch.manual_seed(cfg.seed)
     summary = train_control(cfg)
     out = tmp_path / "run"
-    assert (out / "checkpoint.pt").is_file() and list((out / "checkpoints").glob("step_*.pt"))
+    assert (out / "checkpoint.pt").is_file() and list((out / "checkpoints").glob("step-*/state.pt"))
     assert json.loads((out / "summary.json").read_text())["env_steps"] == summary["env_steps"] >= cfg.total_env_steps
     if algo == "ppo":
         assert (out / "learning_curve.png").stat().st_size > 1000

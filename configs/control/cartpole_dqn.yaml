@@ -1,0 +1,29 @@
+# DQN on CartPole-v1 (Mnih et al. 2015): Huber loss, hard target copies every 10 gradient steps, epsilon
+# from 1 to 0.04 over the first 16% of the run; bursts of 128 gradient steps every 256 env steps (rl-zoo's
+# tuned schedule), on a smaller network than rl-zoo's 256 x 256.
+# Target: deterministic eval mean >= 475 within 100k env steps.
+env_id: CartPole-v1
+algo: dqn
+total_env_steps: 100000
+num_envs: 1
+vectorization: vector_entry_point
+hidden_sizes: [256, 256]
+activation: relu
+lr: 0.0023
+gamma: 0.99
+minibatch_size: 64
+buffer_size: 100000
+learning_starts: 1000
+train_freq: 256
+gradient_steps: 128
+tau: 1.0
+target_update_interval: 10
+exploration_initial_eps: 1.0
+exploration_final_eps: 0.04
+exploration_fraction: 0.08
+max_grad_norm: 10.0
+eval_every: 5000
+eval_episodes: 10
+solve_threshold: 475
+checkpoint_every: 50000
+log_every: 1000

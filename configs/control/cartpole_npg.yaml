@@ -1,0 +1,20 @@
+# Natural policy gradient on CartPole-v1 (Kakade 2001): the TRPO step without the line search.
+env_id: CartPole-v1
+algo: npg
+total_env_steps: 100000
+num_envs: 2
+vectorization: vector_entry_point
+n_steps: 512
+gamma: 0.99
+lam: 0.98
+target_kl: 0.01
+cg_iters: 15
+cg_damping: 0.001
+critic_lr: 0.001
+n_epochs: 20
+minibatch_size: 1024
+max_grad_norm: null
+eval_every: 5000
+eval_episodes: 10
+solve_threshold: 475
+checkpoint_every: 50000

@@ -1,0 +1,23 @@
+# DDPG on Pendulum-v1 (Lillicrap et al. 2016): one critic, the actor every step, Gaussian exploration 0.1,
+# gamma 0.98, lr 1e-3, Polyak 0.005.
+# Target: deterministic eval mean >= -200 within 20k env steps.
+env_id: Pendulum-v1
+algo: ddpg
+total_env_steps: 20000
+num_envs: 1
+hidden_sizes: [64, 64]
+activation: relu
+lr: 0.001
+gamma: 0.98
+minibatch_size: 256
+learning_starts: 1000
+train_freq: 1
+gradient_steps: 1
+tau: 0.005
+action_noise: 0.1
+max_grad_norm: null
+eval_every: 1000
+eval_episodes: 10
+solve_threshold: -200
+checkpoint_every: 10000
+log_every: 1000
