@@ -17,6 +17,7 @@ Nothing here modifies its inputs.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -98,6 +99,7 @@ def masked_whiten(
     mask: torch.Tensor | None = None,
     shift_mean: bool = True,
     eps: float = 1e-8,
+    all_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Whiten ``x`` with the mean and (unbiased) variance of its real elements.
 
@@ -105,14 +107,26 @@ def masked_whiten(
     ``shift_mean=False`` (TRL's convention: rescale only, keep the location). The result is
     exactly 0 on masked-out elements. Same shape as ``x`` broadcast with ``mask``.
 
+    ``all_reduce(t) -> t summed over data-parallel workers`` makes the mean and variance those of the
+    real elements of EVERY worker's ``x`` (each worker holding a shard of one batch): the same numbers
+    one worker whitening the whole batch computes. ``None``: this ``x`` alone.
+
     Naive loop::
 
         mu, var = mean and unbiased var of {x[i] : mask[i]}
         out[i] = ((x[i] - mu) / sqrt(var + eps) + (0 if shift_mean else mu)) if mask[i] else 0
     """
     x, keep = _broadcast(x, mask)
-    mean = masked_mean(x, keep)
-    var = masked_var(x, keep, unbiased=True)
+    if all_reduce is None:
+        mean = masked_mean(x, keep)
+        var = masked_var(x, keep, unbiased=True)
+    else:
+        zero = torch.zeros_like(x)
+        total, n = all_reduce(torch.stack([torch.where(keep, x, zero).sum(), keep.sum().to(x.dtype)])).unbind()
+        mean = total / n.clamp(min=1)
+        squares = all_reduce(torch.where(keep, (x - mean) ** 2, zero).sum())
+        # the unbiased variance of the union, Bessel's correction as masked_var (n <= 1: 0)
+        var = squares / (n - 1).clamp(min=1)
     whitened = (x - mean) * torch.rsqrt(var + eps)
     if not shift_mean:
         whitened = whitened + mean

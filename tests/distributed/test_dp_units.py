@@ -96,3 +96,57 @@ def test_cli_accelerate_config_flag(tmp_path, capsys, tiny_model_dir, sft_files)
     # single-process commands do not take it
     assert main(["evaluate", "--accelerate_config", "x.yaml"]) == 2
     assert "unknown option '--accelerate_config'" in capsys.readouterr().err
+
+
+class _ThreadGroup:
+    """An all-reduce (sum) between ``n`` threads: each worker of a simulated data-parallel group calls it in
+    the same order, as processes call torch.distributed.all_reduce."""
+
+    def __init__(self, n: int):
+        import threading
+
+        self.n, self.barrier, self.slots = n, threading.Barrier(n), [None] * n
+
+    def run(self, fn, shards):
+        import threading
+
+        results = [None] * self.n
+
+        def work(i):
+            results[i] = fn(shards[i], lambda t: self._reduce(i, t))
+
+        threads = [threading.Thread(target=work, args=(i,)) for i in range(self.n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return results
+
+    def _reduce(self, i, t):
+        self.slots[i] = t.clone()
+        self.barrier.wait()
+        total = sum(self.slots)
+        self.barrier.wait()  # every worker has read the slots before the next call overwrites them
+        return total
+
+
+@pytest.mark.parametrize("shift_mean", [True, False])
+def test_masked_whiten_with_all_reduce_whitens_by_the_whole_batch(shift_mean):
+    # PPO's advantage whitening under data parallelism: 2 workers with halves of a batch (different numbers of
+    # real tokens) whiten by the statistics of the whole batch, as one worker with all of it does
+    from rl_core.masked import masked_whiten
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(6, 5, generator=g) * 3 + 1
+    mask = (torch.rand(6, 5, generator=g) > 0.3).float()
+    mask[0, 0] = mask[3, 0] = 1.0
+    whole = masked_whiten(x, mask, shift_mean=shift_mean)
+    halves = _ThreadGroup(2).run(lambda s, red: masked_whiten(s[0], s[1], shift_mean=shift_mean, all_reduce=red),
+                                 [(x[:2], mask[:2]), (x[2:], mask[2:])])
+    torch.testing.assert_close(torch.cat(halves), whole, rtol=1e-6, atol=1e-6)
+    # without it each worker whitens by its own shard: a different result
+    local = torch.cat([masked_whiten(x[:2], mask[:2], shift_mean=shift_mean), masked_whiten(x[2:], mask[2:],
+                                                                                          shift_mean=shift_mean)])
+    assert (local - whole).abs().max() > 1e-2
+    # one worker: all_reduce is the identity, the plain result
+    torch.testing.assert_close(masked_whiten(x, mask, all_reduce=lambda t: t), masked_whiten(x, mask))
