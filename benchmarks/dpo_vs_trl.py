@@ -1,7 +1,7 @@
 """Benchmark (not a test): `rlhf dpo` against TRL's DPOTrainer, same model, pairs, batch size and max length.
 
-    .venv/bin/python benchmarks/dpo_vs_trl.py                       # sentiment SFT model + prefs if they exist
-    .venv/bin/python benchmarks/dpo_vs_trl.py --steps 40 --batch_size 32 --repeats 3 --threads 1
+    .venv/bin/python benchmarks/dpo_vs_trl.py                       # demo SFT model + demo pairs, 3 repeats
+    .venv/bin/python benchmarks/dpo_vs_trl.py --shape 135m --steps 5 --batch_size 8 --repeats 2
 
 Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs (one epoch over exactly
 ``steps * batch_size`` pairs, so our reference pre-pass covers exactly the pairs trained on) in a FRESH
@@ -19,7 +19,16 @@ Contenders:
 * ``trl (precompute)`` -- the same with ``precompute_ref_log_probs=True``;
 * ``trl (group_by_length)`` -- TRL's defaults plus ``train_sampling_strategy="group_by_length"`` (our default
   batching), fed a ``length`` column (pair width in tokens) and ``remove_unused_columns=False`` so the sampler
-  sees it (TRL's DPO datasets have no ``input_ids`` column to measure).
+  sees it (TRL's DPO datasets have no ``input_ids`` column to measure);
+* ``trl (group_by_length + precompute)`` -- both;
+* ``trl (padding_free)`` -- ``padding_free=True`` (each batch flattened into one row with position ids).
+
+The headline ratios are on end-to-end pairs/s: ``ratio_vs_peer_default`` (rlhf / trl) and
+``ratio_vs_peer_fastest`` (rlhf / the fastest TRL configuration), written at the top level of ``--out``
+(default ``benchmarks/results/dpo_vs_trl[_135m].json``) with the loop ratios beside them. MFU is
+``6 x parameters x (2 x prompt + chosen + rejected tokens per pair) x loop pairs/s`` over the measured fp32
+matmul peak (``benchmarks/matmul_peak.py``): the FLOPs of the plain policy work, whatever a contender skips
+(the reference pass is not counted).
 
 ``pairs/s`` is end to end: ``steps * batch_size`` over the wall time from the call that loads the model from
 its directory to the end of training (tokenisation, the reference pass, the training loop and our final save
@@ -42,10 +51,24 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _pairs import prepare_model_and_pairs, run_contenders  # noqa: E402
+from _pairs import (  # noqa: E402
+    announce,
+    add_model_arguments,
+    bench_env,
+    count_params,
+    headline,
+    medians,
+    pair_tokens,
+    peak_flops,
+    prepare_model_and_pairs,
+    run_contenders,
+    write_record,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-CONTENDERS = ["rlhf", "rlhf (live ref)", "trl", "trl (precompute)", "trl (group_by_length)"]
+TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length + precompute)", "trl (padding_free)"]
+CONTENDERS = ["rlhf", "rlhf (live ref)", *TRL]
+DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
 def _maxrss_mib() -> float:
@@ -70,7 +93,7 @@ def _worker(args: argparse.Namespace) -> dict:
 
         import rlhf.engine  # noqa: F401
         import rlhf.models  # noqa: F401
-        import rlhf.commands.preferences  # noqa: F401
+        import rlhf.pairs  # noqa: F401
         from rlhf.commands.dpo import DPOConfig, train_dpo
 
         base_rss = _maxrss_mib()
@@ -97,7 +120,7 @@ def _worker(args: argparse.Namespace) -> dict:
         t0 = time.perf_counter()
         tok = AutoTokenizer.from_pretrained(args.model_dir)
         dataset = load_dataset("json", data_files=args.data_file, split="train")
-        grouped = args.worker == "trl (group_by_length)"
+        grouped = "group_by_length" in args.worker
         if grouped:
             def width(row):
                 p = len(tok(row["prompt"], add_special_tokens=False)["input_ids"])
@@ -111,7 +134,8 @@ def _worker(args: argparse.Namespace) -> dict:
                           max_grad_norm=common["max_grad_norm"], seed=0, bf16=False,
                           activation_checkpointing=False, use_cpu=True, report_to=[], save_strategy="no",
                           logging_steps=args.steps, disable_tqdm=True, dataloader_num_workers=0,
-                          precompute_ref_log_probs=args.worker == "trl (precompute)",
+                          precompute_ref_log_probs="precompute" in args.worker,
+                          padding_free=args.worker == "trl (padding_free)",
                           precompute_ref_batch_size=args.batch_size,
                           **({"train_sampling_strategy": "group_by_length", "remove_unused_columns": False}
                              if grouped else {}))
@@ -128,18 +152,19 @@ def _worker(args: argparse.Namespace) -> dict:
 # ----------------------------------------------------------------------------- driver
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="", help="model directory (default: runs/sentiment/sft, else a tiny random Llama)")
-    p.add_argument("--data", default="", help="preference jsonl (default: runs/sentiment/prefs/train.jsonl, "
-                   "else pairs sampled from the task grammar)")
+    add_model_arguments(p)
+    p.add_argument("--data", default="", help="preference jsonl (default: runs/demo/prefs/train.jsonl, else pairs "
+                   "sampled from the task grammar)")
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--batch_size", type=int, default=32)
-    p.add_argument("--max_length", type=int, default=64)
+    p.add_argument("--max_length", type=int, default=96)
     p.add_argument("--beta", type=float, default=0.1)
     p.add_argument("--lr", type=float, default=5e-5)
     p.add_argument("--threads", type=int, default=1, help="torch threads per contender (1: robust on a shared machine)")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--contenders", default=",".join(CONTENDERS))
-    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "dpo_vs_trl.json"))
+    p.add_argument("--contenders", default=",".join(DEFAULT_CONTENDERS),
+                   help="comma-separated subset of " + ", ".join(CONTENDERS))
+    p.add_argument("--out", default="", help="JSON record (default benchmarks/results/dpo_vs_trl[_135m].json)")
     p.add_argument("--worker", default="", help=argparse.SUPPRESS)
     p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
     p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
@@ -148,34 +173,43 @@ def main() -> None:
         print("RESULT " + json.dumps(_worker(args)), flush=True)
         return
 
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
-           "PYTHONPATH": str(ROOT)}
     contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
+    unknown = [c for c in contenders if c not in CONTENDERS] + [c for c in ("rlhf", "trl") if c not in contenders]
+    if unknown:
+        sys.exit(f"--contenders: unknown or missing (rlhf and trl are required): {unknown}")
+    out = args.out or str(ROOT / "benchmarks" / "results" / f"dpo_vs_trl{'_135m' if args.shape == '135m' else ''}.json")
     with tempfile.TemporaryDirectory(prefix="dpo_bench_data_") as tmp:
         model, data = prepare_model_and_pairs(args, Path(tmp), space_prefix=True)
-        print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
-              f"{args.threads} threads, {args.repeats} repeats", flush=True)
+        params, peak = count_params(model), peak_flops(args.threads)
+        tokens_per_pair = pair_tokens(model, data, args.max_length)
+        announce(model, params, peak, args, "pairs")
         runs = run_contenders(__file__, contenders, args, ("steps", "batch_size", "max_length", "beta", "lr", "threads"),
-                              model, data, env, lambda res: f"{res['pairs_per_s']:8.1f} pairs/s  loop "
+                              model, data, bench_env(), lambda res: f"{res['pairs_per_s']:8.1f} pairs/s  loop "
                               f"{res['loop_pairs_per_s']:8.1f}  peak RSS {res['peak_rss_mib']:7.1f} MiB  "
                               f"loss {res['final_loss']:.4f}")
 
-    med = {c: {k: statistics.median(x[k] for x in rs) for k in
-               ("pairs_per_s", "loop_pairs_per_s", "peak_rss_mib", "rss_after_imports_mib", "wall_s")}
-           for c, rs in runs.items()}
-    ref = med.get("trl", {}).get("pairs_per_s")
-    lines = ["| contender | pairs/s (end to end) | vs trl | loop pairs/s | peak RSS MiB | RSS after imports MiB |",
-             "|---|---|---|---|---|---|"]
+    med = medians(runs, ("pairs_per_s", "loop_pairs_per_s", "peak_rss_mib", "rss_after_imports_mib", "wall_s",
+                         "final_loss"))
+    for m in med.values():
+        m["mfu"] = 6.0 * params * tokens_per_pair * m["loop_pairs_per_s"] / peak
+    heads = headline(med, "pairs_per_s", "rlhf", "trl", TRL)
+    loop = headline(med, "loop_pairs_per_s", "rlhf", "trl", TRL)
+    ref = med["trl"]["pairs_per_s"]
+    lines = ["| contender | pairs/s (end to end) | vs trl | loop pairs/s | MFU (loop) | peak RSS MiB | "
+             "RSS after imports MiB |", "|---|---|---|---|---|---|---|"]
     for c, m in med.items():
-        speed = f"{m['pairs_per_s'] / ref:.2f}x" if ref else "-"
-        lines.append(f"| {c} | {m['pairs_per_s']:.1f} | {speed} | {m['loop_pairs_per_s']:.1f} | "
-                     f"{m['peak_rss_mib']:.0f} | {m['rss_after_imports_mib']:.0f} |")
+        lines.append(f"| {c} | {m['pairs_per_s']:.1f} | {m['pairs_per_s'] / ref:.2f}x | {m['loop_pairs_per_s']:.1f} | "
+                     f"{m['mfu']:.1%} | {m['peak_rss_mib']:.0f} | {m['rss_after_imports_mib']:.0f} |")
     table = "\n".join(lines)
     print(table)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"settings": {k: v for k, v in vars(args).items()
-                                                       if k not in ("worker", "model_dir", "data_file")},
-                                          "model": model, "median": med, "runs": runs, "table": table}, indent=2))
+    print(f"ratio (end-to-end pairs/s) rlhf / trl (defaults): {heads['ratio_vs_peer_default']:.2f}x; rlhf / "
+          f"{heads['peer_fastest']} (TRL's fastest here): {heads['ratio_vs_peer_fastest']:.2f}x; loop: "
+          f"{loop['ratio_vs_peer_default']:.2f}x / {loop['ratio_vs_peer_fastest']:.2f}x ({loop['peer_fastest']}); "
+          f"load {os.getloadavg()[0]:.1f}")
+    settings = {k: v for k, v in vars(args).items() if k not in ("worker", "model_dir", "data_file")}
+    write_record(out, {**heads, "loop": loop, "stage": "dpo", "model": model, "shape": args.shape,
+                       "parameters": params, "tokens_per_pair": tokens_per_pair, "peak_flops": peak,
+                       "settings": settings, "median": med, "runs": runs, "table": table})
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
 """Benchmark (not a test): `rlhf reward` against TRL's RewardTrainer, same model, pairs, batch and max length.
 
-    .venv/bin/python benchmarks/reward_vs_trl.py                    # sentiment SFT model + preference pairs if present
-    .venv/bin/python benchmarks/reward_vs_trl.py --steps 60 --batch_size 32 --threads 2 --repeats 1
+    .venv/bin/python benchmarks/reward_vs_trl.py                         # demo SFT model + demo pairs, 3 repeats
+    .venv/bin/python benchmarks/reward_vs_trl.py --shape 135m --steps 5 --batch_size 8 --repeats 2
 
 Each contender trains for ``--steps`` optimizer steps of ``--batch_size`` pairs in a FRESH subprocess, from the
 same initial weights (the model directory loaded as ``AutoModelForSequenceClassification(num_labels=1)``) on the
-SAME token sequences: the pairs are tokenised once with :func:`rlhf.commands.preferences.tokenize_pair` and TRL gets them
+SAME token sequences: the pairs are tokenised once with :func:`rlhf.pairs.tokenize_pair` and TRL gets them
 pre-tokenised (``chosen_ids`` / ``rejected_ids`` = prompt ids + response ids + EOS), so both see identical
 inputs. Both do one forward over ``[chosen; rejected]`` per batch, fp32, AdamW, cosine schedule, no warm-up,
 grad clipping 1.0, no evaluation, no checkpointing during the loop, seed 0.
@@ -14,9 +14,10 @@ Contenders (each library's defaults otherwise):
 
 * ``rlhf`` -- :func:`rlhf.commands.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``);
 * ``trl`` -- ``trl.RewardTrainer``: random batches (its default);
-* ``rlhf (no grouping)`` -- ``group_by_length: false``: random batches, like TRL's default (the loop alone);
 * ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"`` with a precomputed ``length`` column
-  (and ``remove_unused_columns=False`` so the sampler can see it): transformers' ``LengthGroupedSampler``.
+  (and ``remove_unused_columns=False`` so the sampler can see it): transformers' ``LengthGroupedSampler``, TRL's
+  fastest configuration for reward modelling (RewardConfig offers no padding-free or packing mode);
+* ``rlhf (no grouping)`` (only when named in ``--contenders``) -- ``group_by_length: false``: random batches.
 
 TRL settings that differ from its defaults (to match ours): ``bf16=False`` (we train in fp32),
 ``activation_checkpointing=False`` (TRL's RewardConfig turns it on by default; neither side checkpoints
@@ -27,26 +28,43 @@ every 10 steps too), ``use_cpu=True`` when there is no GPU.
 it: our ``summary.json`` ``train_pairs_per_second`` (loop wall time, data loading included, evaluation/saving
 excluded) and TRL's ``train_runtime`` (its inner training loop, data loading and callbacks included).
 ``end-to-end pairs/s`` is over the whole worker call, from loading the model directory to the end of training
-(our final checkpoint + HF save included, TRL saves nothing), so it is conservative for us.
+(our final checkpoint + HF save included, TRL saves nothing), so it is conservative for us. MFU is
+``6 x parameters x (2 x prompt + chosen + rejected tokens per pair) x loop pairs/s`` over the measured fp32
+matmul peak (``benchmarks/matmul_peak.py``): the FLOPs of the plain work, whatever a contender skips.
+
+Writes ``--out`` (default ``benchmarks/results/reward_vs_trl[_135m].json``) with ``ratio_vs_peer_default``
+(rlhf / trl, loop pairs/s) and ``ratio_vs_peer_fastest`` (rlhf / the fastest TRL configuration) at the top level.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _pairs import prepare_model_and_pairs, run_contenders  # noqa: E402
+from _pairs import (  # noqa: E402
+    announce,
+    add_model_arguments,
+    bench_env,
+    count_params,
+    headline,
+    medians,
+    pair_tokens,
+    peak_flops,
+    prepare_model_and_pairs,
+    run_contenders,
+    write_record,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-CONTENDERS = ["rlhf", "trl", "rlhf (no grouping)", "trl (group_by_length)"]
+TRL = ["trl", "trl (group_by_length)"]
+CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)"]
+DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
 # ----------------------------------------------------------------------------- workers (one per subprocess)
@@ -75,7 +93,7 @@ def _worker(args: argparse.Namespace) -> dict:
         from trl import RewardConfig, RewardTrainer
 
         from rlhf.models import load_reward_model, load_tokenizer
-        from rlhf.commands.preferences import build_preference_dataset, pair_length
+        from rlhf.pairs import build_preference_dataset, pair_length
 
         transformers.logging.set_verbosity_error()
         tok = load_tokenizer(args.model_dir, padding_side="right")
@@ -104,19 +122,18 @@ def _worker(args: argparse.Namespace) -> dict:
 # ----------------------------------------------------------------------------- driver
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="",
-                   help="model directory (default: runs/sentiment/sft, else a tiny random Llama)")
-    p.add_argument("--data", default="", help="preference jsonl (default: runs/sentiment/preferences/train.jsonl, "
-                   "else pairs sampled from the task grammar)")
+    add_model_arguments(p)
+    p.add_argument("--data", default="", help="preference jsonl (default: runs/demo/prefs/train.jsonl, else pairs "
+                   "sampled from the task grammar)")
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--batch_size", type=int, default=32)
-    p.add_argument("--max_length", type=int, default=128)
+    p.add_argument("--max_length", type=int, default=96)
     p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--contenders", default=",".join(CONTENDERS),
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--contenders", default=",".join(DEFAULT_CONTENDERS),
                    help="comma-separated subset of " + ", ".join(CONTENDERS))
-    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "reward_vs_trl.json"))
+    p.add_argument("--out", default="", help="JSON record (default benchmarks/results/reward_vs_trl[_135m].json)")
     p.add_argument("--worker", default="", help=argparse.SUPPRESS)
     p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
     p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
@@ -125,37 +142,39 @@ def main() -> None:
         print("RESULT " + json.dumps(_worker(args)), flush=True)
         return
 
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
-           "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
+    contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
+    unknown = [c for c in contenders if c not in CONTENDERS] + [c for c in ("rlhf", "trl") if c not in contenders]
+    if unknown:
+        sys.exit(f"--contenders: unknown or missing (rlhf and trl are required): {unknown}")
+    out = args.out or str(ROOT / "benchmarks" / "results" / f"reward_vs_trl{'_135m' if args.shape == '135m' else ''}.json")
     with tempfile.TemporaryDirectory(prefix="reward_bench_data_") as tmp:
         model, data = prepare_model_and_pairs(args, Path(tmp))
-        print(f"model {model}; {args.steps} steps x {args.batch_size} pairs, max_length {args.max_length}, "
-              f"{args.threads} threads, {args.repeats} repeat(s)", flush=True)
-        contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
-        unknown = [c for c in contenders if c not in CONTENDERS] + [c for c in ("rlhf", "trl") if c not in contenders]
-        if unknown:
-            sys.exit(f"--contenders: unknown or missing (rlhf and trl are required): {unknown}")
+        params, peak = count_params(model), peak_flops(args.threads)
+        tokens_per_pair = pair_tokens(model, data, args.max_length)
+        announce(model, params, peak, args, "pairs")
         runs = run_contenders(__file__, contenders, args, ("steps", "batch_size", "max_length", "lr", "threads"),
-                              model, data, env, lambda res: f"loop {res['loop_pairs_per_s']:8.1f} pairs/s   end to "
-                              f"end {res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}")
+                              model, data, bench_env(), lambda res: f"loop {res['loop_pairs_per_s']:8.1f} pairs/s   "
+                              f"end to end {res['pairs_per_s']:8.1f} pairs/s   final loss {res['final_loss']:.4f}")
 
-    med = {c: {k: statistics.median(x[k] for x in rs) for k in ("loop_pairs_per_s", "pairs_per_s", "final_loss")}
-           for c, rs in runs.items()}
+    med = medians(runs, ("loop_pairs_per_s", "pairs_per_s", "final_loss"))
+    for m in med.values():  # MFU of the work: 6 N x (prompt + chosen + prompt + rejected tokens) per second
+        m["mfu"] = 6.0 * params * tokens_per_pair * m["loop_pairs_per_s"] / peak
+    heads = headline(med, "loop_pairs_per_s", "rlhf", "trl", TRL)
     ref = med["trl"]
-    lines = ["| contender | loop pairs/s | vs trl | end-to-end pairs/s | vs trl | final train loss |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| contender | loop pairs/s | vs trl | end-to-end pairs/s | vs trl | MFU | final train loss |",
+             "|---|---|---|---|---|---|---|"]
     for c, m in med.items():
         lines.append(f"| {c} | {m['loop_pairs_per_s']:.1f} | {m['loop_pairs_per_s'] / ref['loop_pairs_per_s']:.2f}x | "
-                     f"{m['pairs_per_s']:.1f} | {m['pairs_per_s'] / ref['pairs_per_s']:.2f}x | {m['final_loss']:.4f} |")
-    table = "\n".join(lines)
-    print(table)
-    ratio = med["rlhf"]["loop_pairs_per_s"] / ref["loop_pairs_per_s"]
-    print(f"ratio (loop pairs/s, rlhf / trl): {ratio:.2f}x")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+                     f"{m['pairs_per_s']:.1f} | {m['pairs_per_s'] / ref['pairs_per_s']:.2f}x | {m['mfu']:.1%} | "
+                     f"{m['final_loss']:.4f} |")
+    print("\n".join(lines))
+    print(f"ratio (loop pairs/s) rlhf / trl (defaults): {heads['ratio_vs_peer_default']:.2f}x; rlhf / "
+          f"{heads['peer_fastest']} (TRL's fastest here): {heads['ratio_vs_peer_fastest']:.2f}x; "
+          f"load {os.getloadavg()[0]:.1f}")
     settings = {k: v for k, v in vars(args).items() if k not in ("worker", "model_dir", "data_file")}
-    record = {"date": datetime.date.today().isoformat(), "settings": settings, "model": model, "runs": runs,
-              "median": med, "ratio": ratio}
-    Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    write_record(out, {**heads, "stage": "reward", "model": model, "shape": args.shape, "parameters": params,
+                       "tokens_per_pair": tokens_per_pair, "peak_flops": peak, "settings": settings, "median": med,
+                       "runs": runs})
 
 
 if __name__ == "__main__":

@@ -5,10 +5,14 @@ the same model; throughput is response tokens (up to and including each row's fi
 time, the median of ``--repeats`` timed runs after one warm-up. Also checks that greedy decoding agrees token
 for token.
 
-    .venv/bin/python benchmarks/rollout_speed.py                       # runs/sentiment/sft if it exists
+    .venv/bin/python benchmarks/rollout_speed.py                       # runs/demo/sft if it exists
     .venv/bin/python benchmarks/rollout_speed.py --model DIR --batch_sizes 16,64,256 --max_new_tokens 24
 
-Not a timed test: numbers depend on the machine and its load (run it on an idle machine, `nice` otherwise).
+``generate`` runs at its defaults (dynamic KV cache) and with ``cache_implementation="static"`` (its
+pre-allocated cache). Writes ``--out`` (default ``benchmarks/results/rollout_speed.json``) with
+``ratio_vs_peer_default`` (ours / ``generate`` at batch 64) and ``ratio_vs_peer_fastest`` (ours / the faster of
+the two ``generate`` configurations at batch 64) at the top level. Not a timed test: numbers depend on the
+machine and its load (run it on an idle machine, `nice` otherwise).
 """
 
 from __future__ import annotations
@@ -64,8 +68,8 @@ def timed(fn, repeats: int) -> tuple[float, object]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="runs/sentiment/sft")
-    ap.add_argument("--prompts", default="runs/sentiment/task/rl_prompts_test.jsonl")
+    ap.add_argument("--model", default="runs/demo/sft")
+    ap.add_argument("--prompts", default="runs/demo/task/rl_prompts_test.jsonl")
     ap.add_argument("--batch_sizes", default="16,64,256")
     ap.add_argument("--max_new_tokens", type=int, default=24)
     ap.add_argument("--temperature", type=float, default=1.0)
@@ -73,7 +77,8 @@ def main() -> None:
     ap.add_argument("--top_p", type=float, default=1.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "rollout_speed.json"),
+                    help="JSON record")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -95,16 +100,17 @@ def main() -> None:
             r = sample(model, ids, attn, eos_token_id=eos, pad_token_id=pad, compact=compact, **kw)
             return int(r.token_mask.sum())
 
-        def hf():
+        def hf(**extra):
             torch.manual_seed(0)
             with torch.no_grad():
                 out = model.generate(input_ids=ids, attention_mask=attn, do_sample=True, eos_token_id=eos,
-                                     pad_token_id=pad, **kw)
+                                     pad_token_id=pad, **kw, **extra)
             return int(response_mask_after_eos(out[:, P:], eos).sum())
 
         t_ours, n_ours = timed(ours, args.repeats)
         t_nocompact, n_nocompact = timed(lambda: ours(False), args.repeats)
         t_hf, n_hf = timed(hf, args.repeats)
+        t_static, n_static = timed(lambda: hf(cache_implementation="static"), args.repeats)
         # Greedy agreement on this batch (the same tokens, not just the same speed).
         r = sample(model, ids, attn, eos_token_id=eos, pad_token_id=pad, do_sample=False,
                    max_new_tokens=args.max_new_tokens)
@@ -113,15 +119,25 @@ def main() -> None:
                                pad_token_id=pad, max_new_tokens=args.max_new_tokens)
         agree = bool(torch.equal(r.input_ids, g[:, : r.input_ids.shape[1]]))
         row = {"batch_size": bs, "ours_tok_s": n_ours / t_ours, "ours_no_compaction_tok_s": n_nocompact / t_nocompact,
-               "generate_tok_s": n_hf / t_hf, "speedup": (n_ours / t_ours) / (n_hf / t_hf),
+               "generate_tok_s": n_hf / t_hf, "generate_static_tok_s": n_static / t_static,
+               "speedup": (n_ours / t_ours) / (n_hf / t_hf),
+               "speedup_vs_fastest": (n_ours / t_ours) / max(n_hf / t_hf, n_static / t_static),
                "ours_s": t_ours, "generate_s": t_hf, "tokens_ours": n_ours, "tokens_generate": n_hf,
                "greedy_identical": agree}
         results.append(row)
         print(f"batch {bs:4d}: ours {row['ours_tok_s']:9.0f} tok/s ({t_ours * 1000:7.1f} ms) | no compaction "
               f"{row['ours_no_compaction_tok_s']:9.0f} tok/s | generate {row['generate_tok_s']:9.0f} tok/s "
-              f"({t_hf * 1000:7.1f} ms) | speedup x{row['speedup']:.2f} | greedy identical: {agree}")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"model": name, "settings": vars(args), "results": results}, indent=2))
+              f"({t_hf * 1000:7.1f} ms) | static cache {row['generate_static_tok_s']:9.0f} tok/s | speedup "
+              f"x{row['speedup']:.2f} (vs the faster generate x{row['speedup_vs_fastest']:.2f}) | greedy identical: "
+              f"{agree} | load {os.getloadavg()[0]:.1f}")
+    at64 = next((r for r in results if r["batch_size"] == 64), None)
+    record = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average_1_5_15": list(os.getloadavg()),
+              "ratio_vs_peer_default": at64["speedup"] if at64 else None,
+              "ratio_vs_peer_fastest": at64["speedup_vs_fastest"] if at64 else None,
+              "model": name, "settings": vars(args), "results": results}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -1,20 +1,32 @@
-"""Benchmark (not a test): SFT tokens/second, `rlhf sft` against TRL's SFTTrainer, in one run.
+"""Benchmark (not a test): SFT tokens/second, `rlhf sft` at its defaults against TRL's SFTTrainer in each of its
+speed configurations, in one run.
 
-    .venv/bin/python benchmarks/sft_vs_trl.py                         # 100 steps, batch 32, max_length 64, 2 threads
-    .venv/bin/python benchmarks/sft_vs_trl.py --steps 200 --repeats 3 --threads 2
+    .venv/bin/python benchmarks/sft_vs_trl.py                                   # demo model, 100 steps, 3 repeats
+    .venv/bin/python benchmarks/sft_vs_trl.py --shape 135m --steps 6 --batch_size 8 --repeats 2
 
-Same everything: the same tiny Llama (the sentiment base architecture: 4 layers, width 128, random init, saved
-once to a directory both load), the same prompt/completion rows (the task's SFT demonstrations), batch size,
-max length, optimizer (AdamW, constant lr, grad clipping 1.0), fp32, completion-only loss, one process. TRL gets
-the completions with a leading space because it tokenises ``prompt + completion`` as one string (we tokenise
-the two separately); the token sequences are then identical, which the script checks before timing.
+Same model directory (``--shape demo``: the demo's SFT model, a 1.1M-parameter Llama; ``--shape 135m``: a
+random-init Llama of SmolLM2-135M's shape), the same prompt/completion rows (the demo task's SFT
+demonstrations), batch size, max length, optimizer (AdamW, constant lr, grad clipping 1.0), fp32,
+completion-only loss, one process, ``--threads`` torch threads. TRL gets the completions with a leading space
+because it tokenises ``prompt + completion`` as one string (we tokenise the two separately); the token
+sequences are then identical, which the worker checks before timing.
 
-Each contender runs in a FRESH subprocess (no shared warm-up or allocator state), interleaved, ``--repeats``
-times; the table shows the median. ``tokens/s`` counts non-padding tokens through the training loop over the
-loop's wall time as each library measures it: TRL's ``train_runtime`` (the ``Trainer.train`` loop: data loading,
-forward/backward/step, logging, callbacks) and our summary's ``loop_time_s`` (the same span: data loading,
-forward/backward/step, logging). Model loading and tokenisation are outside both.
-TRL's loop also computes per-step entropy and token accuracy for its logs; that is part of what it costs.
+Contenders (each in a FRESH subprocess, interleaved, ``--repeats`` times; the table shows medians):
+
+* ``rlhf`` -- :func:`rlhf.commands.sft.train_sft` at its defaults (length-grouped batches);
+* ``trl`` -- ``SFTTrainer`` at its defaults (random batches, padded);
+* ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"``;
+* ``trl (packing)`` -- ``packing=True`` (best-fit-decreasing packing into ``max_length`` rows, padding-free);
+* ``trl (padding_free)`` -- ``padding_free=True`` (each batch flattened into one row with position ids).
+
+``tokens/s`` counts non-padding tokens through the training loop over the loop's wall time as each library
+measures it: TRL's ``train_runtime`` (data loading, forward/backward/step, logging, callbacks) and our summary's
+``loop_time_s`` (the same span). Model loading and tokenisation are outside both. TRL's loop also computes
+per-step entropy and token accuracy for its logs; that is part of what it costs. MFU is ``6 x parameters x
+tokens/s`` over the measured fp32 matmul peak (``benchmarks/matmul_peak.py``, same thread count).
+
+Writes ``--out`` (default ``benchmarks/results/sft_vs_trl[_135m].json``) with ``ratio_vs_peer_default``
+(rlhf / trl) and ``ratio_vs_peer_fastest`` (rlhf / the fastest TRL configuration) at the top level.
 """
 
 from __future__ import annotations
@@ -22,129 +34,141 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _pairs import (  # noqa: E402
+    announce,
+    DEMO,
+    add_model_arguments,
+    bench_env,
+    count_params,
+    headline,
+    medians,
+    peak_flops,
+    resolve_model,
+    run_contenders,
+    write_record,
+)
+
 ROOT = Path(__file__).resolve().parents[1]
-CONTENDERS = ["rlhf", "trl"]
+TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)"]
+CONTENDERS = ["rlhf", *TRL]
 
 
-def _prepare(work: Path, n_rows: int) -> tuple[str, str]:
-    """A saved random tiny Llama and a prompt/completion file of ``n_rows`` task demonstrations."""
+def _sft_rows(work: Path, n_rows: int) -> str:
+    """The demo task's SFT demonstrations, else a freshly written task with ``n_rows`` of them."""
     sys.path.insert(0, str(ROOT))
-    from rlhf.models import build_tiny_lm, save_model
-    from rlhf.tasks.sentiment import build_tokenizer, write_task
+    if (DEMO / "task" / "sft_train.jsonl").is_file():
+        return str(DEMO / "task" / "sft_train.jsonl")
+    from rlhf.tasks.sentiment import write_task
 
     task = write_task(work / "task", seed=0, n_corpus=20, n_sft_train=n_rows, n_sft_test=10, n_rl_train=1, n_rl_test=1)
-    tok = build_tokenizer()
-    model = build_tiny_lm(tok, "llama", hidden_size=128, num_layers=4, num_heads=4, intermediate_size=512,
-                          max_position_embeddings=128, seed=0)
-    save_model(model, tok, work / "model")
-    return str(work / "model"), task["sft_train"]
+    return task["sft_train"]
 
 
-def _worker(name: str, args: argparse.Namespace) -> dict:
+def _worker(args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
     sys.path.insert(0, str(ROOT))
-    rows = [json.loads(line) for line in Path(args.data).read_text().splitlines()]
+    name = args.worker
+    rows = [json.loads(line) for line in Path(args.data_file).read_text().splitlines()]
+    work = tempfile.mkdtemp(prefix="sft_bench_")
     if name == "rlhf":
         from rlhf.commands.sft import SFTConfig, train_sft
 
-        out = Path(args.work) / f"rlhf-{os.getpid()}"
-        cfg = SFTConfig(output_dir=str(out), model=args.model, train_data=args.data, eval_data=None,
-                        batch_size=args.batch_size, max_length=args.max_length, max_steps=args.steps, lr=1e-3,
-                        lr_scheduler="constant", max_grad_norm=1.0, log_every=args.log_every, save_every=0,
-                        tensorboard=False, seed=0, group_by_length=args.group_by_length)
+        cfg = SFTConfig(output_dir=str(Path(work) / "rlhf"), model=args.model_dir, train_data=args.data_file,
+                        eval_data=None, batch_size=args.batch_size, max_length=args.max_length, max_steps=args.steps,
+                        lr=1e-3, lr_scheduler="constant", warmup_ratio=0.0, max_grad_norm=1.0, weight_decay=0.0,
+                        log_every=args.log_every, save_every=0, tensorboard=False, seed=0)
         s = train_sft(cfg)
-        return {"tokens": s["train_tokens"], "seconds": s["loop_time_s"], "loss": s["train_loss"]}
-    # ---- TRL
+        return {"tokens": s["train_tokens"], "seconds": s["loop_time_s"], "loss": s["train_loss"],
+                "tokens_per_s": s["train_tokens"] / s["loop_time_s"]}
     import datasets
+    import transformers
     from transformers import AutoModelForCausalLM, AutoTokenizer
     from trl import SFTConfig, SFTTrainer
 
     from rlhf.data import build_lm_dataset
 
-    tok = AutoTokenizer.from_pretrained(args.model)
-    model = AutoModelForCausalLM.from_pretrained(args.model)
+    transformers.logging.set_verbosity_error()
+    tok = AutoTokenizer.from_pretrained(args.model_dir)
+    model = AutoModelForCausalLM.from_pretrained(args.model_dir)
     ds = datasets.Dataset.from_list([{"prompt": r["prompt"], "completion": " " + r["completion"]} for r in rows])
-    cfg = SFTConfig(output_dir=str(Path(args.work) / f"trl-{os.getpid()}"), per_device_train_batch_size=args.batch_size,
+    variant = {"trl": {}, "trl (group_by_length)": {"train_sampling_strategy": "group_by_length"},
+               "trl (packing)": {"packing": True}, "trl (padding_free)": {"padding_free": True}}[name]
+    cfg = SFTConfig(output_dir=str(Path(work) / "trl"), per_device_train_batch_size=args.batch_size,
                     max_steps=args.steps, learning_rate=1e-3, lr_scheduler_type="constant", max_grad_norm=1.0,
                     weight_decay=0.0, warmup_steps=0, logging_steps=args.log_every, save_strategy="no",
-                    report_to="none", max_length=args.max_length, completion_only_loss=True, packing=False,
-                    use_cpu=True, bf16=False, fp16=False, dataloader_num_workers=0, seed=0, disable_tqdm=True,
-                    include_num_input_tokens_seen="non_padding",
-                    train_sampling_strategy="group_by_length" if args.group_by_length else "random")
+                    report_to="none", max_length=args.max_length, completion_only_loss=True, use_cpu=True,
+                    bf16=False, fp16=False, dataloader_num_workers=0, seed=0, disable_tqdm=True,
+                    include_num_input_tokens_seen="non_padding", **variant)
     trainer = SFTTrainer(model=model, args=cfg, train_dataset=ds, processing_class=tok)
-    # Same token sequences and loss masks as ours (checked on the first rows).
-    ours, _ = build_lm_dataset(args.data, tok, max_length=args.max_length)
-    for i in range(8):
-        ex = trainer.train_dataset[i]
-        assert list(ex["input_ids"]) == ours[i]["input_ids"], (ex["input_ids"], ours[i]["input_ids"])
-        assert [int(t != -100) for t in ex["labels"]] == ours[i]["response_mask"]
+    if not variant.get("packing"):
+        # Same token sequences and loss masks as ours (checked on the first rows; packed rows differ by design).
+        ours, _ = build_lm_dataset(args.data_file, tok, max_length=args.max_length)
+        for i in range(8):
+            ex = trainer.train_dataset[i]
+            assert list(ex["input_ids"]) == ours[i]["input_ids"], (ex["input_ids"], ours[i]["input_ids"])
+            mask = ex["completion_mask"] if "completion_mask" in ex else [int(t != -100) for t in ex["labels"]]
+            assert list(mask) == ours[i]["response_mask"]
     result = trainer.train()
     losses = [h["loss"] for h in trainer.state.log_history if "loss" in h]
-    return {"tokens": float(trainer.state.num_input_tokens_seen), "seconds": result.metrics["train_runtime"],
-            "loss": losses[-1] if losses else None}
-
-
-def _median_or_dash(xs: list) -> str:
-    xs = [x for x in xs if x is not None]
-    return f"{statistics.median(xs):.3f}" if xs else "-"
+    tokens = float(trainer.state.num_input_tokens_seen)
+    seconds = result.metrics["train_runtime"]
+    return {"tokens": tokens, "seconds": seconds, "loss": losses[-1] if losses else None,
+            "tokens_per_s": tokens / seconds}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_model_arguments(ap)
+    ap.add_argument("--data", default="", help="prompt/completion jsonl (default: the demo task's SFT rows)")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--batch_size", type=int, default=32)
     ap.add_argument("--max_length", type=int, default=64)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--log_every", type=int, default=10)
-    ap.add_argument("--group_by_length", action="store_true",
-                    help="length-grouped batches on both sides (our group_by_length, TRL's train_sampling_strategy)")
-    ap.add_argument("--worker", choices=CONTENDERS)
-    ap.add_argument("--model")
-    ap.add_argument("--data")
-    ap.add_argument("--work")
+    ap.add_argument("--contenders", default=",".join(CONTENDERS), help="comma-separated subset of " + ", ".join(CONTENDERS))
+    ap.add_argument("--out", default="", help="JSON record (default benchmarks/results/sft_vs_trl[_135m].json)")
+    ap.add_argument("--worker", choices=CONTENDERS, help=argparse.SUPPRESS)
+    ap.add_argument("--model_dir", help=argparse.SUPPRESS)
+    ap.add_argument("--data_file", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print("RESULT " + json.dumps(_worker(args.worker, args)), flush=True)
+        print("RESULT " + json.dumps(_worker(args)), flush=True)
         return
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
-           "TQDM_DISABLE": "1"}
+    contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
+    if "rlhf" not in contenders or "trl" not in contenders or set(contenders) - set(CONTENDERS):
+        sys.exit(f"--contenders: a subset of {CONTENDERS} that includes rlhf and trl")
+    out = args.out or str(ROOT / "benchmarks" / "results" / f"sft_vs_trl{'_135m' if args.shape == '135m' else ''}.json")
     with tempfile.TemporaryDirectory(prefix="sft_bench_") as tmp:
-        work = Path(tmp)
-        model, data = _prepare(work, n_rows=max(4000, args.steps * args.batch_size))
-        results: dict[str, list[dict]] = {c: [] for c in CONTENDERS}
-        for _ in range(args.repeats):
-            for name in CONTENDERS:
-                cmd = [sys.executable, __file__, "--worker", name, "--model", model, "--data", data, "--work", tmp,
-                       "--steps", str(args.steps), "--batch_size", str(args.batch_size), "--max_length",
-                       str(args.max_length), "--threads", str(args.threads), "--log_every", str(args.log_every)]
-                cmd += ["--group_by_length"] if args.group_by_length else []
-                proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
-                line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-                if proc.returncode or not line:
-                    sys.exit(f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-                results[name].append(json.loads(line[0][len("RESULT "):]))
-    print(f"\nSFT, tiny Llama (4x128), batch {args.batch_size}, max_length {args.max_length}, {args.steps} steps, "
-          f"{args.threads} threads, {'length-grouped' if args.group_by_length else 'random'} batches, "
-          f"median of {args.repeats}\n")
-    print("| implementation | tokens | loop seconds | tokens/s | last logged loss |")
-    print("|---|---:|---:|---:|---:|")
-    rate = {}
-    for name in CONTENDERS:
-        rs = results[name]
-        rate[name] = statistics.median(r["tokens"] / r["seconds"] for r in rs)
-        print(f"| {name} | {statistics.median(r['tokens'] for r in rs):,.0f} | "
-              f"{statistics.median(r['seconds'] for r in rs):.2f} | {rate[name]:,.0f} | "
-              f"{_median_or_dash([r['loss'] for r in rs])} |")
-    print(f"\nratio rlhf / trl tokens/s: {rate['rlhf'] / rate['trl']:.2f}x")
+        model = resolve_model(args, Path(tmp))
+        data = args.data or _sft_rows(Path(tmp), max(4000, args.steps * args.batch_size))
+        params = count_params(model)
+        peak = peak_flops(args.threads)
+        announce(model, params, peak, args, "examples")
+        runs = run_contenders(__file__, contenders, args, ("steps", "batch_size", "max_length", "threads", "log_every"),
+                              model, data, bench_env(), lambda r: f"{r['tokens_per_s']:9.0f} tokens/s  "
+                              f"({r['tokens']:.0f} tokens in {r['seconds']:.2f} s, loss {r['loss']})")
+    med = medians(runs, ("tokens", "seconds", "tokens_per_s", "loss"))
+    for m in med.values():
+        m["mfu"] = 6.0 * params * m["tokens_per_s"] / peak
+    heads = headline(med, "tokens_per_s", "rlhf", "trl", TRL)
+    print(f"\n| contender | tokens | loop s | tokens/s | vs rlhf | MFU | last logged loss |\n|---|---:|---:|---:|---:|---:|---:|")
+    for c, m in med.items():
+        print(f"| {c} | {m['tokens']:,.0f} | {m['seconds']:.2f} | {m['tokens_per_s']:,.0f} | "
+              f"{med['rlhf']['tokens_per_s'] / m['tokens_per_s']:.2f}x | {m['mfu']:.1%} | {m.get('loss', float('nan')):.3f} |")
+    print(f"\nratio rlhf / trl (defaults): {heads['ratio_vs_peer_default']:.2f}x; rlhf / {heads['peer_fastest']} "
+          f"(TRL's fastest here): {heads['ratio_vs_peer_fastest']:.2f}x; load {os.getloadavg()[0]:.1f}")
+    write_record(out, {**heads, "stage": "sft", "model": model, "shape": args.shape, "parameters": params,
+                       "peak_flops": peak, "settings": {k: v for k, v in vars(args).items()
+                                                         if k not in ("worker", "model_dir", "data_file")},
+                       "median": med, "runs": runs})
 
 
 if __name__ == "__main__":
