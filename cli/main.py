@@ -19,8 +19,9 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from cli.config import add_config_arguments, resolve_config
 from rl_core.infra.config import UserError
-from rl_core.infra.runs import end_runs, os_error_line
+from rl_core.infra.runs import StopRequested, config_yaml, end_runs, os_error_line, prepare_output_dir
 
 
 @dataclass(frozen=True)
@@ -153,8 +154,6 @@ def _usage() -> str:
 
 
 def build_parser(name: str, spec: Command, cls: type) -> argparse.ArgumentParser:
-    from cli.config import add_config_arguments
-
     parser = _Parser(prog=f"rlhf {name}", description=spec.help,
                      )
     g = parser.add_argument_group("run options")
@@ -200,8 +199,6 @@ def set_threads(n: int | None) -> None:
 
 
 def run_command(name: str, argv: list[str]) -> Any:
-    from cli.config import resolve_config
-
     spec = COMMANDS[name]
     cls = _import(spec.config)
     parser = build_parser(name, spec, cls)
@@ -210,8 +207,6 @@ def run_command(name: str, argv: list[str]) -> Any:
         raise UserError(f"unknown option '{unknown[0]}'{_closest_flag(parser, unknown[0])}")
     cfg = resolve_config(cls, ns.config, ns)
     if spec.run_dir:
-        from rl_core.infra.runs import config_yaml, prepare_output_dir
-
         def prepare() -> None:
             print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
             prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume,
@@ -225,7 +220,7 @@ def run_command(name: str, argv: list[str]) -> Any:
             prepare()
             return relaunch(ns.accelerate_config, _without_flag([name, *argv], "--accelerate_config"))
         if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
-            from rlhf.engine import run_on_main
+            from rlhf.engine import run_on_main  # torch and accelerate load only for the commands that train
 
             run_on_main(prepare)  # launched: the main process alone checks and writes the output directory
         else:
@@ -234,7 +229,7 @@ def run_command(name: str, argv: list[str]) -> Any:
     fn: Callable[..., Any] = _import(spec.run)
     result = fn(cfg, resume=ns.resume) if spec.run_dir else fn(cfg)
     if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
-        from rlhf.engine import end_processes
+        from rlhf.engine import end_processes  # (as above: only launched training runs get here)
 
         end_processes()
     return result
@@ -311,8 +306,6 @@ def _terminate_as_interrupt() -> dict[int, Any]:
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def terminated(signum: int, frame: Any) -> None:
-        from rl_core.infra.runs import StopRequested
-
         raise StopRequested(f"stopped by {signal.Signals(signum).name}", signum)
 
     if previous[signal.SIGTERM] == signal.SIG_DFL:

@@ -59,7 +59,7 @@ def reward_to_go(
     Returns:
         ``[B, T]`` returns, dtype of ``rewards``.
 
-    This is the REINFORCE "reward to go" (seed notes sec. 2.4). Naive loop::
+    This is the REINFORCE "reward to go" (Williams 1992; Sutton and Barto 2018, eq. 13.8). Naive loop::
 
         for b in range(B):
             G = last[b]
@@ -91,7 +91,7 @@ def gae(
     lam: float,
     mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Generalised Advantage Estimation (Schulman et al. 2016, eq. 16; seed notes sec. 2.10).
+    """Generalised Advantage Estimation (Schulman et al. 2016, eq. 16).
 
     Args:
         rewards: ``[B, T]`` r_t.

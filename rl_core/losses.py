@@ -78,7 +78,7 @@ def _ratio_stats(
 def policy_gradient_loss(
     logprobs: torch.Tensor, advantages: torch.Tensor, mask: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """REINFORCE / actor-critic loss ``-masked_mean(logprobs * advantages)`` (seed notes sec. 2.3-2.6).
+    """REINFORCE / actor-critic loss ``-masked_mean(logprobs * advantages)`` (Williams 1992; Mnih et al. 2016).
 
     ``advantages`` is whatever weights the score function: reward-to-go, reward-to-go minus a
     baseline, a TD error or GAE; the caller subtracts the baseline. Its gradient is
@@ -140,7 +140,7 @@ def ppo_kl_penalty_loss(
     kl_coef: float,
     mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """PPO with a KL penalty instead of clipping (Schulman et al. 2017, eq. 8; seed notes sec. 2.10).
+    """PPO with a KL penalty instead of clipping (Schulman et al. 2017, eq. 8).
 
     Maximises ``E[r A - kl_coef * KL(pi_old || pi)]`` with ``r = pi / pi_old``. The samples come
     from pi_old, so the per-sample KL is the k3 estimator ``(r - 1) - log r`` (unbiased because

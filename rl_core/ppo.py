@@ -4,7 +4,7 @@ The same function trains a CartPole actor-critic, an RLHF policy with a value he
 critic-free GRPO/RLOO/REINFORCE variants: it knows nothing of language models or environments,
 only of a dict of tensors and a callable that re-evaluates a minibatch under the current policy.
 
-Seed notes sec. 2.10 ("PPO with GAE", lines 8-13): for each of K epochs and each minibatch, compute
+Schulman et al. 2017 (PPO), Algorithm 1 with the loss of eq. 9: for each of K epochs and each minibatch, compute
 ``r = pi / pi_old``, the clipped surrogate, the value regression and the entropy bonus, then one
 gradient step.
 """
@@ -73,7 +73,7 @@ def ppo_update(
     value_clip_eps: float | None = None,
     target_kl: float | None = None,
     loss_kind: LossKind = "clip",
-    kl_coef: float = 0.0,
+    old_kl_coef: float = 0.0,
     ref_kl_coef: float = 0.0,
     ref_kl_importance_correction: bool = True,
     loss_aggregation: str = "dapo",
@@ -115,9 +115,11 @@ def ppo_update(
             ``1.5 * target_kl``, that minibatch's gradients are discarded and the whole update
             stops, before the step (Stable-Baselines3's rule).
         loss_kind: ``"clip"`` (:func:`ppo_clip_loss`), ``"kl_penalty"`` (:func:`ppo_kl_penalty_loss`
-            with ``kl_coef``) or ``"pg"`` (:func:`policy_gradient_loss`: REINFORCE/A2C, usually
+            with ``old_kl_coef``) or ``"pg"`` (:func:`policy_gradient_loss`: REINFORCE/A2C, usually
             ``n_epochs=1`` and ``minibatch_size=N``).
-        kl_coef: penalty coefficient for ``"kl_penalty"`` (adapt with ``ppo_penalty_coef_update``).
+        old_kl_coef: coefficient of the penalty on KL(pi_old || pi), the KL to the policy that collected the
+            batch, for ``"kl_penalty"`` (Schulman et al. 2017, eq. 8; adapt with ``ppo_penalty_coef_update``).
+            Not the KL to a frozen reference: that is ``ref_kl_coef``.
         ref_kl_coef: GRPO's KL-to-reference penalty in the loss (Shao et al. 2024, eq. 3; TRL's ``beta``):
             adds ``ref_kl_coef`` times the token mean of :func:`rl_core.kl.kl_loss_terms` (k3 of
             KL(pi || ref)), reported as ``ref_kl``. 0 = off (no ``ref_logprobs`` needed).
@@ -252,7 +254,7 @@ def ppo_update(
                     backward,
                     loss_kind=loss_kind,
                     clip_eps=clip_eps,
-                    kl_coef=kl_coef,
+                    old_kl_coef=old_kl_coef,
                     ref_kl_coef=ref_kl_coef,
                     ref_kl_importance_correction=ref_kl_importance_correction,
                     loss_aggregation=loss_aggregation,
@@ -300,7 +302,7 @@ def _micro_step(
     *,
     loss_kind: str,
     clip_eps: float,
-    kl_coef: float,
+    old_kl_coef: float,
     ref_kl_coef: float,
     ref_kl_importance_correction: bool,
     loss_aggregation: str,
@@ -335,7 +337,7 @@ def _micro_step(
     elif loss_kind == "clip":
         loss, stats = ppo_clip_loss(logprobs, old_logprobs, advantages, clip_eps, mask)
     elif loss_kind == "kl_penalty":
-        loss, stats = ppo_kl_penalty_loss(logprobs, old_logprobs, advantages, kl_coef, mask)
+        loss, stats = ppo_kl_penalty_loss(logprobs, old_logprobs, advantages, old_kl_coef, mask)
     else:
         loss, stats = policy_gradient_loss(logprobs, advantages, mask)
         stats.update(_ratio_stats(logprobs, old_logprobs, mask))

@@ -4,7 +4,7 @@ Every function is pure and returns ``(loss, stats)``: ``loss`` a 0-d tensor to m
 of detached python floats with fixed names. Shapes: per-pair tensors are ``[B]`` (one entry per pair).
 
 * :func:`bradley_terry_loss` -- reward modelling: fit a scalar reward r so that
-  ``P(chosen > rejected) = sigmoid(r_chosen - r_rejected)`` (Bradley-Terry; seed notes sec. 6.1.1).
+  ``P(chosen > rejected) = sigmoid(r_chosen - r_rejected)`` (Bradley and Terry 1952; Christiano et al. 2017, eq. 1).
 * :func:`dpo_loss` -- the DPO family on policy / reference log-probs (``beta`` is DPO's inverse
   temperature and is used by the DPO family only).
 * :func:`cpo_loss`, :func:`simpo_loss`, :func:`orpo_loss` -- reference-free pair losses (CPO, SimPO,
@@ -148,7 +148,7 @@ def dpo_loss(
     chosen_lengths: torch.Tensor | None = None,
     rejected_lengths: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The DPO family of losses on sequence log-probs (Rafailov et al. 2023; seed notes sec. 6.1.2).
+    """The DPO family of losses on sequence log-probs (Rafailov et al. 2023, eq. 7).
 
     Inputs are ``[B]``: ``log pi(y|x)`` summed over the response tokens (``rlhf.sequence.summed_logprobs``)
     of the chosen and rejected response of each pair, under the policy and under the frozen reference.

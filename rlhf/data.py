@@ -392,8 +392,8 @@ def _check_messages(row: dict[str, Any]) -> tuple[str, str] | None:
 
 # ----------------------------------------------------------------------------- tokenisation
 @dataclass
-class DataStats:
-    """What became of a source's rows; reported in metrics and summary.json."""
+class SourceStats:
+    """What became of a data source's rows (SFT examples, preference pairs); in metrics and summary.json."""
 
     source: str
     format: str
@@ -401,12 +401,18 @@ class DataStats:
     rows_invalid: int = 0
     truncated: int = 0
     dropped_too_long: int = 0
-    examples: int = 0
     tokens: int = 0
-    loss_tokens: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+@dataclass
+class DataStats(SourceStats):
+    """:class:`SourceStats` of an LM data set: examples kept and their loss tokens."""
+
+    examples: int = 0
+    loss_tokens: int = 0
 
 
 def encode_text(tokenizer: Any, text: str) -> list[int]:

@@ -61,7 +61,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -83,6 +83,7 @@ from rl_core.infra.checkpoint import latest_checkpoint as _latest_in
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rl_core.infra.guard import MAX_CONSECUTIVE_NONFINITE, NonFiniteError, NonFiniteGuard, check_finite_parameters
 from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, write_json
+from rlhf import models
 
 LengthOrder = Literal["transformers", "shuffled_batches"]  # EpochSampler's length-grouped orders
 TRAINER_STATE = "trainer_state.json"
@@ -90,6 +91,7 @@ TOKENS_KEY = "train/num_tokens"
 PROCESS_GROUP_TIMEOUT = datetime.timedelta(hours=3)  # see run_on_main
 MAX_FLOAT32 = 3.4028234663852886e38
 __all__ = ["TrainConfig", "EpochSampler", "Run", "start_run", "run_on_main", "end_processes", "resume_position",
+           "data_metrics",
            "latest_checkpoint", "NonFiniteError", "MAX_CONSECUTIVE_NONFINITE", "TOKENS_KEY", "CHECKPOINT_DIR"]
 
 
@@ -208,13 +210,67 @@ class EpochSampler(torch.utils.data.Sampler[int]):
 
 
 # ----------------------------------------------------------------------------- the run context
+@dataclass
+class Progress:
+    """The checkpoint state of a run: where it stands (optimizer steps, epoch, the data position in it) and what
+    the stage keeps across a resume (``extra_state``). Everything here goes into ``trainer_state.json``."""
+
+    step: int = 0  # optimizer steps done (skipped non-finite steps included: their data was consumed)
+    total_steps: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0  # micro-batches of the current epoch consumed, per process
+    epoch_batches: int = 0  # micro-batches per epoch of the prepared training loader, per process
+    extra_state: dict[str, Any] = field(default_factory=dict)
+
+
+class MetricsState:
+    """The metrics state of a run: ``metrics.jsonl``, the open logging window (means every ``log_every``
+    steps) and the throughput clocks. A checkpoint carries :meth:`state_dict` (the window and the rows written),
+    so a resumed run logs exactly what the uninterrupted one logged; the clocks measure this process only."""
+
+    def __init__(self, logger: MetricsLogger):
+        self.logger = logger
+        self.window: dict[str, list[float]] = {}
+        self.window_tokens = 0.0
+        self.window_start = 0.0  # value of train_time when the logging window opened
+        self.total_tokens = 0.0
+        self.train_time = 0.0  # forward/backward/optimizer step
+        self.loop_time = 0.0  # wall time of the training loop (data, steps, logging, periodic eval/saves)
+        self.last_train_metrics: dict[str, float] = {}
+
+    def add(self, stats: dict[str, float]) -> None:
+        """One step's stats into the window (``train/num_tokens`` is summed, the others averaged later)."""
+        for k, v in stats.items():
+            if k == TOKENS_KEY:
+                self.window_tokens += float(v)
+            else:
+                self.window.setdefault(k, []).append(float(v))
+
+    def window_means(self) -> tuple[list[str], list[float]]:
+        """``(keys, local means)`` of the open window, keys sorted."""
+        keys = sorted(self.window)
+        return keys, [sum(self.window[k]) / len(self.window[k]) for k in keys]
+
+    def close_window(self) -> None:
+        self.window, self.window_tokens, self.window_start = {}, 0.0, self.train_time
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"window": self.window, "window_tokens": self.window_tokens, "metrics_rows": self.logger.rows}
+
+    def load_state_dict(self, st: dict[str, Any]) -> None:
+        self.window = {k: list(v) for k, v in st.get("window", {}).items()}
+        self.window_tokens = float(st.get("window_tokens", 0.0))
+
+
 class Run:
-    """State of one training run: the accelerator, the output directory, counters and logging.
+    """One training run: the accelerator, the output directory, and two kinds of state kept apart --
+    :class:`Progress` (``run.progress``: what a checkpoint restores) and :class:`MetricsState` (``run.metrics``:
+    metrics.jsonl, the logging window, throughput) -- plus the non-finite guard (``run.guard``).
 
     Build it with :func:`start_run`. Attributes: ``cfg``, ``accelerator``, ``out`` (Path), ``is_main``,
-    ``step`` (optimizer steps done), ``total_steps``, ``epoch``, ``batch_in_epoch`` (micro-batches of the
-    current epoch consumed, per process), ``resumed_from`` (checkpoint Path or None), ``extra_state``
-    (a dict the stage may fill; saved in checkpoints and restored), ``skipped_steps``.
+    ``step``, ``total_steps``, ``epoch``, ``batch_in_epoch``, ``extra_state`` (a dict the stage may fill; saved
+    in checkpoints and restored) -- the fields of :class:`Progress` --, ``resumed_from`` (checkpoint Path or
+    None), ``skipped_steps``, ``last_train_metrics``.
     """
 
     def __init__(self, cfg: TrainConfig, stage: str, accelerator: Any, resume_dir: Path | None,
@@ -222,33 +278,41 @@ class Run:
         self.cfg, self.stage, self.accelerator = cfg, stage, accelerator
         self.out = Path(cfg.output_dir)
         self.is_main: bool = accelerator.is_main_process
-        self.step = 0
-        self.total_steps = cfg.max_steps
-        self.epoch = 0
-        self.batch_in_epoch = 0
-        self.extra_state: dict[str, Any] = {}
+        self.progress = Progress(total_steps=cfg.max_steps)
         self.resumed_from: Path | None = None
         self._resume_dir, self._resume_state = resume_dir, resume_state
         # one optimizer step's NaN/inf loss or gradient: skipped or stopped (rl_core.infra.guard)
         self.guard = NonFiniteGuard(stage, cfg.on_nonfinite, warn=self.print)
         self._nonfinite_loss = False
-        self._window: dict[str, list[float]] = {}
-        self._window_tokens = 0.0
-        self._window_start = 0.0  # value of _train_time when the logging window opened
-        self._total_tokens = 0.0
-        self._train_time = 0.0
-        self._loop_time = 0.0  # wall time of the training loop (data, steps, logging, periodic eval/saves)
         self._t0 = time.perf_counter()
         self._saved_step: int | None = None
-        self.last_train_metrics: dict[str, float] = {}
-        self.logger = MetricsLogger(self.out, tensorboard=False, enabled=self.is_main,
-                                    truncate_after_step=None if resume_state is None else int(resume_state["step"]),
-                                    keep_rows=None if resume_state is None else resume_state.get("metrics_rows"))
+        self.metrics = MetricsState(MetricsLogger(
+            self.out, tensorboard=False, enabled=self.is_main,
+            truncate_after_step=None if resume_state is None else int(resume_state["step"]),
+            keep_rows=None if resume_state is None else resume_state.get("metrics_rows")))
         # SIGINT/SIGTERM: finish the step, checkpoint, stop (StopRequested; the CLI exits 130/143)
         self._signals = StopSignals(stage).install()
         self._bar = None
         self._models: list[torch.nn.Module] = []  # prepared models: checked for NaN/inf before each save
-        self._epoch_len = 0
+
+    # ------------------------------------------------------------------ the progress, as attributes
+    step = property(lambda self: self.progress.step, lambda self, v: setattr(self.progress, "step", v))
+    total_steps = property(lambda self: self.progress.total_steps,
+                           lambda self, v: setattr(self.progress, "total_steps", v))
+    epoch = property(lambda self: self.progress.epoch, lambda self, v: setattr(self.progress, "epoch", v))
+    batch_in_epoch = property(lambda self: self.progress.batch_in_epoch,
+                              lambda self, v: setattr(self.progress, "batch_in_epoch", v))
+    extra_state = property(lambda self: self.progress.extra_state,
+                           lambda self, v: setattr(self.progress, "extra_state", v))
+
+    @property
+    def last_train_metrics(self) -> dict[str, float]:
+        """The means of the last logged training window."""
+        return self.metrics.last_train_metrics
+
+    @property
+    def logger(self) -> MetricsLogger:
+        return self.metrics.logger
 
     @property
     def skipped_steps(self) -> int:
@@ -295,7 +359,7 @@ class Run:
 
     def plan_steps(self, train_dl: Any) -> int:
         """Set and return ``total_steps``: ``max_steps``, or ``num_epochs`` passes over the prepared loader."""
-        n = self._epoch_len = len(train_dl)
+        n = self.progress.epoch_batches = len(train_dl)
         if n == 0:
             raise UserError(f"{self.stage}: the training set yields no batches")
         per_epoch = math.ceil(n / self.cfg.grad_accum_steps)
@@ -360,8 +424,7 @@ class Run:
                        f"changes from {saved_n} to {acc.num_processes} x the per-process batch")
         self.skipped_steps = int(st.get("skipped_steps", 0))
         self.extra_state = dict(st.get("extra_state", {}))
-        self._window = {k: list(v) for k, v in st.get("window", {}).items()}
-        self._window_tokens = float(st.get("window_tokens", 0.0))
+        self.metrics.load_state_dict(st)
         self.resumed_from = self._resume_dir
         self._saved_step = self.step
         self.print(f"resumed from {self._resume_dir} (step {self.step}, epoch {self.epoch}, "
@@ -385,7 +448,7 @@ class Run:
         try:
             yield from self._groups(train_dl, accum, skip_first_batches)
         finally:
-            self._loop_time += time.perf_counter() - start
+            self.metrics.loop_time += time.perf_counter() - start
 
     def _groups(self, train_dl: Any, accum: int, skip_first_batches: Callable[..., Any]) -> Iterator[list[Any]]:
         while self.step < self.total_steps:
@@ -470,7 +533,7 @@ class Run:
                     tokens += float(v)
                 else:
                     sums[k] = sums.get(k, 0.0) + float(v) / n
-        self._train_time += time.perf_counter() - t
+        self.metrics.train_time += time.perf_counter() - t
         if tokens:
             sums[TOKENS_KEY] = tokens
         return sums
@@ -506,7 +569,7 @@ class Run:
             if scheduler is not None:
                 scheduler.step()
             optimizer.zero_grad(set_to_none=True)
-        self._train_time += time.perf_counter() - t
+        self.metrics.train_time += time.perf_counter() - t
         return {"train/grad_norm": grad_norm, "train/learning_rate": lr,
                 "train/skipped": float(bad)}
 
@@ -526,41 +589,37 @@ class Run:
     def track(self, stats: dict[str, float]) -> None:
         """Accumulate one step's training stats; every ``log_every`` steps (and at the last step) log the
         window means, reduced across processes, with ``train/epoch`` and ``train/tokens_per_second``."""
-        for k, v in stats.items():
-            if k == TOKENS_KEY:
-                self._window_tokens += float(v)
-            else:
-                self._window.setdefault(k, []).append(float(v))
+        m = self.metrics
+        m.add(stats)
         if self._bar is not None:
             self._bar.update(1)
         if self.step % self.cfg.log_every and self.step != self.total_steps:
             return
-        keys = sorted(self._window)
-        local = [sum(self._window[k]) / len(self._window[k]) for k in keys]
-        vec = torch.tensor(local + [self._window_tokens], dtype=torch.float64, device=self.accelerator.device)
+        keys, local = m.window_means()
+        vec = torch.tensor(local + [m.window_tokens], dtype=torch.float64, device=self.accelerator.device)
         if self.accelerator.num_processes > 1:
             vec = self.accelerator.reduce(vec, "sum")
             vec[:-1] /= self.accelerator.num_processes
         # Throughput over the time spent in forward/backward/step (evaluation and checkpoints excluded).
-        elapsed = max(self._train_time - self._window_start, 1e-9)
+        elapsed = max(m.train_time - m.window_start, 1e-9)
         metrics = {k: float(v) for k, v in zip(keys, vec[:-1].tolist())}
         if "train/skipped" in metrics:
             metrics.pop("train/skipped")
             metrics["train/skipped_steps"] = float(self.skipped_steps)
-        metrics["train/epoch"] = self.epoch + self.batch_in_epoch / max(1, self._epoch_len)
+        metrics["train/epoch"] = self.epoch + self.batch_in_epoch / max(1, self.progress.epoch_batches)
         tokens = float(vec[-1])
         if tokens:
             metrics["train/tokens_per_second"] = tokens / elapsed
-            self._total_tokens += tokens
+            m.total_tokens += tokens
         self.log(metrics)
-        self.last_train_metrics = metrics
+        m.last_train_metrics = metrics
         if self._bar is not None:
             post = {"loss": f"{metrics.get('train/loss', float('nan')):.4f}",
                     "lr": f"{metrics.get('train/learning_rate', 0.0):.2e}"}
             if tokens:
                 post["tok/s"] = f"{tokens / elapsed:,.0f}"
             self._bar.set_postfix(post, refresh=False)
-        self._window, self._window_tokens, self._window_start = {}, 0.0, self._train_time
+        m.close_window()
 
     def log(self, metrics: dict[str, float], step: int | None = None) -> None:
         """Write already-global metrics at ``step`` (default: the current step) to metrics.jsonl and the
@@ -666,16 +725,16 @@ class Run:
             acc.save_state(str(tmp))
             acc.wait_for_everyone()  # every process's files are in tmp before it is sealed and renamed
             if self.is_main:
-                state = {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
-                         "total_steps": self.total_steps, "skipped_steps": self.skipped_steps,
-                         "extra_state": self.extra_state,
+                pr = self.progress
+                state = {"step": pr.step, "epoch": pr.epoch, "batch_in_epoch": pr.batch_in_epoch,
+                         "total_steps": pr.total_steps, "skipped_steps": self.skipped_steps,
+                         "extra_state": pr.extra_state,
                          # the process layout, so a resume on another number of processes can carry the position
                          "num_processes": acc.num_processes, "distributed_type": str(acc.distributed_type),
-                         "epoch_batches": self._epoch_len,
-                         # the open logging window, so a resumed run logs the same window means
-                         "window": self._window, "window_tokens": self._window_tokens,
+                         "epoch_batches": pr.epoch_batches,
+                         # the open logging window, so a resumed run logs the same window means, and the
                          # metrics.jsonl rows written so far: a resumed run keeps exactly these
-                         "metrics_rows": self.logger.rows}
+                         **self.metrics.state_dict()}
                 write_json(tmp / TRAINER_STATE, state)
                 seal_checkpoint(tmp, final)  # the manifest last, then the atomic rename
         except (*io_errors(), UserError) as e:  # a full disk: the earlier checkpoints are untouched
@@ -688,12 +747,32 @@ class Run:
         self._saved_step = self.step
         return final
 
+    # ------------------------------------------------------------------ the stage prologue and epilogue
+    def initial_evaluation(self, evaluate: Callable[[], dict[str, float]],
+                           data: dict[str, float] | None = None) -> dict[str, float]:
+        """The prologue every stage runs after :meth:`setup_training`: at step 0, ``evaluate()`` the starting
+        model and log it with the ``data`` counts (:func:`data_metrics`); it is kept in ``extra_state``, so a
+        resumed run returns the same result without evaluating again. Returns the initial evaluation."""
+        if self.step == 0:
+            initial = evaluate()
+            if initial or data:
+                self.log({**initial, **(data or {})})
+            self.extra_state["initial_eval"] = initial
+        return self.extra_state.get("initial_eval", {})
+
+    def final_evaluation(self, evaluate: Callable[[], dict[str, float]]) -> dict[str, float]:
+        """The epilogue before :meth:`finish`: the final checkpoint, then ``evaluate()`` the trained model and
+        log it (when it returns anything). Returns the final evaluation."""
+        self.save_checkpoint()
+        final = evaluate()
+        if final:
+            self.log(final)
+        return final
+
     # ------------------------------------------------------------------ the end
     def finish(self, model: torch.nn.Module | None, tokenizer: Any, summary: dict[str, Any]) -> dict[str, Any]:
         """Save the final model as a plain HF directory in ``output_dir`` (when ``model`` is given) and
         write ``summary.json`` (the stage's summary plus steps, runtime, throughput). Returns the summary."""
-        from rlhf.models import save_model
-
         if self._bar is not None:
             self._bar.close()
             self._bar = None
@@ -703,20 +782,20 @@ class Run:
                 "epochs_completed": self.epoch, "skipped_steps": self.skipped_steps,
                 "resumed_from": str(self.resumed_from) if self.resumed_from else None,
                 "num_processes": acc.num_processes, "runtime_s": time.perf_counter() - self._t0,
-                "train_time_s": self._train_time, "loop_time_s": self._loop_time}
-        if self._total_tokens and self._train_time:
-            full["train_tokens"] = self._total_tokens
+                "train_time_s": self.metrics.train_time, "loop_time_s": self.metrics.loop_time}
+        if self.metrics.total_tokens and self.metrics.train_time:
+            full["train_tokens"] = self.metrics.total_tokens
             # tokens are summed over processes; times are one process's wall time, in forward/backward/step
             # only (train_) or in the whole loop including data, logging, periodic eval and saves (loop_)
-            full["train_tokens_per_second"] = self._total_tokens / self._train_time
-            full["loop_tokens_per_second"] = self._total_tokens / max(self._loop_time, 1e-9)
+            full["train_tokens_per_second"] = self.metrics.total_tokens / self.metrics.train_time
+            full["loop_tokens_per_second"] = self.metrics.total_tokens / max(self.metrics.loop_time, 1e-9)
         full.update(summary)
         # FSDP / ZeRO-3 shard the weights: gathering them is a collective, on every process (DDP: nothing to do)
         state_dict = acc.get_state_dict(model) if model is not None and self.sharded else None
         if self.is_main:
             try:
                 if model is not None:
-                    save_model(acc.unwrap_model(model), tokenizer, self.out, state_dict=state_dict)
+                    models.save_model(acc.unwrap_model(model), tokenizer, self.out, state_dict=state_dict)
                 write_json(self.out / SUMMARY_FILE, full)
             except (*io_errors(), UserError) as e:
                 last = self.latest_checkpoint()
@@ -842,6 +921,13 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
 
 
 # ----------------------------------------------------------------------------- helpers
+def data_metrics(stats: Any, unit: str = "examples") -> dict[str, float]:
+    """The training set's counts as the step-0 ``data/*`` metrics: ``data/train_<unit>`` (``stats.<unit>``, e.g.
+    examples or pairs), ``data/train_invalid``, ``data/train_truncated``, ``data/train_dropped``."""
+    return {f"data/train_{unit}": getattr(stats, unit), "data/train_invalid": stats.rows_invalid,
+            "data/train_truncated": stats.truncated, "data/train_dropped": stats.dropped_too_long}
+
+
 def resume_position(epoch: int, batch_in_epoch: int, epoch_batches: int, saved_processes: int, processes: int, *,
                     max_steps: int, saved_type: str = "", now_type: str = "") -> tuple[int, int]:
     """``(epoch, batch_in_epoch)`` to resume from on ``processes`` processes, for a checkpoint written by

@@ -14,7 +14,7 @@ Example (after ``rlhf reward --config configs/sentiment/reward.yaml``)::
     rm.score_texts(["to be honest , the soundtrack was wonderful ."])  # whole texts -> [1.77]
     rm.prefer("the movie was", "great .", "awful .")               # P(first preferred) -> 0.944
 
-Inputs are encoded exactly as in training (:func:`rlhf.commands.preferences.encode_prompt_response`: prompt ids +
+Inputs are encoded exactly as in training (:func:`rlhf.pairs.encode_prompt_response`: prompt ids +
 response ids + EOS, no other special tokens; message-list prompts go through the chat template), scored
 in length-sorted batches under ``torch.inference_mode`` with explicit position ids, so the result does not
 depend on the batch size, the padding side or the order of the inputs.
@@ -35,6 +35,9 @@ from typing import Any
 import torch
 
 from rl_core.infra.config import UserError
+from rlhf.data import pad_sequences
+from rlhf.models import load_reward_model, load_tokenizer, resolve_model_source
+from rlhf.pairs import encode_prompt_response, fit_to_length
 from rlhf.sequence import position_ids_from_mask
 
 __all__ = ["RewardModel", "reward_scores", "score_sequences", "model_max_length"]
@@ -55,8 +58,6 @@ def score_sequences(model: torch.nn.Module, seqs: Sequence[Sequence[int]], *, pa
     (sorted), right-padded, on the model's device; the caller puts the model in eval mode."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    from rlhf.data import pad_sequences
-
     device = next(model.parameters()).device
     order = sorted(range(len(seqs)), key=lambda i: -len(seqs[i]))
     scores = [0.0] * len(seqs)
@@ -126,8 +127,6 @@ class RewardModel:
         """
         from transformers import AutoConfig
 
-        from rlhf.models import load_reward_model, load_tokenizer, resolve_model_source
-
         source, local_only = resolve_model_source(path_or_hub_id)
         config = AutoConfig.from_pretrained(source, local_files_only=local_only)
         archs = list(getattr(config, "architectures", None) or [])
@@ -146,8 +145,6 @@ class RewardModel:
             raise TypeError("score() takes lists of prompts and responses; for one pair pass [prompt], [response]")
         if len(prompts) != len(responses):
             raise ValueError(f"{len(prompts)} prompts but {len(responses)} responses")
-        from rlhf.commands.preferences import encode_prompt_response, fit_to_length
-
         seqs = []
         for prompt, response in zip(prompts, responses):
             p, r = encode_prompt_response(self.tokenizer, prompt, response)

@@ -43,6 +43,7 @@ from typing import Literal
 
 import torch
 
+from rlhf.data import encode_text, pad_sequences
 from rlhf.sequence import position_ids_from_mask, response_mask_after_eos
 
 __all__ = ["Rollout", "encode_prompts", "filter_logits", "draw_tokens", "sample", "decode_responses"]
@@ -89,8 +90,6 @@ def encode_prompts(tokenizer, prompts: Sequence[str], *, max_prompt_length: int 
     counts them so the caller can report it. Padding is explicit (left), whatever the tokenizer's own
     ``padding_side`` says.
     """
-    from rlhf.data import encode_text, pad_sequences
-
     encoded = [encode_text(tokenizer, p) for p in prompts]
     n_truncated = 0
     if max_prompt_length is not None:

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from rl_core.infra.config import UserError
+from rlhf.reward_model import RewardModel
 
 __all__ = ["Scorer", "is_function_ref", "load_function", "load_scorer", "call_scorer"]
 
@@ -58,8 +59,6 @@ def load_scorer(spec: str, *, device: Any = None, batch_size: int = 32, what: st
     path = Path(spec).expanduser()
     if not path.is_dir():
         raise UserError(f"{what} {spec!r}: not a reward-model directory and not a 'module:function' reference")
-    from rlhf.reward_model import RewardModel
-
     model = RewardModel.from_pretrained(str(path), device=device)
 
     def score(prompts: Sequence[str], responses: Sequence[str]) -> list[float]:

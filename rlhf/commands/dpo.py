@@ -1,4 +1,4 @@
-"""``rlhf dpo``: Direct Preference Optimization on preference pairs (Rafailov et al. 2023; seed notes sec. 6.1.2).
+"""``rlhf dpo``: Direct Preference Optimization on preference pairs (Rafailov et al. 2023, eq. 7).
 
 The policy starts from ``model`` (the SFT model); the reference is the frozen starting model. Each pair's
 ``log pi(y|x)`` is the sum of the response-token log-probs (EOS included) from
@@ -12,7 +12,7 @@ ends the run inside the first epoch, the prefix of the epoch-0 order it consumes
 with the examples, and the reference model is freed, so a step costs one forward and backward of the policy.
 ``precompute_ref: false`` keeps the reference model in memory and runs it on every batch instead (the same
 numbers, up to float noise). Either way chosen and rejected go through ONE concatenated ``[2B, T]`` forward per
-batch (:func:`rlhf.commands.preferences.concat_pairs`).
+batch (:func:`rlhf.pairs.concat_pairs`).
 
 Batches. ``group_by_length: true`` (default) draws batches of pairs of similar length (transformers'
 ``get_length_grouped_indices``, seeded by ``(seed, epoch)``), which removes most padding; ``false`` is the
@@ -40,17 +40,21 @@ starting model, not the resumed policy), then restores weights, optimiser, sched
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
+
+import contextlib
 
 import torch
 
-from rl_core.infra.config import UserError, check, check_positive, option
-from rlhf.engine import TOKENS_KEY, TrainConfig
-from rlhf.commands.preferences import pair_length
+from rl_core.infra.config import ConfigError, UserError, check, check_positive, option
+from rl_core.preference import dpo_loss
+from rlhf.data import Truncation
+from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
+from rlhf.models import count_parameters, load_causal_lm, load_tokenizer, save_model_atomic
+from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
+from rlhf.sequence import summed_logprobs
 
 LossType = Literal["sigmoid", "ipo", "cdpo", "hinge"]
-Truncation = Literal["error", "drop", "truncate"]
 MODELS_DIR = "models"
 STAT_NAMES = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
               "logps/rejected")
@@ -94,26 +98,22 @@ class DPOConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check(self.beta > 0, f"beta must be > 0, got {self.beta!r}")
         check_positive(self, "max_length", "ref_batch_size", "eval_batch_size")
         check_positive(self, "max_eval_pairs", allow_zero=True)
         check(self.max_length >= 2, f"max_length must be >= 2, got {self.max_length}")
-        if self.loss_type == "cdpo":
-            check(0.0 <= self.label_smoothing < 0.5,
-                  f"label_smoothing must be in [0, 0.5) for loss_type cdpo, got {self.label_smoothing!r}")
-        else:
-            check(self.label_smoothing == 0.0, f"label_smoothing applies to loss_type cdpo only (got "
-                  f"{self.label_smoothing!r} with loss_type {self.loss_type}); TRL 1.20's sigmoid ignores it")
+        # beta, loss_type and label_smoothing have ONE set of rules, the loss's own: ask it, on one dummy pair
+        zero = torch.zeros(1)
+        try:
+            dpo_loss(zero, zero, zero, zero, self.beta, self.loss_type, self.label_smoothing)
+        except ValueError as e:  # the loss names its loss_type argument `kind`
+            raise ConfigError(str(e).replace("kind='", "loss_type '").replace("kind=", "loss_type ")) from None
 
 
 # ----------------------------------------------------------------------------- log-probs of a batch of pairs
 def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Summed response log-probs of both sides of each pair with ONE forward: ``chosen_logps``,
     ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
-    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.commands.preferences.PreferenceCollator` batch."""
-    from rlhf.commands.preferences import concat_pairs
-    from rlhf.sequence import summed_logprobs
-
+    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.pairs.PreferenceCollator` batch."""
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
     logps = summed_logprobs(model, seq["input_ids"], seq["attention_mask"], seq["response_mask"])
     # response tokens per row (TRL's IPO normaliser: the unshifted completion mask)
@@ -124,17 +124,17 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
             "chosen_lengths": chosen_lengths, "rejected_lengths": rejected_lengths}
 
 
-def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
-                   reference: torch.nn.Module | None = None) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
+def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, beta: float, loss_type: LossType,
+                   label_smoothing: float = 0.0, reference: torch.nn.Module | None = None
+                   ) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
     """DPO loss of one collated batch: ``(loss, stats, logps)``.
 
     The policy runs one concatenated forward (:func:`pair_logps`); the reference log-probs come from
     ``reference`` (a live model, run without gradients) or, when it is None, from the batch's stored
     ``ref_chosen_logps`` / ``ref_rejected_logps`` (:class:`DPOCollator`). ``logps`` holds the ``[B]`` tensors
-    the loss was computed from (policy, reference and lengths).
+    the loss was computed from (policy, reference and lengths). ``beta``, ``loss_type``, ``label_smoothing``:
+    :func:`rl_core.preference.dpo_loss`'s.
     """
-    from rl_core.preference import dpo_loss
-
     lp = pair_logps(policy, batch)
     if reference is None:
         if "ref_chosen_logps" not in batch:
@@ -144,8 +144,8 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg:
         with torch.no_grad():
             ref = pair_logps(reference, batch)
         ref_chosen, ref_rejected = ref["chosen_logps"], ref["rejected_logps"]
-    loss, stats = dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, cfg.beta,
-                           cfg.loss_type, cfg.label_smoothing, chosen_lengths=lp["chosen_lengths"],
+    loss, stats = dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, beta,
+                           loss_type, label_smoothing, chosen_lengths=lp["chosen_lengths"],
                            rejected_lengths=lp["rejected_lengths"])
     return loss, stats, {**lp, "ref_chosen_logps": ref_chosen, "ref_rejected_logps": ref_rejected}
 
@@ -158,8 +158,6 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
     Pairs are batched in order of length (the result does not depend on the batching: position ids come from
     the attention mask), so batches carry almost no padding; the results are put back in the original order.
     """
-    import contextlib
-
     reference.eval()
     order = sorted(range(len(examples)), key=lambda i: pair_length(examples[i]))
     out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
@@ -175,7 +173,7 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
 
 @dataclass
 class DPOCollator:
-    """:class:`rlhf.commands.preferences.PreferenceCollator` plus the stored reference log-probs ``ref_chosen_logps``,
+    """:class:`rlhf.pairs.PreferenceCollator` plus the stored reference log-probs ``ref_chosen_logps``,
     ``ref_rejected_logps`` ``[B]`` when the examples carry them (``precompute_ref``)."""
 
     pairs: Any  # a PreferenceCollator
@@ -197,23 +195,10 @@ def _disable_dropout(model: torch.nn.Module) -> None:
             m.p = 0.0
 
 
-
-
-# ----------------------------------------------------------------------------- the stage
-def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
-    """Train ``cfg.model`` with DPO on ``cfg.train_data``; returns the summary (also in summary.json)."""
-    from rl_core.preference import dpo_loss
-    from rlhf.engine import start_run
-    from rlhf.models import count_parameters, load_causal_lm, load_tokenizer, save_model_atomic
-    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
-
-    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
-    run = start_run(cfg, stage="dpo", resume=resume)
-    if cfg.save_models:
-        run.require_full_weights("save_models (intermediate models written by the main process; set it false)")
-    device = run.accelerator.device
-
-    # 2. tokenizer (pad != EOS, right padding) and the policy; the reference is the same starting model, frozen
+# ----------------------------------------------------------------------------- the phases of train_dpo
+def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torch.nn.Module]:
+    """``(tokenizer, policy, reference)``: the tokenizer (pad != EOS, right padding), the policy and the same
+    starting model frozen as the reference (on ``device``); dropout off in both when ``disable_dropout``."""
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
     reference = load_causal_lm(cfg.model, tokenizer)
@@ -224,61 +209,108 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     max_pos = getattr(policy.config, "max_position_embeddings", None) or getattr(policy.config, "n_positions", None)
     if max_pos is not None and cfg.max_length > max_pos:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
-    run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")
+    return tokenizer, policy, reference
 
-    # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly
-    data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid,
-                   verbose=run.is_main)
+
+def load_pairs(cfg: DPOConfig, tokenizer: Any, verbose: bool
+               ) -> tuple[list[dict[str, Any]], list[dict[str, Any]] | None, PreferenceStats, PreferenceStats | None]:
+    """``(train_set, eval_set, train_stats, eval_stats)``: validated pairs tokenised as prompt ids + response ids
+    + EOS, truncated explicitly (``eval_set`` None without ``eval_data``; at most ``max_eval_pairs``)."""
+    data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid, verbose=verbose)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = (build_preference_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
                             if cfg.eval_data else (None, None))
     if eval_set is not None and cfg.max_eval_pairs:
         eval_set = eval_set[: cfg.max_eval_pairs]
+    return train_set, eval_set, train_stats, eval_stats
+
+
+def precompute_reference(run: Run, cfg: DPOConfig, reference: torch.nn.Module, train_set: list[dict[str, Any]],
+                         eval_set: list[dict[str, Any]] | None, train_dl: Any, collate: Any) -> None:
+    """Store ``ref_chosen_logps`` / ``ref_rejected_logps`` in every pair the run will draw (all of them, or, when
+    ``max_steps`` ends the run inside the first epoch, the prefix of the epoch-0 order it consumes) and in the
+    held-out pairs; data parallel: each process computes a contiguous share, gathered on every process."""
+    # (a run resumed on another process count drew its first steps with the checkpoint's count: bound both)
+    processes = max(run.accelerator.num_processes, run.resume_processes)
+    drawn = cfg.max_steps * cfg.grad_accum_steps * cfg.batch_size * processes
+    used = list(train_dl.sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
+    for examples in ([train_set[i] for i in used], eval_set or []):
+        ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
+                                                           device=run.accelerator.device,
+                                                           autocast=run.accelerator.autocast), examples)
+        for ex, (rc, rr) in zip(examples, ref):
+            ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
+    run.print(f"dpo: reference log-probs of {len(used)} training and {len(eval_set or [])} held-out pairs "
+              "precomputed; reference model freed")
+
+
+def train_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
+               reference: torch.nn.Module | None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count."""
+    loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
+                                    label_smoothing=cfg.label_smoothing, reference=reference)
+    out = {k: stats[k] for k in STAT_NAMES}
+    out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
+    return loss, out
+
+
+def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
+              reference: torch.nn.Module | None) -> dict[str, torch.Tensor]:
+    """Per-pair values (dpo_loss on each pair alone), so the engine's totals / n are exact means over pairs."""
+    _, _, lp = dpo_batch_loss(model, batch, beta=cfg.beta, loss_type=cfg.loss_type,
+                              label_smoothing=cfg.label_smoothing, reference=reference)
+    per_pair: dict[str, list[float]] = {}
+    for i in range(lp["chosen_logps"].shape[0]):
+        one = {k: v[i:i + 1] for k, v in lp.items()}
+        _, stats = dpo_loss(one["chosen_logps"], one["rejected_logps"], one["ref_chosen_logps"],
+                            one["ref_rejected_logps"], cfg.beta, cfg.loss_type, cfg.label_smoothing,
+                            chosen_lengths=one["chosen_lengths"], rejected_lengths=one["rejected_lengths"])
+        for k in ("loss", *STAT_NAMES):
+            per_pair.setdefault(k, []).append(stats[k])
+    sums = {k: torch.tensor(v, dtype=torch.float64, device=lp["chosen_logps"].device) for k, v in per_pair.items()}
+    sums["pairs"] = torch.ones_like(sums["loss"])
+    return sums
+
+
+def evaluate_pairs(run: Run, policy: torch.nn.Module, eval_dl: Any, cfg: DPOConfig,
+                   reference: torch.nn.Module | None) -> dict[str, float]:
+    """``eval/loss``, ``eval/rewards/*``, ``eval/logps/*``: means over every held-out pair ({} without them)."""
+    if eval_dl is None:
+        return {}
+    totals = run.evaluate(policy, eval_dl, lambda m, b: eval_sums(m, b, cfg, reference))
+    n = max(totals.pop("pairs"), 1.0)
+    return {f"eval/{k}": v / n for k, v in totals.items()}
+
+
+def save_policy(run: Run, policy: torch.nn.Module, tokenizer: Any, cfg: DPOConfig) -> None:
+    """The policy as a plain HF directory ``models/step-NNNNNNN`` (``save_models``; main process)."""
+    if cfg.save_models and run.is_main:
+        save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
+    run.accelerator.wait_for_everyone()
+
+
+# ----------------------------------------------------------------------------- the stage
+def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
+    """Train ``cfg.model`` with DPO on ``cfg.train_data``; returns the summary (also in summary.json)."""
+    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
+    run = start_run(cfg, stage="dpo", resume=resume)
+    if cfg.save_models:
+        run.require_full_weights("save_models (intermediate models written by the main process; set it false)")
+
+    # 2. tokenizer and the policy; the reference is the same starting model, frozen
+    tokenizer, policy, reference = load_models(cfg, run.accelerator.device)
+    run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")
+
+    # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly
+    train_set, eval_set, train_stats, eval_stats = load_pairs(cfg, tokenizer, run.is_main)
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 
     # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
-    #    rlhf.engine.EpochSampler), then the reference log-probs: once, before training, for every pair the run
-    #    will draw (a max_steps shorter than an epoch needs only its prefix of epoch 0), stored with the
-    #    examples; then the reference model is freed
+    #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
     if cfg.precompute_ref:
-        # (a run resumed on another process count drew its first steps with the checkpoint's count: bound both)
-        processes = max(run.accelerator.num_processes, run.resume_processes)
-        drawn = cfg.max_steps * cfg.grad_accum_steps * cfg.batch_size * processes
-        used = list(train_dl.sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
-        for examples in ([train_set[i] for i in used], eval_set or []):
-            # data parallel: each process computes a contiguous 1/num_processes share, gathered on every process
-            ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
-                                                               device=device, autocast=run.accelerator.autocast),
-                                  examples)
-            for ex, (rc, rr) in zip(examples, ref):
-                ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
-        run.print(f"dpo: reference log-probs of {len(used)} training and {len(eval_set or [])} held-out pairs "
-                  "precomputed; reference model freed")
-        del reference
+        precompute_reference(run, cfg, reference, train_set, eval_set, train_dl, collate)
         reference = None
-
-    def train_loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        loss, stats, _ = dpo_batch_loss(policy, batch, cfg, reference)
-        out = {k: stats[k] for k in STAT_NAMES}
-        out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
-        return loss, out
-
-    def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        # Per-pair values (dpo_loss on each pair alone), so the engine's totals / n are exact means over pairs.
-        _, _, lp = dpo_batch_loss(model, batch, cfg, reference)
-        per_pair: dict[str, list[float]] = {}
-        for i in range(lp["chosen_logps"].shape[0]):
-            one = {k: v[i:i + 1] for k, v in lp.items()}
-            _, stats = dpo_loss(one["chosen_logps"], one["rejected_logps"], one["ref_chosen_logps"],
-                                one["ref_rejected_logps"], cfg.beta, cfg.loss_type, cfg.label_smoothing,
-                                chosen_lengths=one["chosen_lengths"], rejected_lengths=one["rejected_lengths"])
-            for k in ("loss", *STAT_NAMES):
-                per_pair.setdefault(k, []).append(stats[k])
-        sums = {k: torch.tensor(v, dtype=torch.float64, device=lp["chosen_logps"].device) for k, v in per_pair.items()}
-        sums["pairs"] = torch.ones_like(sums["loss"])
-        return sums
-
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
         eval_set = sorted(eval_set, key=pair_length)
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
@@ -287,42 +319,25 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     policy, optimizer, train_dl, eval_dl, scheduler = run.setup_training(policy, train_dl, eval_dl)
 
     def evaluate() -> dict[str, float]:
-        if eval_dl is None:
-            return {}
-        totals = run.evaluate(policy, eval_dl, eval_sums)
-        n = max(totals.pop("pairs"), 1.0)
-        return {f"eval/{k}": v / n for k, v in totals.items()}
+        return evaluate_pairs(run, policy, eval_dl, cfg, reference)
 
-    def save_policy() -> None:
-        if cfg.save_models and run.is_main:
-            save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
-        run.accelerator.wait_for_everyone()
-
-    # 6. the starting model on held-out pairs (step 0: policy == reference)
-    if run.step == 0:
-        initial = evaluate()
-        run.log({**initial, "data/train_pairs": train_stats.pairs, "data/train_invalid": train_stats.rows_invalid,
-                 "data/train_truncated": train_stats.truncated, "data/train_dropped": train_stats.dropped_too_long})
-        run.extra_state["initial_eval"] = initial
-    initial = run.extra_state.get("initial_eval", {})
+    # 6. the starting model on held-out pairs (step 0: policy == reference) and the data counts
+    initial = run.initial_evaluation(evaluate, data_metrics(train_stats, "pairs"))
 
     # 7. train: one concatenated policy forward per micro-batch, DPO loss, clip + guard + step, log, eval, save
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(policy, micro_batches, train_loss)
+        stats = run.accumulate(policy, micro_batches, lambda batch: train_loss(policy, batch, cfg, reference))
         stats |= run.optimizer_step(policy, optimizer, scheduler)
         run.track(stats)
         if eval_dl is not None and run.due(cfg.eval_every):
             run.log(evaluate())
         if run.due(cfg.save_every):
-            save_policy()  # before the checkpoint: a run killed in between re-saves this model on resume
+            save_policy(run, policy, tokenizer, cfg)  # before the checkpoint: a run killed in between re-saves it
             run.save_checkpoint()
 
-    # 8. final model dir, checkpoint, held-out evaluation, the plain HF model directory and summary.json
-    save_policy()
-    run.save_checkpoint()
-    final = evaluate()
-    if final:
-        run.log(final)
+    # 8. the final model dir, then the stage epilogue (checkpoint, held-out evaluation), HF directory, summary.json
+    save_policy(run, policy, tokenizer, cfg)
+    final = run.final_evaluation(evaluate)
     models = {"0": cfg.model}
     if cfg.save_models:
         found = sorted((run.out / MODELS_DIR).glob("step-*")) if (run.out / MODELS_DIR).is_dir() else []

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 from rl_core.infra.config import UserError, option
+from rlhf.adapters import merge_to_dir
 
 
 @dataclass
@@ -28,8 +29,6 @@ class MergeConfig:
 
 def run_merge(cfg: MergeConfig) -> Path:
     import shutil
-
-    from rlhf.adapters import merge_to_dir
 
     # (checked here, not in __post_init__: the config is also built from a YAML file alone, before the flags)
     if not cfg.adapter_dir.strip() or not cfg.output_dir.strip():

@@ -51,10 +51,12 @@ from typing import Any
 
 from rl_core.infra.config import ConfigError, check, option, to_dict
 from rl_core.infra.runs import CONFIG_FILE, config_diff, load_config_dict, prepare_output_dir, write_json
+from rlhf.engine import run_on_main
 from rlhf.commands.dpo import DPOConfig
 from rlhf.commands.evaluate import EvaluateConfig
 from rlhf.commands.ppo import PPOConfig
 from rlhf.commands.preferences import PreferencesConfig
+from rlhf.commands.report import write_report
 from rlhf.commands.reward import RewardConfig
 from rlhf.commands.sft import PretrainConfig, SFTConfig
 from rlhf.tasks.config import TaskConfig
@@ -263,9 +265,6 @@ def run_pipeline(cfg: PipelineConfig, resume: bool = False) -> dict[str, Any]:
     process; the main process alone makes the skip/resume/run decisions, writes the bookkeeping files and runs
     the other stages and the report, and the others wait for it (:func:`rlhf.engine.run_on_main`).
     """
-    from rlhf.engine import run_on_main
-    from rlhf.commands.report import write_report
-
     root = Path(cfg.output_dir)
     root.mkdir(parents=True, exist_ok=True)
     stages = cfg.stages

@@ -2,12 +2,12 @@
 
 A language model writing a response is an agent in an MDP: the state is the prompt plus the tokens so far, the
 action the next token; the reward is a per-token KL penalty towards a frozen reference plus a sequence score on
-the last token (Ziegler et al. 2019; Stiennon et al. 2020; Ouyang et al. 2022; seed notes sec. 6.1.1). Every
+the last token (Ziegler et al. 2019; Stiennon et al. 2020; Ouyang et al. 2022). Every
 piece of RL math comes from :mod:`rl_core` -- this module only moves tensors between the models and the core.
 
-One training step (``train_ppo``, phases numbered in the code)::
+One training step (``train_ppo``, phases numbered in the code, each a function of this module)::
 
-    # 1. generate          batch_size prompts x num_samples_per_prompt responses, KV-cache sampler (rlhf.rollout)
+    # 1. generate          batch_size prompts x num_samples_per_prompt responses, KV-cache sampler (rlhf.sampling)
     # 2. score             reward model or `module:function` on the decoded (prompt, response) pairs
     #                      (minus missing_eos_penalty for responses that never emitted EOS, as TRL)
     # 3. reference logprobs  frozen reference; old logprobs are the sampler's own, old values the critic's
@@ -33,9 +33,9 @@ Algorithms (``algo``):
   ``ref_kl_coef``); ``grpo_kl: reward`` instead group-normalises the KL-shaped sequence reward
   ``score - kl_coef * sum_t KL_t``, like RLOO. (configs/sentiment/grpo.yaml uses ``reward``: on that task the
   token-mean loss penalty lets responses grow and lose grammaticality; the numbers are in the config.)
-* ``reinforce``: REINFORCE with baseline (seed notes sec. 2.5): per-token reward-to-go of the shaped rewards
-  minus a baseline -- the batch's mean return (``batch_mean``, the algorithm box of sec. 2.5) or a moving
-  average of it over steps (``moving_average``); plain policy-gradient loss, one epoch.
+* ``reinforce``: REINFORCE with baseline (Williams 1992, eq. 11's reinforcement baseline): per-token
+  reward-to-go of the shaped rewards minus a baseline -- the batch's mean return (``batch_mean``) or a moving
+  average of it over steps (``moving_average``, Williams' running average); plain policy-gradient loss, one epoch.
 
 Output directory (besides ``config.yaml``, ``metrics.jsonl``, ``summary.json`` of :mod:`rlhf.engine`)::
 
@@ -72,9 +72,27 @@ from typing import Any, Literal
 
 import torch
 
+from rl_core.advantages import gae, group_advantages, leave_one_out_advantages, reward_to_go
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rl_core.infra.guard import NonFiniteGuard, guarded_clip_grad_norm
-from rlhf.engine import TrainConfig
+from rl_core.infra.runs import atomic_write_text
+from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_rewards
+from rl_core.masked import masked_mean, masked_whiten
+from rl_core.ppo import ppo_update
+from rlhf.engine import Run, TrainConfig, start_run
+from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
+from rlhf.rollout import Rollout, decode_responses
+from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
+from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorer
+from rlhf.sequence import (
+    forward_logits,
+    gather_token_logprobs,
+    last_token_index,
+    position_ids_from_mask,
+    token_entropy,
+)
+
+__all__ = ["PPOConfig", "train_ppo", "evaluate_policy", "load_prompts", "ValueModel", "PolicyAndCritic"]
 
 Algo = Literal["ppo", "rloo", "grpo", "reinforce"]
 Critic = Literal["reward_model", "value_head"]
@@ -83,7 +101,7 @@ STEP_SEED = 1_000_003
 
 # ----------------------------------------------------------------------------- config
 @dataclass
-class PPOConfig(TrainConfig):
+class PPOConfig(SamplingConfig, TrainConfig):
     """``rlhf ppo``: RL fine-tuning of a causal LM against a reward model or function."""
 
     output_dir: str = option("runs/sentiment/ppo", "directory for checkpoints, metrics, models and summary.json")
@@ -106,11 +124,8 @@ class PPOConfig(TrainConfig):
     max_prompt_length: int = option(64, "prompts longer than this many tokens keep their last tokens")
     num_eval_prompts: int = option(200, "evaluate on at most this many held-out prompts (0 = all)")
     eval_batch_size: int = option(100, "prompts per sampling batch during evaluation")
-    # sampling
-    max_new_tokens: int = option(24, "most tokens sampled per response")
-    temperature: float = option(1.0, "sampling temperature (the trained log-probs are of logits / temperature)")
-    top_k: int = option(0, "sample from the k most likely tokens only (0 = off)")
-    top_p: float = option(1.0, "nucleus sampling mass (1 = off)")
+    # sampling (the rest of the section: rlhf.sampling.SamplingConfig)
+    max_new_tokens: int = sampling_option("max_new_tokens", 24)
     # algorithm
     algo: Algo = option("ppo", "ppo, rloo, grpo or reinforce")
     num_samples_per_prompt: int = option(1, "responses sampled per prompt (k; rloo and grpo need >= 2)")
@@ -127,7 +142,8 @@ class PPOConfig(TrainConfig):
     target_kl: float | None = option(None, "stop a step's PPO epochs early when KL(pi_old || pi) > 1.5 x this")
     whiten_advantages: bool = option(True, "whiten ppo advantages over the whole batch (masked) before the update")
     # reward shaping
-    kl_coef: float = option(0.05, "KL penalty coefficient (the initial value when adaptive_kl)")
+    kl_coef: float = option(0.05, "coefficient of the KL penalty towards the reference (the initial value when "
+                            "adaptive_kl)")
     kl_estimator: Literal["k1", "k3"] = option("k1", "per-token KL estimator in the reward: k1 (log-ratio) or k3")
     adaptive_kl: bool = option(False, "adapt kl_coef towards kl_target (Ziegler et al. 2019)")
     kl_target: float = option(6.0, "adaptive KL: target mean sequence KL (nats)")
@@ -155,14 +171,12 @@ class PPOConfig(TrainConfig):
     max_steps: int = option(100, "rollout steps (0 = num_epochs passes over the prompts)")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        check_positive(self, "max_prompt_length", "max_new_tokens", "num_samples_per_prompt", "ppo_epochs",
+        super().__post_init__()  # the sampling section's rules and the engine's
+        check_positive(self, "max_prompt_length", "num_samples_per_prompt", "ppo_epochs",
                        "minibatch_size", "eval_batch_size", "reward_batch_size", "kl_target", "kl_horizon")
         check_positive(self, "num_eval_prompts", "kl_coef", "vf_coef", "ent_coef", allow_zero=True)
+        # the trained log-probs are of logits / temperature: greedy decoding has none
         check(self.temperature > 0, f"temperature must be > 0, got {self.temperature!r}")
-        check_range(self, "top_p", 0.0, 1.0)
-        check(self.top_p > 0, "top_p must be > 0")
-        check(self.top_k >= 0, f"top_k must be >= 0, got {self.top_k!r}")
         check_range(self, "gamma", 0.0, 1.0)
         check_range(self, "lam", 0.0, 1.0)
         check_range(self, "baseline_decay", 0.0, 1.0)
@@ -179,8 +193,6 @@ class PPOConfig(TrainConfig):
         if self.algo == "reinforce":
             check(self.ppo_epochs == 1, "algo reinforce is on-policy (no ratio correction): set ppo_epochs: 1")
         if self.algo == "ppo" and self.critic == "reward_model":
-            from rlhf.scorers import is_function_ref
-
             check(self.critic_model is not None or not is_function_ref(self.reward_model),
                   "critic: reward_model initialises the critic from a reward-model directory, but reward_model is "
                   "a function; set critic_model, or critic: value_head")
@@ -195,6 +207,11 @@ class PPOConfig(TrainConfig):
         """The rl_core.ppo_update loss: the clipped surrogate, or plain policy gradient for reinforce."""
         return "pg" if self.algo == "reinforce" else "clip"
 
+    @property
+    def ref_kl_in_loss(self) -> bool:
+        """GRPO's default: the KL to the reference is a loss term (TRL's beta), not part of the reward."""
+        return self.algo == "grpo" and self.grpo_kl == "loss"
+
 
 # ----------------------------------------------------------------------------- models
 class ValueModel(torch.nn.Module):
@@ -208,8 +225,6 @@ class ValueModel(torch.nn.Module):
         self.model = model
 
     def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        from rlhf.sequence import position_ids_from_mask
-
         backbone = getattr(self.model, self.model.base_model_prefix)
         hidden = backbone(input_ids=input_ids, attention_mask=attention_mask,
                           position_ids=position_ids_from_mask(attention_mask), use_cache=False).last_hidden_state
@@ -239,8 +254,6 @@ class PolicyAndCritic(torch.nn.Module):
     def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(logits [B, T, V], values [B, T] or None)`` with explicit position ids (padding-side independent)."""
-        from rlhf.sequence import position_ids_from_mask
-
         out = self.policy(input_ids=input_ids, attention_mask=attention_mask,
                           position_ids=position_ids_from_mask(attention_mask), use_cache=False,
                           output_hidden_states=self.value_head is not None)
@@ -252,22 +265,19 @@ class PolicyAndCritic(torch.nn.Module):
         return out.logits, values
 
 
-# ----------------------------------------------------------------------------- data
-def load_prompts(source: str, tokenizer: Any, *, split: str, skip_invalid: bool) -> list[str]:
-    """Prompt strings of a ``{"prompt"}`` source; chat-message prompts are rendered with the chat template and
-    the generation prompt (as SFT renders them, via trl's ``apply_chat_template``)."""
-    from rlhf.data import is_conversational_value, load_rows
-
-    rows = load_rows(source, fields={"prompt": "text_or_messages"}, split=split, skip_invalid=skip_invalid)
-    prompts = []
-    for row in rows.rows:
-        prompt = row["prompt"]
-        if is_conversational_value(prompt):
-            from trl.data_utils import apply_chat_template
-
-            prompt = apply_chat_template({"prompt": prompt}, tokenizer)["prompt"]
-        prompts.append(prompt)
-    return prompts
+def load_models(cfg: PPOConfig, device: Any) -> tuple[Any, PolicyAndCritic, torch.nn.Module]:
+    """``(tokenizer, model, ref)``: the tokenizer (left padding), the trained :class:`PolicyAndCritic` (the policy
+    and, for ppo, its critic; in eval mode: no dropout anywhere in RL, so rollout, old and new log-probs come from
+    one function) and the frozen reference on ``device``."""
+    tokenizer = load_tokenizer(cfg.model, padding_side="left")
+    policy = load_causal_lm(cfg.model, tokenizer)
+    ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer).requires_grad_(False).eval().to(device)
+    critic = None
+    if cfg.algo == "ppo" and cfg.critic == "reward_model":
+        critic = ValueModel(load_reward_model(cfg.critic_model or cfg.reward_model, tokenizer))
+    model = PolicyAndCritic(policy, critic, value_head=cfg.algo == "ppo" and cfg.critic == "value_head")
+    model.eval()
+    return tokenizer, model, ref
 
 
 def _step_generator(seed: int, step: int, stream: int, rank: int = 0) -> torch.Generator:
@@ -278,19 +288,170 @@ def _step_generator(seed: int, step: int, stream: int, rank: int = 0) -> torch.G
     return torch.Generator().manual_seed((seed * STEP_SEED + step) * 3 + stream + rank * 2 ** 40)
 
 
+# ----------------------------------------------------------------------------- the phases of one step
+def generate(policy: torch.nn.Module, tokenizer: Any, prompts: list[str], cfg: PPOConfig,
+             generator: torch.Generator, device: Any) -> tuple[Rollout, list[str]]:
+    """1. ``(rollout, responses)``: KV-cache sampling from the current policy; masks end at each row's first EOS."""
+    rollout = sample_batch(policy, tokenizer, prompts, **cfg.sampling_kwargs(), generator=generator,
+                           max_prompt_length=cfg.max_prompt_length, device=device)
+    return rollout, decode_responses(tokenizer, rollout)
+
+
+def score(scorer: Scorer, prompts: list[str], responses: list[str], rollout: Rollout, eos_id: int,
+          missing_eos_penalty: float | None, device: Any) -> torch.Tensor:
+    """2. ``[N]`` scores of the decoded pairs, minus ``missing_eos_penalty`` where a response never ended."""
+    scores = torch.tensor(call_scorer(scorer, prompts, responses, "reward_model"), device=device)
+    if missing_eos_penalty is not None:
+        scores = torch.where(rollout.ended_with_eos(eos_id), scores, scores - missing_eos_penalty)
+    return scores
+
+
+@torch.no_grad()
+def reference_logprobs(ref: torch.nn.Module, trained: PolicyAndCritic, rollout: Rollout, temperature: float
+                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """3. ``(ref_logprobs [N, L], old_values [N, L] or None)``: the frozen reference's log-probs of the sampled
+    tokens at the sampling temperature, and the critic's values V(prompt + y_<t); the old log-probs are the
+    sampler's own (equal to a fresh forward's)."""
+    P, input_ids, attention_mask, mask = rollout.prompt_length, rollout.input_ids, rollout.attention_mask, \
+        rollout.token_mask
+    ref_logits = forward_logits(ref, input_ids, attention_mask) / temperature
+    ref_logprobs = gather_token_logprobs(ref_logits, input_ids)[:, P - 1:] * mask
+    old_values = None
+    if trained.has_values:
+        old_values = trained(input_ids, attention_mask)[1][:, P - 1:-1] * mask
+    return ref_logprobs, old_values
+
+
+def shaped_rewards(scores: torch.Tensor, rollout: Rollout, ref_logprobs: torch.Tensor, kl_coef: float,
+                   cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """4. ``(rewards [N, L], stats)``: -kl_coef * KL_t on every response token, + the score on the last one
+    (:func:`rl_core.kl.kl_shaped_rewards`); whitened (mean kept) with ``whiten_rewards``."""
+    mask = rollout.token_mask
+    rewards, shaped = kl_shaped_rewards(scores, rollout.logprobs, ref_logprobs, mask, kl_coef, cfg.kl_estimator)
+    if cfg.whiten_rewards:
+        rewards = masked_whiten(rewards, mask, shift_mean=False)
+    return rewards, shaped
+
+
+def ppo_advantages(rewards: torch.Tensor, old_values: torch.Tensor, mask: torch.Tensor, cfg: PPOConfig
+                   ) -> dict[str, torch.Tensor]:
+    """5 (ppo). GAE (Schulman et al. 2016, eq. 16) over the response tokens; the episode ends at the last response
+    token: V after it is 0 (terminated, no bootstrap). Whitened over the batch (masked) with ``whiten_advantages``."""
+    last = torch.arange(mask.shape[1], device=mask.device) == last_token_index(mask).unsqueeze(-1)
+    next_values = torch.cat([old_values[:, 1:], torch.zeros_like(old_values[:, :1])], dim=1)
+    advantages, returns = gae(rewards, old_values, next_values, last, last, cfg.gamma, cfg.lam, mask)
+    if cfg.whiten_advantages:
+        advantages = masked_whiten(advantages, mask)
+    return {"advantages": advantages, "returns": returns, "old_values": old_values}
+
+
+def rloo_advantages(rewards: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
+    """5 (rloo). The sequence reward ``score - kl_coef * sum_t KL_t`` minus the mean of the prompt's other k - 1
+    samples' (Ahmadian et al. 2024, eq. 6), one value per response."""
+    return {"advantages": leave_one_out_advantages(rewards.sum(-1), k)}
+
+
+def grpo_advantages(scores: torch.Tensor, rewards: torch.Tensor, ref_logprobs: torch.Tensor, k: int,
+                    cfg: PPOConfig) -> dict[str, torch.Tensor]:
+    """5 (grpo). (score - group mean) / group std (Shao et al. 2024, eq. 3's A-hat), of the raw scores when the KL
+    is a loss term (then the reference log-probs ride along for ppo_update) or of the KL-shaped sequence reward."""
+    group_scores = scores if cfg.ref_kl_in_loss else rewards.sum(-1)
+    out = {"advantages": group_advantages(group_scores, k, normalize_std=cfg.grpo_scale_std)}
+    if cfg.ref_kl_in_loss:
+        out["ref_logprobs"] = ref_logprobs
+    return out
+
+
+def reinforce_advantages(run: Run, rewards: torch.Tensor, mask: torch.Tensor, cfg: PPOConfig
+                         ) -> dict[str, torch.Tensor]:
+    """5 (reinforce). G_t - b: the reward-to-go G_t minus a baseline b on the sequence return G_0 -- this batch's
+    mean over every process's rollout, or a moving average of past batches' (this batch enters after use: no
+    self-bias; kept in ``run.extra_state``, so a resumed run continues it)."""
+    returns = reward_to_go(rewards, cfg.gamma) * mask
+    batch_return = run.mean_over_processes(float(returns[:, 0].mean()))
+    if cfg.reinforce_baseline == "batch_mean":
+        baseline = batch_return
+    else:
+        baseline = float(run.extra_state.get("baseline", batch_return))
+        run.extra_state["baseline"] = cfg.baseline_decay * baseline + (1 - cfg.baseline_decay) * batch_return
+    return {"advantages": (returns - baseline) * mask}
+
+
+def advantages_for(run: Run, cfg: PPOConfig, scores: torch.Tensor, rewards: torch.Tensor,
+                   ref_logprobs: torch.Tensor, old_values: torch.Tensor | None, mask: torch.Tensor
+                   ) -> dict[str, torch.Tensor]:
+    """5. The algorithm's advantages (and what its update needs besides), as entries of the update batch."""
+    k = cfg.num_samples_per_prompt
+    if cfg.algo == "ppo":
+        return ppo_advantages(rewards, old_values, mask, cfg)
+    if cfg.algo == "rloo":
+        return rloo_advantages(rewards, k)
+    if cfg.algo == "grpo":
+        return grpo_advantages(scores, rewards, ref_logprobs, k, cfg)
+    return reinforce_advantages(run, rewards, mask, cfg)
+
+
+def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, torch.Tensor], prompt_length: int,
+           optimizer: Any, cfg: PPOConfig, kl_coef: float, generator: torch.Generator, run: Run,
+           clip_grad_norm: Any) -> dict[str, float]:
+    """6. ``ppo_epochs`` passes of minibatch steps (:func:`rl_core.ppo.ppo_update`), re-evaluating each minibatch
+    under the current policy (+ critic)."""
+    P, T = prompt_length, cfg.temperature
+
+    def evaluate(mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        logits, values = model(mb["input_ids"], mb["attention_mask"])
+        logits = logits[:, P - 1:] / T  # the response positions only (and their next-token targets)
+        logprobs = gather_token_logprobs(logits, mb["input_ids"][:, P - 1:])
+        entropy = token_entropy(logits if cfg.ent_coef else logits.detach())  # in the loss only via ent_coef
+        return logprobs, entropy, None if values is None else values[:, P - 1:-1]
+
+    return ppo_update(
+        evaluate, batch, optimizer, [p for p in model.parameters() if p.requires_grad],
+        n_epochs=cfg.ppo_epochs, minibatch_size=cfg.minibatch_size, micro_batch_size=cfg.micro_batch_size,
+        clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
+        max_grad_norm=cfg.max_grad_norm or None, target_kl=cfg.target_kl,
+        value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
+        loss_kind=cfg.loss_kind, ref_kl_coef=kl_coef if cfg.ref_kl_in_loss else 0.0,
+        generator=generator, backward=run.accelerator.backward,
+        clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes)
+
+
+def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollout, batch: dict[str, torch.Tensor],
+                 up: dict[str, float], has_values: bool, kl_coef: float, eos_id: int, optimizer: Any,
+                 skipped: int) -> dict[str, float]:
+    """7. The step's training metrics, TRL's names (see the module docstring; the ``time/*`` ones are added by
+    the loop)."""
+    mask, old_logprobs = rollout.token_mask, rollout.logprobs
+    critic_metrics = {"loss/value": up["value_loss"], "val/clipfrac": up.get("value_clipfrac", 0.0),
+                      "val/explained_variance": up["explained_variance"]} if has_values else {}
+    return {
+        "objective/kl": shaped["kl"],
+        "objective/scores": float(scores.mean()),
+        "objective/non_score_reward": shaped["non_score_reward"],
+        "objective/rlhf_reward": shaped["scores"] + shaped["non_score_reward"],
+        "objective/entropy": float((-old_logprobs * mask).sum(-1).mean()),
+        "objective/kl_coef": kl_coef,
+        "policy/approxkl": up["approx_kl"],
+        "policy/clipfrac": up.get("clipfrac", 0.0),
+        "policy/entropy": up["entropy"],
+        "loss/policy": up["policy_loss"],
+        **critic_metrics,
+        "val/ratio": up["ratio"],
+        "val/num_eos_tokens": float((rollout.response_ids == eos_id).sum()),
+        "val/response_length": float(mask.sum(-1).mean()),
+        "val/advantages_mean": float(masked_mean(batch["advantages"], mask if batch["advantages"].dim() == 2
+                                                 else None)),
+        "train/loss": up["loss"],
+        "train/grad_norm": up["grad_norm"],
+        "train/learning_rate": float(optimizer.param_groups[0]["lr"]),
+        "train/early_stopped": up["early_stopped"],
+        "train/skipped_minibatches": float(skipped),
+    }
+
+
 # ----------------------------------------------------------------------------- the stage
 def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     """RL fine-tuning of ``cfg.model`` (see the module docstring); returns the summary (also summary.json)."""
-    from rl_core.advantages import gae, group_advantages, leave_one_out_advantages, reward_to_go
-    from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_rewards
-    from rl_core.masked import masked_mean, masked_whiten
-    from rl_core.ppo import ppo_update
-    from rlhf.engine import start_run
-    from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
-    from rlhf.rollout import decode_responses, encode_prompts, sample
-    from rlhf.scorers import call_scorer, load_function, load_scorer
-    from rlhf.sequence import forward_logits, gather_token_logprobs, last_token_index, token_entropy
-
     # 0. run context, models, scorers, prompts, optimiser; --resume restores weights/optimiser/position
     run = start_run(cfg, stage=cfg.algo, resume=resume)
     run.require_full_weights("sampling rollouts (each process generates for its own prompts)")
@@ -298,200 +459,103 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model")
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
-    tokenizer = load_tokenizer(cfg.model, padding_side="left")
-    eos_id, pad_id = tokenizer.eos_token_id, tokenizer.pad_token_id
-    policy = load_causal_lm(cfg.model, tokenizer)
-    ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer).requires_grad_(False).eval().to(device)
-    critic = None
-    if cfg.algo == "ppo" and cfg.critic == "reward_model":
-        critic = ValueModel(load_reward_model(cfg.critic_model or cfg.reward_model, tokenizer))
-    model = PolicyAndCritic(policy, critic, value_head=cfg.algo == "ppo" and cfg.critic == "value_head")
-    model.eval()  # no dropout anywhere in RL: rollout, old and new log-probs must come from one function
+    tokenizer, model, ref = load_models(cfg, device)
+    eos_id = tokenizer.eos_token_id
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
-    test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid)
-                    if cfg.test_prompts else [])
-    if cfg.num_eval_prompts:
-        test_prompts = test_prompts[: cfg.num_eval_prompts]
-    run.print(f"{cfg.algo}: policy {count_parameters(policy):,} parameters"
-              + (f", critic {count_parameters(critic):,}" if critic is not None else "")
+    test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
+                                 max_prompts=cfg.num_eval_prompts) if cfg.test_prompts else [])
+    run.print(f"{cfg.algo}: policy {count_parameters(model.policy):,} parameters"
+              + (f", critic {count_parameters(model.critic):,}" if model.critic is not None else "")
               + f"; {len(train_prompts)} train prompts, {len(test_prompts)} test prompts")
-
     prompt_dl = run.dataloader(train_prompts, list, shuffle=True)
     model, optimizer, prompt_dl, _, scheduler = run.setup_training(model, prompt_dl)
     trained = run.accelerator.unwrap_model(model)
     kl_ctl = (AdaptiveKLController(cfg.kl_coef, cfg.kl_target, cfg.kl_horizon) if cfg.adaptive_kl
               else FixedKLController(cfg.kl_coef))
     kl_ctl.value = float(run.extra_state.get("kl_coef", kl_ctl.value))
-    k, T = cfg.num_samples_per_prompt, cfg.temperature
-    rank = run.accelerator.process_index  # data parallel: each process rolls out its own share of the prompts
-    sampling = dict(max_new_tokens=cfg.max_new_tokens, eos_token_id=eos_id, pad_token_id=pad_id, temperature=T,
-                    top_k=cfg.top_k, top_p=cfg.top_p)
-
-    def evaluate_now() -> dict[str, float]:
-        metrics = evaluate_policy(trained.policy, ref, tokenizer, test_prompts, cfg, scorer, gold, grammar,
-                                  out_file=run.out / "eval" / f"step-{run.step:07d}.jsonl" if run.is_main else None)
-        run.log(metrics)
-        curve = run.extra_state.setdefault("eval_curve", [])
-        curve.append({"step": run.step, **metrics})
-        return metrics
-
-    # The starting (SFT) model on held-out prompts: step 0 of the gold-score-vs-KL curve.
-    if test_prompts and run.step == 0:
-        evaluate_now()
-
-    # The non-finite guard of the optimizer steps ppo_update takes: a NaN/inf gradient is dropped (AdamW skips
-    # parameters whose grad is None), or stops the run under on_nonfinite: stop. Checkpointed, so a resumed run
-    # counts on.
+    k, rank = cfg.num_samples_per_prompt, run.accelerator.process_index  # each process rolls out its own prompts
+    # the non-finite guard of ppo_update's optimizer steps (rl_core.infra.guard), checkpointed in extra_state
     guard = NonFiniteGuard(cfg.algo, cfg.on_nonfinite, update="minibatch update", warn=run.print)
     guard.skipped = int(run.extra_state.get("skipped_minibatches", 0))
     clip_grad_norm = guarded_clip_grad_norm(guard, run.accelerator.clip_grad_norm_, where=lambda: f"step {run.step + 1}")
+
+    def evaluate() -> dict[str, float]:  # held-out prompts: the gold-score-vs-KL curve, step 0 = the SFT model
+        if not test_prompts:
+            return {}
+        metrics = evaluate_policy(trained.policy, ref, tokenizer, test_prompts, cfg, scorer, gold, grammar,
+                                  out_file=run.out / "eval" / f"step-{run.step:07d}.jsonl" if run.is_main else None)
+        run.extra_state.setdefault("eval_curve", []).append({"step": run.step, **metrics})
+        return metrics
+
+    run.initial_evaluation(evaluate)
 
     for prompt_groups in run.train_steps(prompt_dl):
         prompts = [p for group in prompt_groups for p in group for _ in range(k)]  # k consecutive copies each
         step = run.step + 1
         t_start, cpu_start = time.perf_counter(), time.process_time()
-
-        # 1. generate: KV-cache sampling from the current policy; masks end at each row's first EOS
-        ids, attn, _ = encode_prompts(tokenizer, prompts, max_prompt_length=cfg.max_prompt_length, device=device)
-        rollout = sample(trained.policy, ids, attn, generator=_step_generator(cfg.seed, step, 0, rank), **sampling)
-        P, input_ids, attention_mask = rollout.prompt_length, rollout.input_ids, rollout.attention_mask
-        mask = rollout.token_mask  # [N, L], 1 on response tokens up to and including the first EOS
-        responses = decode_responses(tokenizer, rollout)
+        # 1. generate: KV-cache sampling from the current policy
+        rollout, responses = generate(trained.policy, tokenizer, prompts, cfg, _step_generator(cfg.seed, step, 0, rank),
+                                      device)
         t_generated = time.perf_counter()
-
         # 2. score: reward model / function on the decoded pairs; penalise responses that never ended
-        scores = torch.tensor(call_scorer(scorer, prompts, responses, "reward_model"), device=device)
-        ended = rollout.ended_with_eos(eos_id)
-        if cfg.missing_eos_penalty is not None:
-            scores = torch.where(ended, scores, scores - cfg.missing_eos_penalty)
-
-        # 3. reference logprobs; old logprobs are the sampler's (equal to a fresh forward's), old values the critic's
-        with torch.no_grad():
-            ref_logits = forward_logits(ref, input_ids, attention_mask) / T
-            ref_logprobs = gather_token_logprobs(ref_logits, input_ids)[:, P - 1:] * mask
-            old_logprobs = rollout.logprobs
-            old_values = None
-            if trained.has_values:
-                old_values = trained(input_ids, attention_mask)[1][:, P - 1:-1] * mask  # V(prompt + y_<t)
-
+        scores = score(scorer, prompts, responses, rollout, eos_id, cfg.missing_eos_penalty, device)
+        # 3. reference logprobs and the critic's old values (old logprobs: the sampler's)
+        ref_logprobs, old_values = reference_logprobs(ref, trained, rollout, cfg.temperature)
         # 4. KL-shaped rewards: -kl_coef * KL_t on every response token, + score on the last one
-        rewards, shaped = kl_shaped_rewards(scores, old_logprobs, ref_logprobs, mask, kl_ctl.value, cfg.kl_estimator)
-        if cfg.whiten_rewards:
-            rewards = masked_whiten(rewards, mask, shift_mean=False)
-
-        # 5. GAE (ppo), or the critic-free baselines of rloo / grpo / reinforce
-        batch: dict[str, torch.Tensor] = {"input_ids": input_ids, "attention_mask": attention_mask,
-                                          "old_logprobs": old_logprobs, "mask": mask}
-        if cfg.algo == "ppo":
-            # The episode ends at the last response token: V after it is 0 (terminated, no bootstrap).
-            last = torch.arange(mask.shape[1], device=device) == last_token_index(mask).unsqueeze(-1)
-            next_values = torch.cat([old_values[:, 1:], torch.zeros_like(old_values[:, :1])], dim=1)
-            advantages, returns = gae(rewards, old_values, next_values, last, last, cfg.gamma, cfg.lam, mask)
-            if cfg.whiten_advantages:
-                advantages = masked_whiten(advantages, mask)
-            batch.update(advantages=advantages, returns=returns, old_values=old_values)
-        elif cfg.algo == "rloo":
-            sequence_rewards = rewards.sum(-1)  # score - kl_coef * sum_t KL_t
-            batch["advantages"] = leave_one_out_advantages(sequence_rewards, k)
-        elif cfg.algo == "grpo":
-            group_scores = scores if cfg.grpo_kl == "loss" else rewards.sum(-1)
-            batch["advantages"] = group_advantages(group_scores, k, normalize_std=cfg.grpo_scale_std)
-            if cfg.grpo_kl == "loss":
-                batch["ref_logprobs"] = ref_logprobs
-        else:  # reinforce: G_t - b, with G_t the reward-to-go and b a baseline on the sequence return G_0
-            returns = reward_to_go(rewards, cfg.gamma) * mask
-            batch_return = run.mean_over_processes(float(returns[:, 0].mean()))  # over every process's rollout
-            if cfg.reinforce_baseline == "batch_mean":
-                baseline = batch_return
-            else:  # moving average of past batches' mean return (this batch enters after use: no self-bias)
-                baseline = float(run.extra_state.get("baseline", batch_return))
-                run.extra_state["baseline"] = cfg.baseline_decay * baseline + (1 - cfg.baseline_decay) * batch_return
-            batch["advantages"] = (returns - baseline) * mask
-
-        # 6. PPO epochs: rl_core.ppo_update re-evaluates minibatches under the current policy (+ critic)
-        def evaluate(mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-            logits, values = model(mb["input_ids"], mb["attention_mask"])
-            logits = logits[:, P - 1:] / T  # the response positions only (and their next-token targets)
-            logprobs = gather_token_logprobs(logits, mb["input_ids"][:, P - 1:])
-            entropy = token_entropy(logits if cfg.ent_coef else logits.detach())  # in the loss only via ent_coef
-            return logprobs, entropy, None if values is None else values[:, P - 1:-1]
-
-        update = ppo_update(
-            evaluate, batch, optimizer, [p for p in model.parameters() if p.requires_grad],
-            n_epochs=cfg.ppo_epochs, minibatch_size=cfg.minibatch_size, micro_batch_size=cfg.micro_batch_size,
-            clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
-            max_grad_norm=cfg.max_grad_norm or None, target_kl=cfg.target_kl,
-            value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
-            loss_kind=cfg.loss_kind, ref_kl_coef=kl_ctl.value if cfg.algo == "grpo" and cfg.grpo_kl == "loss" else 0.0,
-            generator=_step_generator(cfg.seed, step, 1), backward=run.accelerator.backward,
-            clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes)
+        rewards, shaped = shaped_rewards(scores, rollout, ref_logprobs, kl_ctl.value, cfg)
+        # 5. advantages: GAE (ppo), or the critic-free baselines of rloo / grpo / reinforce
+        batch = {"input_ids": rollout.input_ids, "attention_mask": rollout.attention_mask,
+                 "old_logprobs": rollout.logprobs, "mask": rollout.token_mask,
+                 **advantages_for(run, cfg, scores, rewards, ref_logprobs, old_values, rollout.token_mask)}
+        # 6. PPO epochs; then the schedule, the KL controller (on the whole all-process rollout) and the step count
+        up = update(model, trained, batch, rollout.prompt_length, optimizer, cfg, kl_ctl.value,
+                    _step_generator(cfg.seed, step, 1), run, clip_grad_norm)
         scheduler.step()
-        # the controller sees the KL of the whole (all-process) rollout, so every process keeps one kl_coef
         kl_ctl.update(run.mean_over_processes(shaped["kl"]), len(prompts) * run.accelerator.num_processes)
         run.advance_step()  # one rollout step done (ppo_update took the optimizer steps): run.step == step
         run.extra_state["kl_coef"] = kl_ctl.value
         run.extra_state["skipped_minibatches"] = guard.skipped
-
+        # 7. log; evaluate and save periodically
         t_end = time.perf_counter()
-        critic_metrics = {"loss/value": update["value_loss"], "val/clipfrac": update.get("value_clipfrac", 0.0),
-                          "val/explained_variance": update["explained_variance"]} if trained.has_values else {}
         run.track({
-            "objective/kl": shaped["kl"],
-            "objective/scores": float(scores.mean()),
-            "objective/non_score_reward": shaped["non_score_reward"],
-            "objective/rlhf_reward": shaped["scores"] + shaped["non_score_reward"],
-            "objective/entropy": float((-old_logprobs * mask).sum(-1).mean()),
-            "objective/kl_coef": kl_ctl.value,
-            "policy/approxkl": update["approx_kl"],
-            "policy/clipfrac": update.get("clipfrac", 0.0),
-            "policy/entropy": update["entropy"],
-            "loss/policy": update["policy_loss"],
-            **critic_metrics,
-            "val/ratio": update["ratio"],
-            "val/num_eos_tokens": float((rollout.response_ids == eos_id).sum()),
-            "val/response_length": float(mask.sum(-1).mean()),
-            "val/advantages_mean": float(masked_mean(batch["advantages"], mask if batch["advantages"].dim() == 2
-                                                     else None)),
-            "train/loss": update["loss"],
-            "train/grad_norm": update["grad_norm"],
-            "train/learning_rate": float(optimizer.param_groups[0]["lr"]),
-            "train/early_stopped": update["early_stopped"],
-            "train/skipped_minibatches": float(guard.skipped),
+            **step_metrics(scores, shaped, rollout, batch, up, trained.has_values, kl_ctl.value, eos_id, optimizer,
+                           guard.skipped),
             "time/rollout_s": t_generated - t_start,
             "time/step_s": t_end - t_start,
             "time/step_cpu_s": time.process_time() - cpu_start,  # CPU seconds: comparable on a shared machine
-            "train/tokens_per_second": float(mask.sum()) / max(t_end - t_start, 1e-9),  # response tokens
+            "train/tokens_per_second": float(rollout.token_mask.sum()) / max(t_end - t_start, 1e-9),  # response tokens
         })
         if test_prompts and run.due(cfg.eval_every):
-            evaluate_now()
+            run.log(evaluate())
         if run.due(cfg.save_every):
             # the model dir before the checkpoint: a run killed in between re-saves it on resume
             if run.is_main:
                 save_model_atomic(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}")
             run.save_checkpoint()
 
-    # 7. final checkpoint, held-out evaluation, the plain HF model directories and summary.json
-    run.save_checkpoint()
-    final = evaluate_now() if test_prompts else {}
+    # 8. the stage epilogue (final checkpoint, held-out evaluation), the plain HF model directories, summary.json
+    final = run.final_evaluation(evaluate)
     if run.is_main and trained.critic is not None:
         save_model_atomic(trained.critic.model, tokenizer, run.out / "critic")
+    return run.finish(trained.policy, tokenizer, summarize(cfg, trained, run, final, kl_ctl.value))
+
+
+def summarize(cfg: PPOConfig, trained: PolicyAndCritic, run: Run, final: dict[str, float], kl_coef: float
+              ) -> dict[str, Any]:
+    """The stage's part of summary.json: the evaluation curve from the SFT model (step 0) to the final policy."""
     curve = run.extra_state.get("eval_curve", [])
-    initial = curve[0] if curve and curve[0]["step"] == 0 else {}
-    summary: dict[str, Any] = {
+    return {
         "algo": cfg.algo,
         "num_parameters": count_parameters(trained.policy),
         "final_eval": final,
-        "initial_eval": initial,
+        "initial_eval": curve[0] if curve and curve[0]["step"] == 0 else {},
         "eval_curve": curve,
-        "kl_coef": kl_ctl.value,
+        "kl_coef": kl_coef,
         "train": run.last_train_metrics,
         "layout": {"final_model": ".", "models": "models/step-NNNNNNN", "checkpoints": "checkpoints/step-NNNNNNN",
                    "eval_samples": "eval/step-NNNNNNN.jsonl",
                    "critic": "critic" if trained.critic is not None else None},
     }
-    return run.finish(trained.policy, tokenizer, summary)
-
-
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -505,15 +569,11 @@ def evaluate_policy(policy: torch.nn.Module, ref: torch.nn.Module, tokenizer: An
     prompts of the summed per-token log-ratio log pi - log ref of the sampled response, both at the sampling
     ``temperature``: a k1 estimate of the sequence KL(pi || ref) in nats), ``eval/grammatical`` (with
     ``grammar``), ``eval/response_length`` and ``eval/eos_fraction``. Writes the prompts, responses and scores
-    to ``out_file`` when given. Sampling and KL are :mod:`rlhf.commands.evaluate`'s (:func:`~rlhf.commands.evaluate.sample_responses`,
-    :func:`~rlhf.commands.evaluate.sequence_kl` with the sampler's own log-probs for pi).
+    to ``out_file`` when given. Sampling and KL are :mod:`rlhf.sampling`'s (:func:`~rlhf.sampling.sample_responses`,
+    :func:`~rlhf.sampling.sequence_kl` with the sampler's own log-probs for pi).
     """
-    from rlhf.commands.evaluate import sample_responses, sequence_kl
-    from rlhf.scorers import call_scorer
-
-    samples = sample_responses(policy, tokenizer, prompts, max_new_tokens=cfg.max_new_tokens,
-                               temperature=cfg.temperature, top_k=cfg.top_k, top_p=cfg.top_p,
-                               batch_size=cfg.eval_batch_size, max_prompt_length=cfg.max_prompt_length,
+    samples = sample_responses(policy, tokenizer, prompts, **cfg.sampling_kwargs(), batch_size=cfg.eval_batch_size,
+                               max_prompt_length=cfg.max_prompt_length,
                                generator=_step_generator(cfg.seed, 0, 2))  # fixed: the same noise at every evaluation
     responses = samples.responses
     kls = [kl for r in samples.rollouts for kl in sequence_kl(None, ref, r, temperature=cfg.temperature).tolist()]
@@ -528,8 +588,6 @@ def evaluate_policy(policy: torch.nn.Module, ref: torch.nn.Module, tokenizer: An
     if grammar is not None:
         metrics["eval/grammatical"] = float(grammar(prompts, responses))
     if out_file is not None:
-        from rl_core.infra.runs import atomic_write_text
-
         rows = [{"prompt": p, "response": y, "score": s, "kl": kl, **({"gold": g} if golds else {})}
                 for p, y, s, kl, g in zip(prompts, responses, scores, kls, golds or [None] * len(prompts))]
         atomic_write_text(out_file, "".join(json.dumps(row) + "\n" for row in rows))

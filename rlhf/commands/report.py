@@ -31,6 +31,7 @@ from typing import Any
 
 from rl_core.infra.config import UserError, check, option
 from rl_core.infra.runs import SUMMARY_FILE, atomic_write_text, read_metrics
+from rlhf.evaluation import COLUMNS, metrics_table
 
 REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
@@ -322,8 +323,6 @@ def stages_table(pipeline: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- the command
 def write_report(run_dir: str | Path, *, num_samples: int = 6) -> Path:
     """Draw every figure and write report.md for ``run_dir``; returns the report's path."""
-    from rlhf.commands.evaluate import COLUMNS, metrics_table
-
     root = Path(run_dir)
     if not root.is_dir():
         raise UserError(f"report: run directory {root} does not exist")

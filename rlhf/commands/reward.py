@@ -3,12 +3,12 @@
 The model is the transformer of a given LM (typically the SFT model) with a new linear head read at the last
 real token: ``AutoModelForSequenceClassification(num_labels=1)`` (:func:`rlhf.models.load_reward_model`),
 saved as such, so plain transformers and TRL load the result. The loss
-(:func:`rl_core.preference.bradley_terry_loss`, seed notes sec. 6.1.1) is
+(:func:`rl_core.preference.bradley_terry_loss`; Ouyang et al. 2022, eq. 1) is
 
     -log sigmoid(r(x, y_chosen) - r(x, y_rejected) - margin) + center_coef * (r_chosen + r_rejected)^2
 
 Each micro-batch is ONE forward pass over ``[chosen; rejected]`` stacked to ``[2B, T]``
-(:func:`rlhf.commands.preferences.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
+(:func:`rlhf.pairs.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
 ``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
 held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
@@ -29,9 +29,21 @@ from typing import Any, Literal
 import torch
 
 from rl_core.infra.config import UserError, check, check_positive, option
-from rlhf.engine import TOKENS_KEY, TrainConfig
-
-Truncation = Literal["error", "drop", "truncate"]
+from rl_core.preference import bradley_terry_loss
+from rlhf.data import DataError, Truncation, load_rows
+from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
+from rlhf.models import count_parameters, load_reward_model, load_tokenizer
+from rlhf.pairs import (
+    PreferenceCollator,
+    PreferenceStats,
+    build_preference_dataset,
+    concat_pairs,
+    encode_prompt_response,
+    fit_to_length,
+    load_preference_rows,
+    pair_length,
+)
+from rlhf.reward_model import model_max_length, reward_scores, score_sequences
 
 
 @dataclass
@@ -77,9 +89,6 @@ class RewardConfig(TrainConfig):
 # ----------------------------------------------------------------------------- loss and evaluation
 def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward over the stacked ``[2B, T]``."""
-    from rlhf.commands.preferences import concat_pairs
-    from rlhf.reward_model import reward_scores
-
     both = concat_pairs(batch)
     rewards = reward_scores(model, both["input_ids"], both["attention_mask"])
     chosen, rejected = rewards.chunk(2)
@@ -92,13 +101,12 @@ def _margin(batch: dict[str, torch.Tensor], default: float) -> torch.Tensor | fl
     return default or None
 
 
-def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: RewardConfig
-                ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The Bradley-Terry loss of a micro-batch and its stats as ``train/...`` metrics (plus the token count)."""
-    from rl_core.preference import bradley_terry_loss
-
+def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], *, margin: float = 0.0,
+                center_coef: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """The Bradley-Terry loss of a micro-batch and its stats as ``train/...`` metrics (plus the token count);
+    ``margin`` (unless the batch has its own) and ``center_coef`` are :func:`rl_core.preference.bradley_terry_loss`'s."""
     chosen, rejected = pair_rewards(model, batch)
-    loss, stats = bradley_terry_loss(chosen, rejected, margin=_margin(batch, cfg.margin), center_coef=cfg.center_coef)
+    loss, stats = bradley_terry_loss(chosen, rejected, margin=_margin(batch, margin), center_coef=center_coef)
     out = {f"train/{k}": v for k, v in stats.items() if k != "loss"}  # the engine logs train/loss itself
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
     return loss, out
@@ -149,9 +157,6 @@ def pearson(x: list[float], y: list[float]) -> float:
 def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
                    ) -> tuple[list[list[int]], list[float]]:
     """Encoded ``prompt + response`` sequences and gold scores of ``{prompt, response, score}`` rows."""
-    from rlhf.data import load_rows
-    from rlhf.commands.preferences import encode_prompt_response, fit_to_length
-
     rows = load_rows(source, fields={"prompt": "text_or_messages", "response": "any", "score": "float"},
                      skip_invalid=skip_invalid)
     seqs, gold = [], []
@@ -168,8 +173,6 @@ def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: b
 def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], gold: list[float],
                  batch_size: int) -> float:
     """Pearson correlation of the model's rewards on ``seqs`` with ``gold`` (model mode restored)."""
-    from rlhf.reward_model import score_sequences
-
     was_training = model.training
     model.eval()
     try:
@@ -179,34 +182,24 @@ def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], 
     return pearson(scores, gold)
 
 
-# ----------------------------------------------------------------------------- the stage
-def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
-    """Train a reward model on ``cfg.train_data``; returns the summary (also in summary.json)."""
-    from rlhf.data import DataError
-    from rlhf.engine import start_run
-    from rlhf.models import count_parameters, load_reward_model, load_tokenizer
-    from rlhf.commands.preferences import (
-        PreferenceCollator,
-        build_preference_dataset,
-        load_preference_rows,
-        pair_length,
-    )
-    from rlhf.reward_model import model_max_length
-
-    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
-    run = start_run(cfg, stage="reward", resume=resume)
-    if cfg.gold_eval_data:
-        run.require_full_weights("gold_eval_data (scored on the main process; set it null)")
-
-    # 2. tokenizer (pad != EOS) and model: the LM's transformer with a new scalar head read at the last real token
+# ----------------------------------------------------------------------------- the phases of train_reward
+def load_model(cfg: RewardConfig) -> tuple[Any, torch.nn.Module]:
+    """``(tokenizer, model)``: the tokenizer (pad != EOS) and the LM's transformer with a new scalar head read at
+    the last real token (or a reward model to continue training)."""
     tokenizer = load_tokenizer(cfg.model, padding_side=cfg.padding_side)
     model = load_reward_model(cfg.model, tokenizer)
     positions = model_max_length(model, tokenizer)
     if cfg.max_length > positions:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {positions} positions")
-    run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
+    return tokenizer, model
 
-    # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly
+
+def load_data(cfg: RewardConfig, tokenizer: Any) -> tuple[list[dict[str, Any]], list[dict[str, Any]] | None,
+                                                         PreferenceStats, PreferenceStats | None,
+                                                         list[list[int]], list[float]]:
+    """``(train_set, eval_set, train_stats, eval_stats, gold_seqs, gold)``: validated pairs tokenised as prompt
+    ids + response ids + EOS and truncated explicitly (held-out pairs keep the annotators' ``p_chosen``), and the
+    encoded gold-eval samples with their gold scores (empty without ``gold_eval_data``)."""
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = None, None
@@ -221,6 +214,55 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
                        if cfg.gold_eval_data else ([], []))
     if cfg.gold_eval_data and len(gold) < 3:
         raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold)}")
+    return train_set, eval_set, train_stats, eval_stats, gold_seqs, gold
+
+
+def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: Any, cfg: RewardConfig,
+                   gold_seqs: list[list[int]], gold: list[float]) -> dict[str, float]:
+    """Held-out pair metrics (:func:`eval_metrics`) and, on the main process, ``eval/gold_pearson``."""
+    out = {}
+    if eval_dl is not None:
+        out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
+    if gold and run.is_main:
+        out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs, gold,
+                                                cfg.eval_batch_size)
+    return out
+
+
+def summarize(run: Run, model: torch.nn.Module, initial: dict[str, float], final: dict[str, float],
+              train_stats: PreferenceStats, eval_stats: PreferenceStats | None,
+              pairs_per_second: float | None) -> dict[str, Any]:
+    """The stage's part of summary.json: training and held-out figures, before (``initial_eval_*``) and after."""
+    summary: dict[str, Any] = {
+        "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
+        "train_loss": run.last_train_metrics.get("train/loss"),
+        "train_accuracy": run.last_train_metrics.get("train/accuracy"),
+        "train_pairs_per_second": pairs_per_second,
+        "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
+    }
+    for key in ("loss", "accuracy", "expected_accuracy", "bayes_accuracy", "margin", "mean_reward", "reward_std",
+                "gold_pearson"):
+        if f"eval/{key}" in final:
+            summary[f"eval_{key}"] = final[f"eval/{key}"]
+            if f"eval/{key}" in initial:
+                summary[f"initial_eval_{key}"] = initial[f"eval/{key}"]
+    return summary
+
+
+# ----------------------------------------------------------------------------- the stage
+def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
+    """Train a reward model on ``cfg.train_data``; returns the summary (also in summary.json)."""
+    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
+    run = start_run(cfg, stage="reward", resume=resume)
+    if cfg.gold_eval_data:
+        run.require_full_weights("gold_eval_data (scored on the main process; set it null)")
+
+    # 2. tokenizer and model: the LM's transformer with a new scalar head read at the last real token
+    tokenizer, model = load_model(cfg)
+    run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
+
+    # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly; gold-eval rows
+    train_set, eval_set, train_stats, eval_stats, gold_seqs, gold = load_data(cfg, tokenizer)
     collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
     # group_by_length: megabatches of 8 batches sorted by length, then the batches shuffled (rlhf.engine.EpochSampler)
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(e) for e in train_set],
@@ -231,26 +273,16 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     model, optimizer, train_dl, eval_dl, scheduler = run.setup_training(model, train_dl, eval_dl)
 
     def evaluate() -> dict[str, float]:
-        out = {}
-        if eval_dl is not None:
-            out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
-        if gold and run.is_main:
-            out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs, gold,
-                                                    cfg.eval_batch_size)
-        return out
+        return evaluate_model(run, model, tokenizer, eval_dl, cfg, gold_seqs, gold)
 
-    # 5. the starting model on held-out pairs (step 0: an untrained head ranks at chance)
-    if run.step == 0:
-        initial = evaluate()
-        run.log({**initial, "data/train_pairs": train_stats.pairs, "data/train_invalid": train_stats.rows_invalid,
-                 "data/train_truncated": train_stats.truncated, "data/train_dropped": train_stats.dropped_too_long})
-        run.extra_state["initial_eval"] = initial
-    initial = run.extra_state.get("initial_eval", {})
+    # 5. the starting model on held-out pairs (step 0: an untrained head ranks at chance) and the data counts
+    initial = run.initial_evaluation(evaluate, data_metrics(train_stats, "pairs"))
 
     # 6. train: one forward over [chosen; rejected] per micro-batch, BT loss, clip + guard + step, log, eval, save
     pairs_seen, t_start, t_other = 0, time.perf_counter(), 0.0  # throughput excludes evaluation and saving
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(model, micro_batches, lambda batch: reward_loss(model, batch, cfg))
+        stats = run.accumulate(model, micro_batches,
+                               lambda batch: reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef))
         stats |= run.optimizer_step(model, optimizer, scheduler)
         pairs_seen += sum(len(b["chosen_input_ids"]) for b in micro_batches)
         run.track(stats)
@@ -262,22 +294,8 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
         t_other += time.perf_counter() - t
     t_train = time.perf_counter() - t_start - t_other
 
-    # 7. final checkpoint, held-out evaluation, the plain HF directory (AutoModelForSequenceClassification) and summary
-    run.save_checkpoint()
-    final = evaluate()
-    if final:
-        run.log(final)
-    summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
-        "train_loss": run.last_train_metrics.get("train/loss"),
-        "train_accuracy": run.last_train_metrics.get("train/accuracy"),
-        "train_pairs_per_second": pairs_seen * run.accelerator.num_processes / t_train if t_train > 0 else None,
-        "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
-    }
-    for key in ("loss", "accuracy", "expected_accuracy", "bayes_accuracy", "margin", "mean_reward", "reward_std",
-                "gold_pearson"):
-        if f"eval/{key}" in final:
-            summary[f"eval_{key}"] = final[f"eval/{key}"]
-            if f"eval/{key}" in initial:
-                summary[f"initial_eval_{key}"] = initial[f"eval/{key}"]
-    return run.finish(model, tokenizer, summary)
+    # 7. the stage epilogue (final checkpoint, held-out evaluation), the plain HF directory
+    #    (AutoModelForSequenceClassification) and summary.json
+    final = run.final_evaluation(evaluate)
+    pairs_per_second = pairs_seen * run.accelerator.num_processes / t_train if t_train > 0 else None
+    return run.finish(model, tokenizer, summarize(run, model, initial, final, train_stats, eval_stats, pairs_per_second))

@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rl_core.infra.config import UserError, check, check_positive, option
+from rl_core.infra.runs import atomic_write_text
+from rlhf.data import load_rows, read_records, validate_field
+from rlhf.reward_model import RewardModel
 
 
 @dataclass
@@ -41,8 +44,6 @@ class ScoreConfig:
 
 def _read_input(cfg: ScoreConfig) -> tuple[list[Any], list[Any], str]:
     """Prompts, responses and the response field's name ("response" or "completion") of ``cfg.input``."""
-    from rlhf.data import load_rows, read_records
-
     records = read_records(cfg.input, cfg.input_split)  # type: ignore[arg-type]
     first = next((r.value for r in records if r.value is not None), None) or {}
     field = "response" if "response" in first or "completion" not in first else "completion"
@@ -55,8 +56,6 @@ def _read_input(cfg: ScoreConfig) -> tuple[list[Any], list[Any], str]:
 
 
 def _check_prompt(row: dict[str, Any]) -> tuple[str, str] | None:
-    from rlhf.data import validate_field
-
     p = row["prompt"]
     if isinstance(p, str):  # an empty prompt is allowed: the response is scored on its own
         return None
@@ -66,9 +65,6 @@ def _check_prompt(row: dict[str, Any]) -> tuple[str, str] | None:
 
 def run_score(cfg: ScoreConfig) -> list[float]:
     """Score ``--prompt/--response`` (printed) or the rows of ``--input`` (JSON lines); returns the scores."""
-    from rl_core.infra.runs import atomic_write_text
-    from rlhf.reward_model import RewardModel
-
     # 1. what to score: exactly one of a prompt/response pair and an input file
     single = cfg.prompt is not None or cfg.response is not None
     if single == (cfg.input is not None):

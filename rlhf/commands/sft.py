@@ -22,10 +22,11 @@ from typing import Any, Literal
 import torch
 
 from rl_core.infra.config import UserError, check, check_positive, option
-from rlhf.engine import TOKENS_KEY, TrainConfig
-
-Format = Literal["auto", "prompt_completion", "text", "messages"]
-Truncation = Literal["error", "drop", "truncate"]
+from rl_core.masked import masked_mean, masked_sum
+from rlhf.data import DataStats, Format, LMCollator, Truncation, build_lm_dataset
+from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
+from rlhf.models import build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer
+from rlhf.sequence import sequence_logprobs, shift_mask
 
 
 # ----------------------------------------------------------------------------- configs
@@ -93,9 +94,6 @@ class PretrainConfig(LMDataConfig):
 def lm_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], reduction: Literal["mean", "sum"] = "mean"
             ) -> tuple[torch.Tensor, dict[str, float]]:
     """Mean (or summed) NLL over the batch's target tokens, and the token count for throughput."""
-    from rl_core.masked import masked_mean, masked_sum
-    from rlhf.sequence import sequence_logprobs
-
     logprobs, mask = sequence_logprobs(model, batch["input_ids"], batch["attention_mask"], batch["response_mask"])
     nll = -(masked_sum(logprobs, mask) if reduction == "sum" else masked_mean(logprobs, mask))
     return nll, {TOKENS_KEY: float(batch["attention_mask"].sum())}
@@ -103,16 +101,11 @@ def lm_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], reduction: L
 
 def target_tokens(batch: dict[str, torch.Tensor]) -> float:
     """The number of loss tokens of a batch (the targets of :func:`lm_loss`, after the shift)."""
-    from rlhf.sequence import shift_mask
-
     return float(shift_mask(batch["response_mask"] * batch["attention_mask"]).sum())
 
 
 def lm_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Per-example summed NLL of the target tokens and their number (``[B]`` each)."""
-    from rl_core.masked import masked_sum
-    from rlhf.sequence import sequence_logprobs
-
     logprobs, mask = sequence_logprobs(model, batch["input_ids"], batch["attention_mask"], batch["response_mask"])
     return {"nll": -masked_sum(logprobs, mask, dim=-1), "tokens": mask.sum(-1)}
 
@@ -134,15 +127,9 @@ def train_pretrain(cfg: PretrainConfig, resume: bool = False) -> dict[str, Any]:
     return _train_causal_lm(cfg, resume=resume, stage="pretrain")
 
 
-def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: str) -> dict[str, Any]:
-    from rlhf.data import LMCollator, build_lm_dataset
-    from rlhf.engine import start_run
-    from rlhf.models import build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer
-
-    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
-    run = start_run(cfg, stage=stage, resume=resume)
-
-    # 2. tokenizer (pad != EOS, right padding for training) and model: loaded for SFT, built for pretraining
+def load_model(cfg: SFTConfig | PretrainConfig) -> tuple[Any, torch.nn.Module]:
+    """``(tokenizer, model)``: the tokenizer (pad != EOS, right padding for training) and the model, loaded for
+    SFT or built for pretraining; its positions must hold ``max_length`` tokens."""
     if isinstance(cfg, PretrainConfig):
         tokenizer = load_tokenizer(cfg.tokenizer, padding_side="right")
         model = build_tiny_lm(tokenizer, cfg.arch, hidden_size=cfg.hidden_size, num_layers=cfg.num_layers,
@@ -154,17 +141,34 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     max_pos = getattr(model.config, "max_position_embeddings", None) or getattr(model.config, "n_positions", None)
     if max_pos is not None and cfg.max_length > max_pos:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
-    run.print(f"{stage}: {count_parameters(model):,} parameters")
+    return tokenizer, model
 
-    # 3. data: validate, tokenise (masks: completion / assistant / all tokens), truncate explicitly
+
+def load_data(cfg: SFTConfig | PretrainConfig, tokenizer: Any
+              ) -> tuple[list[dict[str, Any]], list[dict[str, Any]] | None, DataStats, DataStats | None]:
+    """``(train_set, eval_set, train_stats, eval_stats)``: validated, tokenised examples (masks: completion /
+    assistant / all tokens), truncated explicitly; the eval set sorted by length (its totals do not depend on
+    the order, its padding does)."""
     data_kw = dict(format=cfg.format, max_length=cfg.max_length, truncation=cfg.truncation,
                    completion_only_loss=cfg.completion_only_loss, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_lm_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = (build_lm_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
                             if cfg.eval_data else (None, None))
     if eval_set is not None:
-        # evaluation sums over every example, so its order is free: by length, for little padding
         eval_set = sorted(eval_set[: cfg.max_eval_examples or None], key=lambda x: len(x["input_ids"]))
+    return train_set, eval_set, train_stats, eval_stats
+
+
+def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: str) -> dict[str, Any]:
+    # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
+    run = start_run(cfg, stage=stage, resume=resume)
+
+    # 2. tokenizer and model: loaded for SFT, built for pretraining
+    tokenizer, model = load_model(cfg)
+    run.print(f"{stage}: {count_parameters(model):,} parameters")
+
+    # 3. data: validate, tokenise (masks: completion / assistant / all tokens), truncate explicitly
+    train_set, eval_set, train_stats, eval_stats = load_data(cfg, tokenizer)
     collate = LMCollator(tokenizer.pad_token_id, padding_side="right")
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[len(x["input_ids"]) for x in train_set])
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
@@ -175,13 +179,8 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     def evaluate() -> dict[str, float]:
         return eval_metrics(run.evaluate(model, eval_dl, lm_eval_sums)) if eval_dl is not None else {}
 
-    # 5. the starting model on held-out data (step 0: the base model's loss, for comparison)
-    if run.step == 0:
-        initial = evaluate()
-        run.log({**initial, "data/train_examples": train_stats.examples, "data/train_invalid": train_stats.rows_invalid,
-                 "data/train_truncated": train_stats.truncated, "data/train_dropped": train_stats.dropped_too_long})
-        run.extra_state["initial_eval"] = initial
-    initial = run.extra_state.get("initial_eval", {})
+    # 5. the starting model on held-out data (step 0: the base model's loss, for comparison) and the data counts
+    initial = run.initial_evaluation(evaluate, data_metrics(train_stats, "examples"))
 
     # 6. train: accumulate micro-batches, clip + guard + step, log, evaluate and checkpoint periodically
     for micro_batches in run.train_steps(train_dl):
@@ -196,11 +195,8 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
         if run.due(cfg.save_every):
             run.save_checkpoint()
 
-    # 7. final checkpoint, held-out evaluation, the plain HF model directory and summary.json
-    run.save_checkpoint()
-    final = evaluate()
-    if final:
-        run.log(final)
+    # 7. the stage epilogue (final checkpoint, held-out evaluation), the plain HF model directory and summary.json
+    final = run.final_evaluation(evaluate)
     summary: dict[str, Any] = {
         "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
         "train_loss": run.last_train_metrics.get("train/loss"),

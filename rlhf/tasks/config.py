@@ -34,7 +34,7 @@ def write_task_files(cfg: TaskConfig, resume: bool = False) -> dict[str, str]:
     import sys
 
     if cfg.name == "sentiment":
-        from rlhf.tasks.sentiment import write_task
+        from rlhf.tasks.sentiment import write_task  # a task's module loads only when that task is written
     else:  # unreachable through the typed config; kept for direct callers
         raise ValueError(f"unknown task {cfg.name!r}")
     paths: dict[str, Any] = write_task(cfg.output_dir, seed=cfg.seed, n_corpus=cfg.n_corpus, n_sft_train=cfg.n_sft_train,

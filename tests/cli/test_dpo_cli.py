@@ -54,7 +54,7 @@ def test_dpo_cli_run_refuse_resume(tiny, tmp_path, capsys):
 
 @pytest.mark.parametrize("extra,message", [
     (["--loss_type", "robust"], "loss_type"),
-    (["--label_smoothing", "0.1"], "label_smoothing applies to loss_type cdpo only"),
+    (["--label_smoothing", "0.1"], "label_smoothing applies to loss_type 'cdpo' only"),
     (["--beta", "0"], "beta must be > 0"),
     (["--bta", "0.1"], "did you mean '--beta'"),
     (["--train_data", "/nonexistent/prefs.jsonl"], "prefs.jsonl"),

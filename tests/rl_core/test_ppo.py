@@ -187,7 +187,7 @@ def test_other_loss_kinds(loss_kind):
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
     n_epochs, mb = (1, N) if loss_kind == "pg" else (3, 8)
     stats = ppo_update(policy.evaluate, batch, opt, policy.parameters(), n_epochs=n_epochs,
-                       minibatch_size=mb, loss_kind=loss_kind, kl_coef=0.5)
+                       minibatch_size=mb, loss_kind=loss_kind, old_kl_coef=0.5)
     assert surrogate(policy, batch) < before
     assert "clipfrac" not in stats and {"approx_kl", "ratio", "policy_loss"} <= set(stats)
     if loss_kind == "pg":  # one minibatch, evaluated before its step: on-policy

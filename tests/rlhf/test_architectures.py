@@ -121,13 +121,8 @@ def _loads_with_plain_transformers(path: Path, kind: str) -> None:
         assert model.config.num_labels == 1
 
 
-# generate and evaluate do not yet read conversational prompts (`field 'prompt' must be a string`), which ppo does
-CHAT_PROMPTS_REFUSED = pytest.mark.xfail(strict=True, reason="generate/evaluate refuse conversational prompts")
-
-
-@pytest.mark.parametrize("arch, cmd", [
-    pytest.param(a, c, marks=CHAT_PROMPTS_REFUSED if c in ("generate", "evaluate") and CHAINS[a].conversational
-                 else (), id=f"{a}-{c}") for a in ARCHS for c in COMMANDS])
+# generate and evaluate read conversational prompts as ppo does (the one prompt loader, rlhf.sampling.load_prompts)
+@pytest.mark.parametrize("arch, cmd", [pytest.param(a, c, id=f"{a}-{c}") for a in ARCHS for c in COMMANDS])
 def test_command_runs_on_architecture(world, arch, cmd):
     assert world.run(arch, cmd) == 0
     out = world.out(arch, cmd)
@@ -172,7 +167,7 @@ def test_one_end_of_turn_per_conversational_example(toks, tmp_path, variant):
     """Every conversational example -- SFT as messages or as prompt/completion, both sides of a preference
     pair, explicit or implicit prompt -- is one user turn and one assistant turn, each closed by ONE end of
     turn, and ends at the assistant's end of turn (where the sampler stops), with no EOS appended after it."""
-    from rlhf.commands.preferences import build_preference_dataset
+    from rlhf.pairs import build_preference_dataset
     from rlhf.data import build_lm_dataset
     from rlhf.models import load_tokenizer
 

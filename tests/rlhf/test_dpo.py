@@ -15,7 +15,7 @@ import torch
 
 from rl_core.infra.runs import read_metrics
 from rlhf.commands.dpo import DPOCollator, DPOConfig, dpo_batch_loss, pair_logps, train_dpo
-from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
+from rlhf.pairs import PreferenceCollator, build_preference_dataset
 
 TRL_METRICS = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
                "logps/rejected")
@@ -137,7 +137,8 @@ def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n)
     cfg = DPOConfig(output_dir=str(tmp_path / "ours"), beta=beta, loss_type=ours, label_smoothing=eps)
     batch = DPOCollator(PreferenceCollator(tok.pad_token_id, padding_side="right"))(examples)
     policy.train()
-    loss, stats, _ = dpo_batch_loss(policy, batch, cfg, reference)
+    loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
+                                    label_smoothing=cfg.label_smoothing, reference=reference)
     loss.backward()
 
     assert loss.item() == pytest.approx(trl_loss.item(), abs=1e-5)
@@ -251,8 +252,9 @@ def test_smoke_run_checkpoints_models_and_reload(tiny, tmp_path):
     start_model, _ = _load(tiny["model"])
     train_examples, _ = build_preference_dataset(tiny["train"], tok, max_length=64)
     with torch.no_grad():
+        cfg = _cfg(tiny, out)
         loss, stats, _ = dpo_batch_loss(again.eval(), PreferenceCollator(tok.pad_token_id)(train_examples),
-                                        _cfg(tiny, out), start_model.eval())
+                                        beta=cfg.beta, loss_type=cfg.loss_type, reference=start_model.eval())
     assert loss.item() < math.log(2) and stats["rewards/margins"] > 0
 
 

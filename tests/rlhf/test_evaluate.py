@@ -9,16 +9,8 @@ import math
 import pytest
 import torch
 
-from rlhf.commands.evaluate import (
-    EvaluateConfig,
-    distinct_n,
-    mean_stderr,
-    metrics_table,
-    run_evaluate,
-    sample_responses,
-    sequence_kl,
-    win_rate,
-)
+from rlhf.commands.evaluate import EvaluateConfig, distinct_n, mean_stderr, metrics_table, run_evaluate, win_rate
+from rlhf.sampling import sample_responses, sequence_kl
 
 
 # ----------------------------------------------------------------------------- small metrics

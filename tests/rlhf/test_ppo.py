@@ -96,20 +96,19 @@ class Spy:
 @pytest.fixture(scope="module")
 def runs(world, tmp_path_factory):
     """One 2-step run of every algorithm (plus ppo with a value head), with the core functions spied on."""
-    import rl_core.advantages
-    import rl_core.kl
-    import rl_core.ppo
-    import rlhf.rollout
+    import rlhf.commands.ppo as ppo_module
+    import rlhf.sampling
     from rlhf.commands.ppo import PPOConfig, train_ppo
 
     out: dict[str, dict[str, Any]] = {}
     root = tmp_path_factory.mktemp("ppo_runs")
     for name, algo, over in [(a, a, {}) for a in ALGOS] + [("ppo_value_head", "ppo", {"critic": "value_head"})]:
         mp = pytest.MonkeyPatch()
+        # the core functions as the stage module imported them (from rl_core), and the one sampler
         spies = {n: Spy(mp, mod, n) for mod, n in [
-            (rl_core.advantages, "gae"), (rl_core.ppo, "ppo_update"), (rl_core.kl, "kl_shaped_rewards"),
-            (rl_core.advantages, "leave_one_out_advantages"), (rl_core.advantages, "group_advantages"),
-            (rl_core.advantages, "reward_to_go"), (rlhf.rollout, "sample")]}
+            (ppo_module, "gae"), (ppo_module, "ppo_update"), (ppo_module, "kl_shaped_rewards"),
+            (ppo_module, "leave_one_out_advantages"), (ppo_module, "group_advantages"),
+            (ppo_module, "reward_to_go"), (rlhf.sampling, "sample")]}
         try:
             cfg = PPOConfig(**tiny_ppo_kwargs(world, algo, root / name, **over))
             summary = train_ppo(cfg)

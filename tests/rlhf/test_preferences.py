@@ -9,15 +9,12 @@ import pytest
 import torch
 
 from rlhf.data import DataError
-from rlhf.commands.preferences import (
+from rlhf.commands.preferences import PreferencesConfig, annotator_probability, label_pairs, make_preferences
+from rlhf.pairs import (
     PreferenceCollator,
-    PreferencesConfig,
-    annotator_probability,
     build_preference_dataset,
     concat_pairs,
-    label_pairs,
     load_preference_rows,
-    make_preferences,
     split_implicit_prompt,
     tokenize_pair,
 )
@@ -295,7 +292,7 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
 
 
 def test_length_grouped_sampler_is_a_seeded_permutation_with_less_padding():
-    from rlhf.commands.preferences import length_grouped_sampler
+    from rlhf.pairs import length_grouped_sampler
 
     rng = random.Random(0)
     lengths = [rng.randint(3, 45) for _ in range(1000)]

@@ -92,7 +92,7 @@ def test_smoke_run_trains_saves_and_reloads_identically(setup):
 
     plain = AutoModelForSequenceClassification.from_pretrained(str(out)).eval()
     init.load_state_dict(final, strict=False)
-    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
+    from rlhf.pairs import PreferenceCollator, build_preference_dataset
 
     examples, _ = build_preference_dataset(root / "test.jsonl", tok)
     batch = PreferenceCollator(tok.pad_token_id)(examples[:8])
@@ -104,7 +104,7 @@ def test_smoke_run_trains_saves_and_reloads_identically(setup):
 
 def test_one_forward_per_micro_batch_and_margin_column(setup):
     root, tok = setup
-    from rlhf.commands.preferences import PreferenceCollator, build_preference_dataset
+    from rlhf.pairs import PreferenceCollator, build_preference_dataset
 
     model = load_reward_model(str(root / "lm"), tok)
     calls = []
@@ -112,13 +112,13 @@ def test_one_forward_per_micro_batch_and_margin_column(setup):
     examples, _ = build_preference_dataset(root / "train.jsonl", tok)
     batch = PreferenceCollator(tok.pad_token_id)(examples[:4])
     cfg = _cfg(root, "unused")
-    loss, stats = reward_loss(model, batch, cfg)
+    loss, stats = reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef)
     assert len(calls) == 1 and "train/loss" not in stats and stats["train/num_tokens"] > 0
     with torch.no_grad():
         c, r = pair_rewards(model, batch)
     expect = -torch.nn.functional.logsigmoid(c - r - 0.7).mean()
     batch["margin"] = torch.full((4,), 0.7)
-    loss_m, _ = reward_loss(model, batch, cfg)
+    loss_m, _ = reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef)
     assert float(loss_m.detach()) == pytest.approx(float(expect), rel=1e-5)
 
 
