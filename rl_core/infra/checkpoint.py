@@ -42,7 +42,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rl_core.infra.config import UserError
-from rl_core.infra.runs import MANIFEST_FILE, manifest_problem, write_manifest
+from rl_core.infra.runs import MANIFEST_FILE, free_space, manifest_problem, os_error_text, write_manifest
 
 __all__ = ["CHECKPOINT_DIR", "MANIFEST_FILE", "step_dir", "tmp_dir", "checkpoint_step", "begin_checkpoint",
            "seal_checkpoint", "prune_checkpoints", "write_checkpoint", "list_checkpoints", "latest_checkpoint",
@@ -141,27 +141,40 @@ def prune_checkpoints(root: str | Path, keep: int, marker: str = MANIFEST_FILE) 
 
 
 def io_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions a failed write raises (safetensors reports a full disk as SafetensorError, not OSError)."""
+    """Exceptions a failed write raises: OSError; safetensors' SafetensorError (its report of a full disk);
+    and RuntimeError, which is how ``torch.save`` (accelerate's ``optimizer.bin``, control's ``state.pt``)
+    reports one (``[enforce fail at inline_container.cc] unexpected pos ...``, ``basic_ios::clear: iostream
+    error``). Caught only around writes, where any of them means the file was not written."""
     try:
         from safetensors import SafetensorError  # optional: the control loop runs without it
 
-        return (OSError, SafetensorError)
+        return (OSError, SafetensorError, RuntimeError)
     except ImportError:  # pragma: no cover
-        return (OSError,)
+        return (OSError, RuntimeError)
 
 
-def io_reason(e: BaseException) -> str:
-    """A short reason for a failed write: the OS's words (``No space left on device``) or the first line."""
+_TORCH_WRITE_FAILURES = ("inline_container", "unexpected pos", "iostream error", "PytorchStreamWriter")
+
+
+def io_reason(e: BaseException, path: str | Path | None = None) -> str:
+    """A short reason for a failed write: the OS's words (``No space left on device``) or the first line, and
+    the free space left where ``path`` is (or the error's file) when the disk may be full."""
     if isinstance(e, OSError) and e.strerror:
-        return e.strerror
-    return str(e).splitlines()[0] if str(e) else type(e).__name__
+        return os_error_text(e if e.filename or path is None else OSError(e.errno, e.strerror, str(path)))
+    first = str(e).splitlines()[0] if str(e) else type(e).__name__
+    if isinstance(e, RuntimeError) and any(s in first for s in _TORCH_WRITE_FAILURES):
+        first = "torch could not write a file (is the disk full?)"
+    if path is not None and ("space" in first or "full" in first):
+        free = free_space(path)
+        first += f"; {free} free there" if free else ""
+    return first
 
 
 def write_failure(what: str, final: Path, root: str | Path, e: BaseException, marker: str = MANIFEST_FILE
                   ) -> UserError:
     """The one-line error of a checkpoint that could not be written, naming the last intact one."""
     last = latest_checkpoint(root, marker)
-    return UserError(f"{what}: could not write checkpoint {final} ({io_reason(e)}); "
+    return UserError(f"{what}: could not write checkpoint {final} ({io_reason(e, root)}); "
                      + (f"the last checkpoint {last} is intact" if last else "no earlier checkpoint exists"))
 
 

@@ -405,3 +405,31 @@ def test_disk_full_appending_a_metrics_row(sft_argv, tmp_path, monkeypatch, caps
     monkeypatch.setattr(rl_core.infra.runs.MetricsLogger, "log", full)
     one_line_error(main([*sft_argv, "--output_dir", str(tmp_path / "run")]), capsys, "could not write",
                    "metrics.jsonl", "No space left on device")
+
+
+@pytest.mark.parametrize("error", [
+    RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 576 vs 534"),  # what a full disk gives
+    RuntimeError("basic_ios::clear: iostream error"),
+])
+def test_disk_full_while_optimizer_bin_is_written(error, sft_argv, references, tmp_path, monkeypatch, capsys):
+    """torch.save reports a full disk as a RuntimeError, not an OSError: still one line, the temporary
+    checkpoint removed, and --resume ends where an uninterrupted run ends."""
+    import torch
+
+    run = tmp_path / "run"
+    argv = [*sft_argv, "--output_dir", str(run)]
+    real_save = torch.save
+
+    def full_at_step_4(obj, f, *a, **k):
+        if ".tmp-step-0000004" in str(f) and str(f).endswith("optimizer.bin"):
+            Path(f).write_bytes(b"PK\0\0")  # part of the zip, then the disk is full
+            raise error
+        return real_save(obj, f, *a, **k)
+
+    monkeypatch.setattr(torch, "save", full_at_step_4)
+    one_line_error(main(argv), capsys, "could not write checkpoint", "step-0000004",
+                   "torch could not write a file (is the disk full?)", "free there", "step-0000003 is intact")
+    monkeypatch.undo()
+    assert not list((run / "checkpoints").glob(".tmp-*"))
+    assert main([*argv, "--resume"]) == 0
+    assert_same_run(compare_runs(references("sft").run, run, ["."], ["."]))
