@@ -1,7 +1,7 @@
 """Offline RL on CartPole-v1: behaviour cloning vs IQL vs CQL trained on the same medium/random mixture,
 over several seeds, each evaluated online.
 
-    .venv/bin/python benchmarks/offline_rl.py [--out runs/offline_bench] [--seeds 0 1 2] [--steps 10000]
+    .venv/bin/python benchmarks/offline_rl.py [--out runs/offline_bench] [--seeds 0 1 2] [--steps 6000]
 
 Protocol:
 
@@ -80,7 +80,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/offline_bench")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--steps", type=int, default=10_000, help="gradient steps per offline run")
+    p.add_argument("--steps", type=int, default=6_000, help="gradient steps per offline run")
     p.add_argument("--config", default="configs/offline/cartpole_iql.yaml", help="offline config (algo swapped)")
     p.add_argument("--ppo_config", default="configs/control/cartpole_ppo.yaml")
     p.add_argument("--expert_steps", type=int, default=100_000)

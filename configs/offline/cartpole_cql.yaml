@@ -5,7 +5,7 @@ algo: cql
 env_id: CartPole-v1
 datasets_dir: runs/offline/datasets
 dataset: cartpole/medium-random-v0
-steps: 10000
+steps: 6000
 batch_size: 256
 lr: 0.0003
 hidden_sizes: [64, 64]

@@ -135,3 +135,15 @@ def test_losses_do_not_modify_inputs():
     bc_loss(lp)
     for x, c in zip((q, v, adv, lp, qa, acts), copies):
         torch.testing.assert_close(x, c)
+
+
+def test_offline_math_imports_torch_only():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = "import rl_core.offline, sys; print(' '.join(sorted(sys.modules)))"
+    mods = set(subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2],
+                              capture_output=True, text=True, check=True).stdout.split())
+    for heavy in ("gymnasium", "transformers", "rlhf", "minari", "rl_core.control"):
+        assert heavy not in mods, heavy
