@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 from cli.config import add_config_arguments, resolve_config
 from rl_core.infra.config import UserError
-from rl_core.infra.runs import StopRequested, config_yaml, end_runs, os_error_line, prepare_output_dir
+from rl_core.infra.runs import StopRequested, config_yaml, end_runs, file_error_line, os_error_line, prepare_output_dir
 
 
 @dataclass(frozen=True)
@@ -275,6 +275,14 @@ def main(argv: list[str] | None = None) -> int:
             raise
         _close_progress_bars()
         print(error_line(os_error_line(e) + end_runs(False)), file=sys.stderr)
+        return 2
+    except Exception as e:
+        # a damaged safetensors file, or a full disk under safetensors or torch.save, that no caller named
+        line = file_error_line(e)
+        if debug or line is None:
+            raise
+        _close_progress_bars()
+        print(error_line(line + end_runs(False)), file=sys.stderr)
         return 2
     finally:
         # an --overwrite's old run is deleted if this run went well, put back if it failed before it started;

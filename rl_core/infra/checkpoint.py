@@ -42,7 +42,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rl_core.infra.config import UserError
-from rl_core.infra.runs import MANIFEST_FILE, free_space, manifest_problem, os_error_text, write_manifest
+from rl_core.infra.runs import (
+    MANIFEST_FILE,
+    TORCH_WRITE_FAILURES,
+    free_space,
+    manifest_problem,
+    os_error_text,
+    write_manifest,
+)
 
 __all__ = ["CHECKPOINT_DIR", "MANIFEST_FILE", "step_dir", "tmp_dir", "checkpoint_step", "begin_checkpoint",
            "seal_checkpoint", "prune_checkpoints", "write_checkpoint", "list_checkpoints", "latest_checkpoint",
@@ -153,16 +160,13 @@ def io_errors() -> tuple[type[BaseException], ...]:
         return (OSError, RuntimeError)
 
 
-_TORCH_WRITE_FAILURES = ("inline_container", "unexpected pos", "iostream error", "PytorchStreamWriter")
-
-
 def io_reason(e: BaseException, path: str | Path | None = None) -> str:
     """A short reason for a failed write: the OS's words (``No space left on device``) or the first line, and
     the free space left where ``path`` is (or the error's file) when the disk may be full."""
     if isinstance(e, OSError) and e.strerror:
         return os_error_text(e if e.filename or path is None else OSError(e.errno, e.strerror, str(path)))
     first = str(e).splitlines()[0] if str(e) else type(e).__name__
-    if isinstance(e, RuntimeError) and any(s in first for s in _TORCH_WRITE_FAILURES):
+    if isinstance(e, RuntimeError) and any(s in first for s in TORCH_WRITE_FAILURES):
         first = "torch could not write a file (is the disk full?)"
     if path is not None and ("space" in first or "full" in first):
         free = free_space(path)

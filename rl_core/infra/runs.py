@@ -436,6 +436,24 @@ def os_error_line(e: OSError) -> str:
     return f"{where}: {os_error_text(e)}" if where else os_error_text(e)
 
 
+# what torch.save's RuntimeError says when the file could not be written (a full disk)
+TORCH_WRITE_FAILURES = ("inline_container", "unexpected pos", "iostream error", "PytorchStreamWriter")
+
+
+def file_error_line(e: BaseException) -> str | None:
+    """One line for a file error that is not an OSError, or None for any other exception: safetensors'
+    SafetensorError (a damaged file read, or a full disk while writing one) and torch.save's RuntimeError on a
+    failed write. The places that read or write name the file themselves; this is the CLI's last resort."""
+    first = str(e).splitlines()[0] if str(e) else type(e).__name__
+    if type(e).__name__ == "SafetensorError":
+        if "serializ" in first and "deserializ" not in first:
+            return f"could not write a safetensors file ({first})"
+        return f"a safetensors file is damaged or is not one ({first})"
+    if isinstance(e, RuntimeError) and any(s in first for s in TORCH_WRITE_FAILURES):
+        return "torch could not write a file (is the disk full?)"
+    return None
+
+
 def free_space(path: str | Path | None) -> str | None:
     """Free space on the file system holding ``path`` (its nearest existing parent), e.g. '12.3 MiB'."""
     p = Path(path or ".").absolute()

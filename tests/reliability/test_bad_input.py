@@ -433,3 +433,30 @@ def test_disk_full_while_optimizer_bin_is_written(error, sft_argv, references, t
     assert not list((run / "checkpoints").glob(".tmp-*"))
     assert main([*argv, "--resume"]) == 0
     assert_same_run(compare_runs(references("sft").run, run, ["."], ["."]))
+
+
+# ----------------------------------------------------------------------------- damaged models
+def _damaged_copy(model_dir: Path, dst: Path, how: str) -> Path:
+    shutil.copytree(model_dir, dst, ignore=shutil.ignore_patterns("checkpoints", "tensorboard"))
+    weights = dst / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    if how == "truncated":
+        weights.write_bytes(bytes(data[: len(data) // 2]))
+    elif how == "corrupted header":
+        data[20] ^= 0xFF
+        weights.write_bytes(bytes(data))
+    return dst
+
+
+@pytest.mark.parametrize("how", ["truncated", "corrupted header"])
+def test_damaged_model_weights(how, sft_argv, tiny_model_dir, tmp_path, capsys):
+    model = _damaged_copy(tiny_model_dir, tmp_path / "model", how)
+    argv = [*_with(sft_argv, "--model", str(model)), "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, "safetensors file", "damaged")
+
+
+@pytest.mark.parametrize("how", ["truncated", "corrupted header"])
+def test_damaged_reward_model(how, stage_argv, ppo_world, tmp_path, capsys):
+    rm = _damaged_copy(ppo_world["rm"], tmp_path / "rm", how)
+    argv = [*_with(stage_argv["ppo"], "--reward_model", str(rm)), "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, "safetensors file", "damaged")
