@@ -1,4 +1,4 @@
-# DQN on CartPole-v1 (Mnih et al. 2015): Huber loss, hard target copies every 10 gradient steps, epsilon
+# DQN on CartPole-v1 (Mnih et al. 2015): Huber loss, a hard target copy before each burst of updates, epsilon
 # from 1 to 0.04 over the first 16% of the run; bursts of 128 gradient steps every 256 env steps (rl-zoo's
 # tuned schedule), on a smaller network than rl-zoo's 256 x 256.
 # Target: deterministic eval mean >= 475 within 100k env steps.
@@ -17,7 +17,7 @@ learning_starts: 1000
 train_freq: 256
 gradient_steps: 128
 tau: 1.0
-target_update_interval: 10
+target_update_interval: 128
 exploration_initial_eps: 1.0
 exploration_final_eps: 0.04
 exploration_fraction: 0.08

@@ -221,7 +221,7 @@ def train_offpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
                     if update_actor:
                         polyak_update(nets["critic_target"].parameters(), nets["critic"].parameters(), cfg.tau)
                         polyak_update(nets["actor_target"].parameters(), nets["actor"].parameters(), cfg.tau)
-                if math.isfinite(stats.get("value_loss", 0.0)) and math.isfinite(stats.get("grad_norm", 0.0)):
+                if all(math.isfinite(stats[k]) for k in ("value_loss", "policy_loss", "grad_norm") if k in stats):
                     guard.ok()
                     for k, v in stats.items():
                         state["sums"][k] = state["sums"].get(k, 0.0) + v
@@ -269,15 +269,19 @@ def log_row(state: dict[str, Any], guard: NonFiniteGuard, cfg: ControlConfig, bu
 
 
 # ------------------------------------------------------------------------------ the updates
-def _step(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: tuple[torch.Tensor, ...] | None,
-          max_grad_norm: float | None) -> float:
-    """Set the gradients (``grads`` for ``params``, or those left by ``backward``), clip, step; the
-    grad norm (nan/inf: the step is skipped, so a non-finite loss never reaches the weights)."""
-    if grads is not None:
-        for p, g in zip(params, grads):
-            p.grad = g
-    norm = float(torch.nn.utils.clip_grad_norm_(params, max_grad_norm if max_grad_norm is not None else math.inf))
-    if math.isfinite(norm):
+def _step(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: tuple[torch.Tensor, ...],
+          max_grad_norm: float | None, loss: float) -> float | None:
+    """Set ``grads`` on ``params``, clip to ``max_grad_norm`` (None: no clipping, and no norm is computed:
+    it is a measurable share of a small network's step), step. Returns the pre-clip grad norm (None without
+    clipping). A non-finite loss or norm skips the step, so it never reaches the weights."""
+    for p, g in zip(params, grads):
+        p.grad = g
+    norm = None
+    finite = math.isfinite(loss)
+    if max_grad_norm is not None:
+        norm = float(torch.nn.utils.clip_grad_norm_(params, max_grad_norm))
+        finite = finite and math.isfinite(norm)
+    if finite:
         optimizer.step()
     for p in params:
         p.grad = None
@@ -295,7 +299,9 @@ def dqn_update(nets: dict[str, torch.nn.Module], optimizer: torch.optim.Optimize
     q_taken = q(batch["obs"]).gather(-1, batch["actions"].unsqueeze(-1)).squeeze(-1)
     loss, stats = q_regression_loss(q_taken, targets, "huber")
     params = list(q.parameters())
-    stats["grad_norm"] = _step(optimizer, params, torch.autograd.grad(loss, params), cfg.max_grad_norm)
+    norm = _step(optimizer, params, torch.autograd.grad(loss, params), cfg.max_grad_norm, stats["value_loss"])
+    if norm is not None:
+        stats["grad_norm"] = norm
     return stats
 
 
@@ -319,14 +325,17 @@ def deterministic_update(nets: dict[str, torch.nn.Module], optimizers: dict[str,
     q = critic(torch.cat([obs, batch["actions"]], -1)).squeeze(-1)
     loss, stats = q_regression_loss(q, targets, "mse")
     critic_params = list(critic.parameters())
-    stats["grad_norm"] = _step(optimizers["critic"], critic_params, torch.autograd.grad(loss, critic_params),
-                               cfg.max_grad_norm)
+    norm = _step(optimizers["critic"], critic_params, torch.autograd.grad(loss, critic_params),
+                 cfg.max_grad_norm, stats["value_loss"])
+    if norm is not None:
+        stats["grad_norm"] = norm
     if update_actor:
         q_pi = critic(torch.cat([obs, actor(obs)], -1))[0].squeeze(-1)  # Q1 only (Fujimoto et al. 2018)
         actor_loss, actor_stats = deterministic_actor_loss(q_pi)
         actor_params = list(actor.parameters())
         # gradients of the actor only: the critic is not stepped by the actor's loss
-        _step(optimizers["actor"], actor_params, torch.autograd.grad(actor_loss, actor_params), cfg.max_grad_norm)
+        _step(optimizers["actor"], actor_params, torch.autograd.grad(actor_loss, actor_params), cfg.max_grad_norm,
+              actor_stats["policy_loss"])
         stats.update(actor_stats)
     return stats
 
@@ -342,7 +351,8 @@ def sac_update(nets: dict[str, torch.nn.Module], optimizers: dict[str, torch.opt
     stats: dict[str, float] = {}
     if log_alpha.requires_grad:
         alpha_loss, alpha_stats = entropy_temperature_loss(log_alpha, logprobs_pi, target_entropy)
-        _step(optimizers["alpha"], [log_alpha], torch.autograd.grad(alpha_loss, [log_alpha]), None)
+        _step(optimizers["alpha"], [log_alpha], torch.autograd.grad(alpha_loss, [log_alpha]), None,
+              alpha_stats["alpha_loss"])
         stats.update(alpha_stats)
     alpha = log_alpha.detach().exp()
     with torch.no_grad():
@@ -354,12 +364,15 @@ def sac_update(nets: dict[str, torch.nn.Module], optimizers: dict[str, torch.opt
     loss, critic_stats = q_regression_loss(q, targets, "mse")
     critic_params = list(critic.parameters())
     stats.update(critic_stats)
-    stats["grad_norm"] = _step(optimizers["critic"], critic_params, torch.autograd.grad(loss, critic_params),
-                               cfg.max_grad_norm)
+    norm = _step(optimizers["critic"], critic_params, torch.autograd.grad(loss, critic_params),
+                 cfg.max_grad_norm, stats["value_loss"])
+    if norm is not None:
+        stats["grad_norm"] = norm
     q_pi = critic(torch.cat([obs, actions_pi], -1)).squeeze(-1)
     actor_loss, actor_stats = soft_actor_loss(q_pi[0], q_pi[1], logprobs_pi, alpha)
     actor_params = list(actor.parameters())
-    _step(optimizers["actor"], actor_params, torch.autograd.grad(actor_loss, actor_params), cfg.max_grad_norm)
+    _step(optimizers["actor"], actor_params, torch.autograd.grad(actor_loss, actor_params), cfg.max_grad_norm,
+          actor_stats["policy_loss"])
     stats.update(actor_stats)
     if "alpha" not in stats:
         stats["alpha"] = float(alpha)
