@@ -20,7 +20,9 @@ added as further ``load_*`` functions that reuse :func:`resolve_model_source` an
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -104,6 +106,24 @@ def ensure_pad_token(tokenizer: Any) -> bool:
     return len(tokenizer) != before
 
 
+@contextlib.contextmanager
+def quiet_loading(local_only: bool) -> Iterator[None]:
+    """Silence transformers' per-model "Loading weights" progress bar while a LOCAL directory loads.
+
+    A pipeline or an evaluation loads a dozen small local models, and a bar for each buries the command's own
+    progress display. A hub download keeps its bars (they report a real wait)."""
+    from transformers.utils import logging as hf_logging
+
+    was_enabled = hf_logging.is_progress_bar_enabled()
+    if local_only and was_enabled:
+        hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if local_only and was_enabled:
+            hf_logging.enable_progress_bar()
+
+
 # ----------------------------------------------------------------------------- causal LMs
 def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None) -> Any:
     """AutoModelForCausalLM from a local directory or hub id, matched to ``tokenizer``.
@@ -116,8 +136,9 @@ def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None
 
     source, local_only = resolve_model_source(name)
     try:
-        model = AutoModelForCausalLM.from_pretrained(source, local_files_only=local_only,
-                                                     dtype=dtype or torch.float32)
+        with quiet_loading(local_only):
+            model = AutoModelForCausalLM.from_pretrained(source, local_files_only=local_only,
+                                                         dtype=dtype or torch.float32)
     except (OSError, ValueError) as e:
         raise UserError(f"model {name}: could not be loaded as a causal LM ({str(e).splitlines()[0]})") from None
     if tokenizer is not None:
@@ -239,8 +260,9 @@ def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = N
     quiet = HeadSwapReport()
     log.addFilter(quiet)
     try:
-        model = AutoModelForSequenceClassification.from_pretrained(source, num_labels=1, local_files_only=local_only,
-                                                                   dtype=dtype or torch.float32)
+        with quiet_loading(local_only):
+            model = AutoModelForSequenceClassification.from_pretrained(
+                source, num_labels=1, local_files_only=local_only, dtype=dtype or torch.float32)
     except (OSError, ValueError, KeyError, RuntimeError) as e:
         raise UserError(f"model {name}: could not be loaded as a reward model ({str(e).splitlines()[0]})") from None
     finally:
