@@ -57,7 +57,11 @@ COMMANDS: dict[str, Command] = {
     "score": Command("rlhf.commands.score:ScoreConfig", "rlhf.commands.score:run_score",
                      "Score responses with a reward model.", run_dir=False),
     "dpo": Command("rlhf.commands.dpo:DPOConfig", "rlhf.commands.dpo:train_dpo",
-                   "Direct Preference Optimization (sigmoid, IPO, conservative, hinge)."),
+                   "Direct Preference Optimization (sigmoid, IPO, conservative, hinge; reference-free ORPO, SimPO)."),
+    "kto": Command("rlhf.commands.kto:KTOConfig", "rlhf.commands.kto:train_kto",
+                   "KTO on unpaired desirable/undesirable responses (or pairs, unpaired)."),
+    "online_dpo": Command("rlhf.commands.online_dpo:OnlineDPOConfig", "rlhf.commands.online_dpo:train_online_dpo",
+                          "Online DPO: pairs sampled from the current policy, labelled by a reward model or function."),
     "ppo": Command("rlhf.commands.ppo:PPOConfig", "rlhf.commands.ppo:train_ppo",
                    "RLHF with PPO (or RLOO, GRPO, REINFORCE) against a reward model or function."),
     "evaluate": Command("rlhf.commands.evaluate:EvaluateConfig", "rlhf.commands.evaluate:run_evaluate",
@@ -76,7 +80,7 @@ COMMANDS: dict[str, Command] = {
 
 # Commands that train on rlhf.engine and so run under `accelerate launch` (one process per device): they take
 # --accelerate_config. The others (task, generate, score, evaluate, report, control) run in one process.
-DISTRIBUTED = ("pretrain", "sft", "reward", "dpo", "ppo", "pipeline")
+DISTRIBUTED = ("pretrain", "sft", "reward", "dpo", "kto", "online_dpo", "ppo", "pipeline")
 
 
 @dataclass(frozen=True)

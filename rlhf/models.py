@@ -192,6 +192,16 @@ def build_tiny_lm(tokenizer: Any, arch: Literal["llama", "gpt2"] = "llama", *, h
     return model
 
 
+def disable_dropout(model: Any) -> None:
+    """Set every dropout probability of ``model`` to 0 (as TRL does for preference training), so a policy and its
+    reference copy give the same log-probs at step 0."""
+    import torch  # heavy import, as everywhere in this module: only when a model is at hand
+
+    for m in model.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+
+
 def count_parameters(model: Any) -> int:
     """Number of distinct parameters (tied embeddings counted once)."""
     return sum(p.numel() for p in {id(p): p for p in model.parameters()}.values())

@@ -4,7 +4,12 @@ The policy starts from ``model`` (the SFT model); the reference is the frozen st
 ``log pi(y|x)`` is the sum of the response-token log-probs (EOS included) from
 :func:`rlhf.sequence.summed_logprobs`, the one shift and mask; the loss is
 :func:`rl_core.preference.dpo_loss` (``loss_type``: ``sigmoid``, ``ipo``, ``cdpo``, ``hinge``, TRL 1.20's
-definitions; ``cdpo`` is the sigmoid loss with ``label_smoothing``).
+definitions; ``cdpo`` is the sigmoid loss with ``label_smoothing``). Two reference-free kinds need no reference
+model at all, so none is loaded and no reference pass runs: ``orpo`` (Hong et al. 2024,
+:func:`rl_core.preference.orpo_loss`: the chosen responses' NLL plus ``beta`` times the odds-ratio term; ``beta``
+plays ORPO's lambda) and ``simpo`` (Meng et al. 2024, :func:`rl_core.preference.simpo_loss`: the margin of
+length-averaged log-probs with target margin ``simpo_gamma``; SimPO's own beta is around 2). Their
+``rewards/*`` stats are the policy's own implicit rewards (``beta`` times the averaged log-probs, as TRL's).
 
 Reference log-probs. By default (``precompute_ref: true``) they are computed ONCE, in a no-grad pass before
 training over the held-out pairs and the training pairs the run will draw (all of them, or, when ``max_steps``
@@ -47,14 +52,17 @@ import contextlib
 import torch
 
 from rl_core.infra.config import ConfigError, UserError, check, check_positive, option
-from rl_core.preference import dpo_loss
+from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
-from rlhf.models import count_parameters, load_causal_lm, load_tokenizer, save_model_atomic
+from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
 from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
-from rlhf.sequence import summed_logprobs
+from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
+from rlhf.sequence import supports_shared_prompt
 
-LossType = Literal["sigmoid", "ipo", "cdpo", "hinge"]
+LossType = Literal["sigmoid", "ipo", "cdpo", "hinge", "orpo", "simpo"]
+# Losses with no reference model: the policy's own likelihood is the implicit reward (ORPO, SimPO).
+REFERENCE_FREE = ("orpo", "simpo")
 MODELS_DIR = "models"
 STAT_NAMES = ("rewards/chosen", "rewards/rejected", "rewards/margins", "rewards/accuracies", "logps/chosen",
               "logps/rejected")
@@ -77,7 +85,10 @@ class DPOConfig(TrainConfig):
                                     "then the responses' tails)")
     beta: float = option(0.1, "DPO inverse temperature (IPO: the regulariser tau); higher stays closer to the reference")
     loss_type: LossType = option("sigmoid", "sigmoid (DPO), ipo (length-averaged, as TRL), cdpo (conservative DPO: "
-                                 "sigmoid with label_smoothing), hinge (SLiC)")
+                                 "sigmoid with label_smoothing), hinge (SLiC); reference-free: orpo (NLL + beta * "
+                                 "odds-ratio term, beta = ORPO's lambda), simpo (length-normalised margin with "
+                                 "simpo_gamma; try beta 2)")
+    simpo_gamma: float = option(0.5, "simpo: target reward margin gamma (Meng et al. 2024)")
     label_smoothing: float = option(0.0, "cdpo: probability that a preference label is flipped, in [0, 0.5)")
     precompute_ref: bool = option(True, "compute the reference log-probs once before training and free the reference "
                                   "model (false: keep it in memory and run it on every batch)")
@@ -102,9 +113,13 @@ class DPOConfig(TrainConfig):
         check_positive(self, "max_eval_pairs", allow_zero=True)
         check(self.max_length >= 2, f"max_length must be >= 2, got {self.max_length}")
         # beta, loss_type and label_smoothing have ONE set of rules, the loss's own: ask it, on one dummy pair
-        zero = torch.zeros(1)
+        zero, one = torch.zeros(1), torch.ones(1)
+        if self.loss_type == "orpo":
+            check(self.label_smoothing == 0.0, "label_smoothing does not apply to loss_type orpo")
         try:
-            dpo_loss(zero, zero, zero, zero, self.beta, self.loss_type, self.label_smoothing)
+            pair_loss({"chosen_logps": -one, "rejected_logps": -one, "chosen_lengths": one, "rejected_lengths": one},
+                      zero, zero, beta=self.beta, loss_type=self.loss_type, label_smoothing=self.label_smoothing,
+                      simpo_gamma=self.simpo_gamma)
         except ValueError as e:  # the loss names its loss_type argument `kind`
             raise ConfigError(str(e).replace("kind='", "loss_type '").replace("kind=", "loss_type ")) from None
 
@@ -113,19 +128,44 @@ class DPOConfig(TrainConfig):
 def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Summed response log-probs of both sides of each pair with ONE forward: ``chosen_logps``,
     ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
-    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.pairs.PreferenceCollator` batch."""
+    ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.pairs.PreferenceCollator` batch.
+
+    The forward is one row per pair with the prompt computed once (:func:`rlhf.sequence.shared_prompt_layout`)
+    when the model supports it (:func:`rlhf.sequence.supports_shared_prompt`), else one ``[2B, T]`` batch of
+    both sides; the numbers are the same (tests/rlhf/test_speed_equivalence.py).
+    """
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
-    logps = summed_logprobs(model, seq["input_ids"], seq["attention_mask"], seq["response_mask"])
+    layout = shared_prompt_layout(batch) if accepts_logits_to_keep(model) else None
+    if layout is not None and supports_shared_prompt(model, layout["input_ids"].shape[1]):
+        chosen, rejected = shared_prompt_logprobs(model, layout)
+    else:
+        chosen, rejected = summed_logprobs(model, seq["input_ids"], seq["attention_mask"],
+                                           seq["response_mask"]).chunk(2)
     # response tokens per row (TRL's IPO normaliser: the unshifted completion mask)
-    lengths = (seq["response_mask"] * seq["attention_mask"]).sum(-1).to(logps.dtype)
-    chosen, rejected = logps.chunk(2)
-    chosen_lengths, rejected_lengths = lengths.chunk(2)
+    chosen_lengths, rejected_lengths = (seq["response_mask"] * seq["attention_mask"]).sum(-1).to(chosen.dtype).chunk(2)
     return {"chosen_logps": chosen, "rejected_logps": rejected,
             "chosen_lengths": chosen_lengths, "rejected_lengths": rejected_lengths}
 
 
+def pair_loss(lp: dict[str, torch.Tensor], ref_chosen: torch.Tensor | None, ref_rejected: torch.Tensor | None, *,
+              beta: float, loss_type: LossType, label_smoothing: float = 0.0, simpo_gamma: float = 0.5
+              ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of ``loss_type`` on pair log-probs ``lp`` (:func:`pair_logps`): the DPO family
+    (:func:`rl_core.preference.dpo_loss`) against the reference log-probs, or, reference-free, ORPO
+    (:func:`rl_core.preference.orpo_loss`, ``beta`` = its lambda) or SimPO
+    (:func:`rl_core.preference.simpo_loss`, ``beta`` and ``simpo_gamma``), which ignore ``ref_*``."""
+    lengths = {"chosen_lengths": lp["chosen_lengths"], "rejected_lengths": lp["rejected_lengths"]}
+    if loss_type == "orpo":
+        return orpo_loss(lp["chosen_logps"], lp["rejected_logps"], *lengths.values(), beta)
+    if loss_type == "simpo":
+        return simpo_loss(lp["chosen_logps"], lp["rejected_logps"], *lengths.values(), beta, simpo_gamma,
+                          label_smoothing)
+    return dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, beta, loss_type,
+                    label_smoothing, **lengths)
+
+
 def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, beta: float, loss_type: LossType,
-                   label_smoothing: float = 0.0, reference: torch.nn.Module | None = None
+                   label_smoothing: float = 0.0, reference: torch.nn.Module | None = None, simpo_gamma: float = 0.5
                    ) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
     """DPO loss of one collated batch: ``(loss, stats, logps)``.
 
@@ -136,7 +176,9 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, b
     :func:`rl_core.preference.dpo_loss`'s.
     """
     lp = pair_logps(policy, batch)
-    if reference is None:
+    if loss_type in REFERENCE_FREE:
+        ref_chosen = ref_rejected = torch.zeros_like(lp["chosen_logps"])  # unused: no reference model
+    elif reference is None:
         if "ref_chosen_logps" not in batch:
             raise RuntimeError("dpo: no reference model and no precomputed reference log-probs in this batch")
         ref_chosen, ref_rejected = batch["ref_chosen_logps"], batch["ref_rejected_logps"]
@@ -144,9 +186,8 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, b
         with torch.no_grad():
             ref = pair_logps(reference, batch)
         ref_chosen, ref_rejected = ref["chosen_logps"], ref["rejected_logps"]
-    loss, stats = dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, beta,
-                           loss_type, label_smoothing, chosen_lengths=lp["chosen_lengths"],
-                           rejected_lengths=lp["rejected_lengths"])
+    loss, stats = pair_loss(lp, ref_chosen, ref_rejected, beta=beta, loss_type=loss_type,
+                            label_smoothing=label_smoothing, simpo_gamma=simpo_gamma)
     return loss, stats, {**lp, "ref_chosen_logps": ref_chosen, "ref_rejected_logps": ref_rejected}
 
 
@@ -189,23 +230,21 @@ class DPOCollator:
         return out
 
 
-def _disable_dropout(model: torch.nn.Module) -> None:
-    for m in model.modules():
-        if isinstance(m, torch.nn.Dropout):
-            m.p = 0.0
-
-
 # ----------------------------------------------------------------------------- the phases of train_dpo
-def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torch.nn.Module]:
+def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torch.nn.Module | None]:
     """``(tokenizer, policy, reference)``: the tokenizer (pad != EOS, right padding), the policy and the same
-    starting model frozen as the reference (on ``device``); dropout off in both when ``disable_dropout``."""
+    starting model frozen as the reference (on ``device``; None for a reference-free ``loss_type``, which never
+    loads it); dropout off in both when ``disable_dropout``."""
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
-    reference = load_causal_lm(cfg.model, tokenizer)
-    reference.requires_grad_(False).eval().to(device)
+    reference = None
+    if cfg.loss_type not in REFERENCE_FREE:
+        reference = load_causal_lm(cfg.model, tokenizer)
+        reference.requires_grad_(False).eval().to(device)
     if cfg.disable_dropout:
-        _disable_dropout(policy)
-        _disable_dropout(reference)
+        disable_dropout(policy)
+        if reference is not None:
+            disable_dropout(reference)
     max_pos = getattr(policy.config, "max_position_embeddings", None) or getattr(policy.config, "n_positions", None)
     if max_pos is not None and cfg.max_length > max_pos:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
@@ -248,7 +287,8 @@ def train_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPO
                reference: torch.nn.Module | None) -> tuple[torch.Tensor, dict[str, float]]:
     """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count."""
     loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
-                                    label_smoothing=cfg.label_smoothing, reference=reference)
+                                    label_smoothing=cfg.label_smoothing, reference=reference,
+                                    simpo_gamma=cfg.simpo_gamma)
     out = {k: stats[k] for k in STAT_NAMES}
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
     return loss, out
@@ -258,13 +298,13 @@ def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOCo
               reference: torch.nn.Module | None) -> dict[str, torch.Tensor]:
     """Per-pair values (dpo_loss on each pair alone), so the engine's totals / n are exact means over pairs."""
     _, _, lp = dpo_batch_loss(model, batch, beta=cfg.beta, loss_type=cfg.loss_type,
-                              label_smoothing=cfg.label_smoothing, reference=reference)
+                              label_smoothing=cfg.label_smoothing, reference=reference,
+                                    simpo_gamma=cfg.simpo_gamma)
     per_pair: dict[str, list[float]] = {}
     for i in range(lp["chosen_logps"].shape[0]):
         one = {k: v[i:i + 1] for k, v in lp.items()}
-        _, stats = dpo_loss(one["chosen_logps"], one["rejected_logps"], one["ref_chosen_logps"],
-                            one["ref_rejected_logps"], cfg.beta, cfg.loss_type, cfg.label_smoothing,
-                            chosen_lengths=one["chosen_lengths"], rejected_lengths=one["rejected_lengths"])
+        _, stats = pair_loss(one, one["ref_chosen_logps"], one["ref_rejected_logps"], beta=cfg.beta,
+                             loss_type=cfg.loss_type, label_smoothing=cfg.label_smoothing, simpo_gamma=cfg.simpo_gamma)
         for k in ("loss", *STAT_NAMES):
             per_pair.setdefault(k, []).append(stats[k])
     sums = {k: torch.tensor(v, dtype=torch.float64, device=lp["chosen_logps"].device) for k, v in per_pair.items()}
@@ -299,7 +339,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
 
     # 2. tokenizer and the policy; the reference is the same starting model, frozen
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device)
-    run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")
+    run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
+              + ("; reference-free: no reference model loaded" if reference is None else ""))
 
     # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly
     train_set, eval_set, train_stats, eval_stats = load_pairs(cfg, tokenizer, run.is_main)
@@ -308,7 +349,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
     #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
-    if cfg.precompute_ref:
+    if cfg.precompute_ref and reference is not None:
         precompute_reference(run, cfg, reference, train_set, eval_set, train_dl, collate)
         reference = None
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
@@ -347,6 +388,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "loss_type": cfg.loss_type,
         "beta": cfg.beta,
         "precompute_ref": cfg.precompute_ref,
+        "reference_model_loaded": cfg.loss_type not in REFERENCE_FREE,
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,
