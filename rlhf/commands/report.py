@@ -12,7 +12,9 @@ Inputs (whatever of them exists; a missing piece is skipped with a note, so a pa
 Outputs: ``RUN_DIR/report.md`` and ``RUN_DIR/figures/*.png`` (matplotlib, Agg backend):
 
 * ``frontier.png``: mean gold score against KL(policy || SFT), each method a line through its checkpoints in
-  training order, starting from SFT at KL 0; error bars are one standard error of each estimate;
+  training order, starting from SFT at KL 0; error bars are one standard error of each estimate; beside it the
+  grammatical fraction against the same KL, with the checkpoint where a method starts trading fluency for score
+  marked on both panels (see :func:`fluency_trade_point`);
 * ``curves_<stage>.png``: training curves per stage from its metrics.jsonl;
 * ``reward_accuracy.png``: held-out reward-model accuracy through training against the Bayes-optimal ceiling.
 
@@ -36,6 +38,10 @@ from rlhf.evaluation import COLUMNS, metrics_table
 REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
 METHODS = ("ppo", "dpo", "rloo", "grpo")
+# A method "trades fluency for score" from the first checkpoint whose grammatical fraction lies this far below
+# SFT's while its gold score is above SFT's: a judge that cannot see coherence is being exploited from there on.
+# 0.05 is about two standard errors of a 400-sample fraction near 0.6 (sqrt(0.24 / 400) = 0.024).
+FLUENCY_DROP = 0.05
 # Stages whose training curves are drawn, in pipeline order, and the metrics shown first for each
 # (any other numeric metric of the stage follows, up to MAX_PANELS panels).
 CURVE_STAGES = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo")
@@ -78,7 +84,8 @@ def split_name(name: str) -> tuple[str, int | None]:
 def frontier_points(eval_data: dict[str, Any], run_dir: Path) -> dict[str, list[dict[str, Any]]]:
     """Per method, its points in training order: SFT (step 0, KL 0) first, then checkpoints, then the final model.
 
-    A point is ``{"name", "step", "kl", "kl_stderr", "gold", "gold_stderr", "reward"}``.
+    A point is ``{"name", "step", "kl", "kl_stderr", "gold", "gold_stderr", "reward", "grammatical"}``
+    (``grammatical`` is None where the evaluation had no grammar check).
     """
     by_name = {m["name"]: m for m in eval_data.get("models", [])}
     sft = by_name.get("sft")
@@ -87,7 +94,7 @@ def frontier_points(eval_data: dict[str, Any], run_dir: Path) -> dict[str, list[
         m = entry["metrics"]
         return {"name": entry["name"], "step": step, "kl": m.get("kl"), "kl_stderr": m.get("kl_stderr", 0.0),
                 "gold": m.get("gold_score"), "gold_stderr": m.get("gold_score_stderr", 0.0),
-                "reward": m.get("reward_score")}
+                "reward": m.get("reward_score"), "grammatical": m.get("grammatical")}
 
     out: dict[str, list[dict[str, Any]]] = {}
     for method in METHODS:
@@ -107,6 +114,19 @@ def frontier_points(eval_data: dict[str, Any], run_dir: Path) -> dict[str, list[
     return out
 
 
+def fluency_trade_point(pts: list[dict[str, Any]], drop: float = FLUENCY_DROP) -> dict[str, Any] | None:
+    """The first point after SFT (``pts[0]``) whose grammatical fraction is more than ``drop`` below SFT's while
+    its gold score is above SFT's, or None (never, or no grammar measurements)."""
+    if not pts or pts[0].get("grammatical") is None or pts[0].get("gold") is None:
+        return None
+    g0, gold0 = pts[0]["grammatical"], pts[0]["gold"]
+    for p in pts[1:]:
+        if p.get("grammatical") is not None and p.get("gold") is not None \
+                and p["grammatical"] < g0 - drop and p["gold"] > gold0:
+            return p
+    return None
+
+
 # ----------------------------------------------------------------------------- figures
 def _plt() -> Any:
     import matplotlib
@@ -118,9 +138,14 @@ def _plt() -> Any:
 
 
 def plot_frontier(points: dict[str, list[dict[str, Any]]], path: Path) -> Path:
-    """Gold score against KL, one line per method through its checkpoints; each point labelled by its step."""
+    """Gold score against KL (left) and, where the evaluation checked grammar, the grammatical fraction against
+    the same KL (right); one line per method through its checkpoints, each point labelled by its step, and the
+    point where the method starts trading fluency for score (:func:`fluency_trade_point`) ringed in red."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    fluency = any(p.get("grammatical") is not None for pts in points.values() for p in pts)
+    fig, axes = plt.subplots(1, 2 if fluency else 1, figsize=(13 if fluency else 7, 5), dpi=110, squeeze=False)
+    ax, ax_g = axes[0][0], (axes[0][1] if fluency else None)
+    traded = False
     for method, pts in points.items():
         pts = [p for p in pts if p["kl"] is not None and p["gold"] is not None]
         xs, ys = [p["kl"] for p in pts], [p["gold"] for p in pts]
@@ -130,14 +155,39 @@ def plot_frontier(points: dict[str, list[dict[str, Any]]], path: Path) -> Path:
         for p in pts[1:]:
             ax.annotate(str(p["step"]) if split_name(p["name"])[1] is not None else f"{p['step']} (final)",
                         (p["kl"], p["gold"]), textcoords="offset points", xytext=(4, 4), fontsize=7, color=color)
+        trade = fluency_trade_point(pts)
+        if trade is not None:
+            traded = True
+            ax.scatter([trade["kl"]], [trade["gold"]], s=160, facecolors="none", edgecolors="red", linewidths=1.5,
+                       zorder=6)
+        if ax_g is not None:
+            gp = [p for p in pts if p.get("grammatical") is not None]
+            ax_g.plot([p["kl"] for p in gp], [p["grammatical"] for p in gp], marker="o", color=color,
+                      label=method.upper())
+            if trade is not None:
+                ax_g.scatter([trade["kl"]], [trade["grammatical"]], s=160, facecolors="none", edgecolors="red",
+                             linewidths=1.5, zorder=6)
     sft = next((pts[0] for pts in points.values() if pts and pts[0]["name"] == "sft"), None)
     if sft is not None and sft["gold"] is not None:
         ax.scatter([0.0], [sft["gold"]], marker="*", s=200, color="black", zorder=5, label="SFT (reference)")
+    if traded:  # a legend entry for the red rings, drawn once
+        ax.scatter([], [], s=160, facecolors="none", edgecolors="red", label="starts trading fluency for score")
     ax.set_xlabel("KL(policy || SFT), nats per response")
     ax.set_ylabel("mean gold score (VADER compound)")
     ax.set_title("Gold score against KL through training (labels: step)")
     ax.grid(alpha=0.3)
     ax.legend()
+    if ax_g is not None:
+        if sft is not None and sft.get("grammatical") is not None:
+            ax_g.axhline(sft["grammatical"], color="black", linestyle=":", linewidth=1, label="SFT")
+            ax_g.axhline(sft["grammatical"] - FLUENCY_DROP, color="red", linestyle=":", linewidth=1,
+                         label=f"SFT - {FLUENCY_DROP:g}")
+        ax_g.set_xlabel("KL(policy || SFT), nats per response")
+        ax_g.set_ylabel("grammatical fraction of samples")
+        ax_g.set_ylim(0, 1.02)
+        ax_g.set_title("Fluency against KL")
+        ax_g.grid(alpha=0.3)
+        ax_g.legend()
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -255,12 +305,32 @@ def _fmt(v: Any, spec: str = "{:.3f}") -> str:
 
 
 def frontier_table(points: dict[str, list[dict[str, Any]]]) -> str:
-    lines = ["| method | step | model | KL | gold | reward |", "|---|---|---|---|---|---|"]
+    lines = ["| method | step | model | KL | gold | reward | grammatical |", "|---|---|---|---|---|---|---|"]
     for method, pts in points.items():
+        trade = fluency_trade_point(pts)
         for p in pts:
+            mark = " (trades fluency from here)" if p is trade else ""
             lines.append(f"| {method} | {p['step']} | {p['name']} | {_fmt(p['kl'])} ± {_fmt(p['kl_stderr'])} | "
-                         f"{_fmt(p['gold'], '{:+.3f}')} ± {_fmt(p['gold_stderr'])} | {_fmt(p['reward'], '{:+.3f}')} |")
+                         f"{_fmt(p['gold'], '{:+.3f}')} ± {_fmt(p['gold_stderr'])} | {_fmt(p['reward'], '{:+.3f}')} | "
+                         f"{_fmt(p.get('grammatical'), '{:.2f}')}{mark} |")
     return "\n".join(lines) + "\n"
+
+
+def fluency_verdicts(points: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """One line per method: where it starts trading fluency for score, or that it does not."""
+    out = []
+    for method, pts in points.items():
+        if not pts or pts[0].get("grammatical") is None:
+            continue
+        trade = fluency_trade_point(pts)
+        if trade is None:
+            out.append(f"- {method.upper()}: keeps its grammatical fraction within {FLUENCY_DROP:g} of SFT's "
+                       f"({pts[0]['grammatical']:.2f}) at every checkpoint.")
+        else:
+            out.append(f"- {method.upper()}: trades fluency for score from step {trade['step']} (KL "
+                       f"{_fmt(trade['kl'], '{:.2f}')}): grammatical {trade['grammatical']:.2f} against SFT's "
+                       f"{pts[0]['grammatical']:.2f}, gold {trade['gold']:+.3f} against {pts[0]['gold']:+.3f}.")
+    return out
 
 
 def _cell(text: str) -> str:
@@ -354,7 +424,11 @@ def write_report(run_dir: str | Path, *, num_samples: int = 6) -> Path:
             plot_frontier(points, figs / "frontier.png")
             md += ["## Gold score against KL", "", f"![frontier]({FIGURES_DIR}/frontier.png)", "",
                    "Each method is a line through its intermediate models in training order, from SFT at KL 0. "
-                   "Points:", "", frontier_table(points)]
+                   "Right: the grammatical fraction of the same samples against the same KL; a red ring marks the "
+                   f"first checkpoint more than {FLUENCY_DROP:g} below SFT's fluency while above its gold, where the "
+                   "method starts trading fluency for score.", ""]
+            md += fluency_verdicts(points)
+            md += ["", "Points:", "", frontier_table(points)]
         names = ["sft"] + [m for m in METHODS if any(e["name"] == m for e in eval_data["models"])]
         table = samples_table(eval_data, names, num_samples)
         if table:

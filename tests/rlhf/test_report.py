@@ -100,3 +100,34 @@ def test_report_needs_a_run_dir(tmp_path):
         run_report(ReportConfig())
     with pytest.raises(UserError, match="does not exist"):
         run_report(ReportConfig(run_dir=str(tmp_path / "nope")))
+
+
+def _pt(step, gold, grammatical, kl=None):
+    return {"name": "sft" if step == 0 else f"ppo@{step}", "step": step, "kl": step / 10 if kl is None else kl,
+            "gold": gold, "grammatical": grammatical}
+
+
+def test_fluency_trade_point_is_the_first_checkpoint_that_buys_gold_with_grammar():
+    from rlhf.commands.report import FLUENCY_DROP, fluency_trade_point
+
+    sft = _pt(0, 0.0, 0.80)
+    # within the tolerance, then a drop without a gold gain (not a trade), then the trade, then a worse one
+    pts = [sft, _pt(10, 0.2, 0.80 - FLUENCY_DROP / 2), _pt(20, -0.1, 0.60), _pt(30, 0.4, 0.70), _pt(40, 0.6, 0.30)]
+    assert fluency_trade_point(pts)["step"] == 30
+    assert fluency_trade_point([sft, _pt(10, 0.3, 0.79), _pt(20, 0.5, 0.82)]) is None
+    assert fluency_trade_point([_pt(0, 0.0, None), _pt(10, 0.5, 0.1)]) is None  # no grammar check: no verdict
+
+
+def test_report_marks_where_a_method_trades_fluency(tmp_path):
+    run = tmp_path / "run"
+    models = [_entry("sft", 0.0, 0.0), _entry("ppo@10", 0.3, 1.0), _entry("ppo", 0.5, 2.5),
+              _entry("dpo", 0.35, 1.5)]
+    grammar = {"sft": 0.8, "ppo@10": 0.78, "ppo": 0.4, "dpo": 0.81}
+    for m in models:
+        m["metrics"]["grammatical"] = grammar[m["name"]]
+    (run / "eval").mkdir(parents=True)
+    (run / "eval" / "eval.json").write_text(json.dumps({"settings": {}, "num_prompts": 10, "models": models}))
+    text = write_report(run).read_text()
+    assert "PPO: trades fluency for score from step" in text
+    assert "DPO: keeps its grammatical fraction" in text
+    assert "(trades fluency from here)" in text and (run / "figures" / "frontier.png").is_file()
