@@ -191,8 +191,8 @@ def mc_evaluation(env: Any, policy: np.ndarray, gamma: float, episodes: int, fir
     return V, history
 
 
-def td0_evaluation(env: Any, policy: np.ndarray, gamma: float, episodes: int, alpha: float = 0.5,
-                   alpha_power: float = 0.7, seed: int = 0, record_at: tuple[int, ...] = ()
+def td0_evaluation(env: Any, policy: np.ndarray, gamma: float, episodes: int, alpha: float = 1.0,
+                   alpha_power: float = 0.6, seed: int = 0, record_at: tuple[int, ...] = ()
                    ) -> tuple[np.ndarray, list[dict[str, Any]]]:
     """TD(0) evaluation of ``policy`` (Sutton 1988): after each step
     ``V(s) += alpha_n (r + gamma (1 - terminated) V(s') - V(s))``, ``alpha_n = alpha / n(s)^alpha_power``."""

@@ -40,8 +40,8 @@ class TabularConfig:
                                                  "horizon ones DP computes")
     record_at: list[int] = option([10, 30, 100, 300, 1000, 3000, 10_000, 30_000],
                                   "episode counts at which the estimates' error is measured (those <= the run's)")
-    td_alpha: float = option(0.5, "TD(0) step size alpha (the n-th update of a state uses alpha / n^td_alpha_power)")
-    td_alpha_power: float = option(0.7, "TD(0) step-size decay power (0: constant; (0.5, 1]: Robbins-Monro)")
+    td_alpha: float = option(1.0, "TD(0) step size alpha (the n-th update of a state uses alpha / n^td_alpha_power)")
+    td_alpha_power: float = option(0.6, "TD(0) step-size decay power (0: constant; (0.5, 1]: Robbins-Monro)")
 
     # ---- control (SARSA, Q-learning)
     control_episodes: int = option(500, "episodes of SARSA / Q-learning")

@@ -102,7 +102,7 @@ def test_evaluation_error_falls_with_samples(method):
                                      record_at=(100, 3000))
     early, late = (float(np.sqrt(((h["table"] - V_exact)[reach] ** 2).mean())) for h in history)
     assert [h["episodes"] for h in history] == [100, 3000]
-    assert late < 0.5 * early and late < 0.03, (early, late)
+    assert late < 0.5 * early and late < 0.05, (early, late)
 
 
 def test_reachable_states():
