@@ -223,7 +223,11 @@ def sample(
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
-    attn = attention_mask
+    # The attention mask of the whole loop (prompt | max_new_tokens decoded slots), sliced per step rather
+    # than grown; under SDPA each step's mask goes in 4-D, as given, so transformers builds none.
+    attn = torch.cat([attention_mask, attention_mask.new_ones((B, max_new_tokens))], dim=1)
+    mask_4d = getattr(model.config, "_attn_implementation", None) == "sdpa"
+    unfiltered = not top_k and top_p >= 1.0
     next_position = position_ids[:, -1] + 1  # number of real tokens so far
     steps = 0
     for t in range(max_new_tokens):
@@ -231,7 +235,7 @@ def sample(
         scores = logits / temperature if temperature != 1.0 else logits
         logp = torch.log_softmax(scores, dim=-1)
         if do_sample:
-            probs = torch.softmax(filter_logits(scores, top_k, top_p), dim=-1)
+            probs = logp.exp() if unfiltered else torch.softmax(filter_logits(scores, top_k, top_p), dim=-1)
             next_tokens = draw_tokens(probs, generator, method=draw)
         else:
             next_tokens = torch.argmax(scores, dim=-1)
@@ -251,8 +255,9 @@ def sample(
             rows, attn, next_position, next_tokens = rows[keep], attn[keep], next_position[keep], next_tokens[keep]
             done = done[keep]
         # Decode step: one new token per row; the cache holds every earlier key/value.
-        attn = torch.cat([attn, attn.new_ones((attn.shape[0], 1))], dim=1)
-        out = model(input_ids=next_tokens.unsqueeze(-1), attention_mask=attn,
+        step_mask = attn[:, : P + t + 1]
+        out = model(input_ids=next_tokens.unsqueeze(-1), attention_mask=step_mask.bool()[:, None, None] if mask_4d
+                    else step_mask,
                     position_ids=next_position.unsqueeze(-1), cache=cache, use_cache=True)
         next_position = next_position + 1
         logits = out.logits[:, -1].float()

@@ -8,11 +8,25 @@ Conventions (shapes):
   so the mask that goes with them is ``response_mask[:, 1:]``.
 - Position ids are always derived from the attention mask, so left and right padding give
   the same log-probs (a classic source of silent bugs in generation-time scoring).
+
+Two ways of doing less work, each with the same numbers as the plain computation (to float tolerance;
+``tests/rlhf/test_speed_equivalence.py``):
+
+- :func:`sequence_logprobs` runs the LM head only at the positions whose log-probs are used (the masked
+  targets), through transformers' ``logits_to_keep`` boolean mask, instead of over every position;
+- :func:`shared_prompt_layout` / :func:`shared_prompt_logprobs` put a preference pair in ONE row, ``prompt |
+  chosen | rejected``, with position ids that restart after the prompt for the rejected response and a 4-D
+  attention mask under which neither response sees the other: the prompt is computed once per pair instead of
+  twice, and the row is ``P + C + R`` wide instead of two rows of ``P + max(C, R)`` (prefix sharing: Wang and
+  Hegde 2024, "Accelerating Direct Preference Optimization with Prefix Sharing").
 """
 
 from __future__ import annotations
 
+import inspect
+
 import torch
+import torch.nn.functional as F
 
 IGNORE_INDEX = -100
 
@@ -53,11 +67,49 @@ def shift_mask(response_mask: torch.Tensor) -> torch.Tensor:
     return response_mask[:, 1:].to(torch.float32)
 
 
+def label_logprobs(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """``log_softmax(logits)[label]`` for logits ``[..., V]`` and labels ``[...]``, already aligned (no shift),
+    as one fused log-softmax + NLL (``cross_entropy``) in float32."""
+    nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1), reduction="none")
+    return -nll.view(labels.shape)
+
+
+def core_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The Hugging Face model inside a training loop's wrappers (DDP's ``.module``, a peft model's base model):
+    the object whose ``forward`` signature and ``config`` say what the model supports."""
+    model = getattr(model, "module", model)
+    return model.get_base_model() if hasattr(model, "get_base_model") else model
+
+
+def accepts_logits_to_keep(model: torch.nn.Module) -> bool:
+    """True when the model's forward takes ``logits_to_keep`` (transformers' causal LMs: an int, or a ``[B, T]``
+    bool mask of the positions whose logits are computed, returned flattened ``[N, V]``)."""
+    try:
+        return "logits_to_keep" in inspect.signature(core_model(model).forward).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def sequence_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor,
                       response_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-token log-probs ``[B, T-1]`` and their mask ``[B, T-1]`` (response tokens only)."""
-    logits = forward_logits(model, input_ids, attention_mask)
-    return gather_token_logprobs(logits, input_ids), shift_mask(response_mask * attention_mask)
+    """Per-token log-probs ``[B, T-1]`` and their mask ``[B, T-1]`` (response tokens only).
+
+    Only the masked entries are computed: the LM head runs at the target positions alone (``logits_to_keep``;
+    a model without it gets the full logits), and entries where the mask is 0 are 0. Naive form::
+
+        logp = log_softmax(model(input_ids).logits[:, :-1], -1).gather(-1, input_ids[:, 1:, None])[..., 0]
+        return logp * mask, mask
+    """
+    mask = shift_mask(response_mask * attention_mask)
+    if not accepts_logits_to_keep(model):
+        return gather_token_logprobs(forward_logits(model, input_ids, attention_mask), input_ids), mask
+    target = mask.bool()
+    keep = torch.zeros_like(input_ids, dtype=torch.bool)
+    keep[:, :-1] = target  # the logits at t score token t + 1
+    logits = model(input_ids=input_ids, attention_mask=attention_mask,
+                   position_ids=position_ids_from_mask(attention_mask), use_cache=False, logits_to_keep=keep).logits
+    picked = label_logprobs(logits, input_ids[:, 1:][target])  # [N], row-major like the kept positions
+    return torch.zeros(target.shape, dtype=picked.dtype, device=picked.device).masked_scatter(target, picked), mask
 
 
 def summed_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor,
@@ -65,6 +117,79 @@ def summed_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_m
     """Sum of response-token log-probs per sequence ``[B]`` (DPO's log pi(y|x))."""
     logprobs, mask = sequence_logprobs(model, input_ids, attention_mask, response_mask)
     return (logprobs * mask).sum(-1)
+
+
+def shared_prompt_layout(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
+    """One row per preference pair, ``prompt | chosen | rejected``, from a padded pair batch (either padding
+    side; :class:`rlhf.pairs.PreferenceCollator`'s ``chosen_*`` / ``rejected_*`` tensors). None when a pair's two
+    sequences do not share their prompt tokens, or a prompt is empty (then use the plain ``[2B, T]`` batch).
+
+    Returns ``[B, W]`` tensors, ``W = max(P + C + R)``: ``input_ids``; ``position_ids`` (``0..P+C-1`` on prompt
+    and chosen, ``P..P+R-1`` on rejected: each response sits where it sits after the prompt alone);
+    ``segment_ids`` (0 prompt, 1 chosen, 2 rejected, -1 padding); ``source_index`` (on each response token, the
+    position whose logits predict it: the previous position, except that the first rejected token is predicted
+    from the last prompt token); the 4-D bool ``attention_mask`` ``[B, 1, W, W]`` (query q sees key k when
+    ``k <= q`` and k is in the prompt or in q's own segment; padding sees itself only); and the ``[B]`` indices
+    ``chosen_last`` / ``rejected_last`` of each response's last token (where a reward model reads its score).
+    Naive form of the mask::
+
+        allowed[q, k] = k <= q and seg[k] >= 0 and (seg[k] == 0 or seg[k] == seg[q])  (or q == k)
+    """
+    c_ids, r_ids = batch["chosen_input_ids"], batch["rejected_input_ids"]
+    c_real, r_real = batch["chosen_attention_mask"].bool(), batch["rejected_attention_mask"].bool()
+    c_resp = batch["chosen_response_mask"].bool() & c_real
+    r_resp = batch["rejected_response_mask"].bool() & r_real
+    P, C, R = (c_real & ~c_resp).sum(-1), c_resp.sum(-1), r_resp.sum(-1)
+    if not torch.equal(P, (r_real & ~r_resp).sum(-1)) or bool((P == 0).any()):
+        return None
+    B, T = c_ids.shape
+    device = c_ids.device
+    j = torch.arange(int((P + C + R).max()), device=device).expand(B, -1)
+    P_, C_, R_ = P[:, None], C[:, None], R[:, None]
+    seg = torch.where(j < P_, 0, torch.where(j < P_ + C_, 1, torch.where(j < P_ + C_ + R_, 2, -1)))
+    # the column of layout position j in each side's padded row (real tokens start at the first 1 of the mask)
+    c_start, r_start = c_real.int().argmax(-1)[:, None], r_real.int().argmax(-1)[:, None]
+    c_tok = c_ids.gather(1, (c_start + j).clamp(max=T - 1))
+    r_tok = r_ids.gather(1, (r_start + j - torch.where(seg == 2, C_, 0)).clamp(0, T - 1))
+    prompt = seg == 0
+    if not torch.equal(c_tok[prompt], r_tok[prompt]):
+        return None
+    W = j.shape[1]
+    k, q = seg[:, None, :], seg[:, :, None]
+    causal = torch.ones(W, W, dtype=torch.bool, device=device).tril()
+    allowed = (causal & (k >= 0) & ((k == 0) | (k == q))) | torch.eye(W, dtype=torch.bool, device=device)
+    return {"input_ids": torch.where(seg == 2, r_tok, c_tok),
+            "position_ids": torch.where(seg == 2, j - C_, torch.where(seg >= 0, j, 0)),
+            "segment_ids": seg, "attention_mask": allowed[:, None],
+            "source_index": torch.where((seg == 2) & (j == P_ + C_), P_ - 1, j - 1).clamp(min=0),
+            "chosen_last": P + C - 1, "rejected_last": P + C + R - 1}
+
+
+def supports_shared_prompt(model: torch.nn.Module, width: int) -> bool:
+    """Whether ``model`` can run a :func:`shared_prompt_layout` row of ``width`` tokens: SDPA attention (which
+    takes a 4-D bool mask as given; flash-attention kernels take no mask, eager ones an additive one) and no
+    sliding window narrower than the row (a custom mask replaces the window)."""
+    cfg = core_model(model).config
+    window = getattr(cfg, "sliding_window", None)
+    return getattr(cfg, "_attn_implementation", None) == "sdpa" and (not window or width <= window)
+
+
+def shared_prompt_logprobs(model: torch.nn.Module, layout: dict[str, torch.Tensor]
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed response log-probs ``(chosen [B], rejected [B])`` of a :func:`shared_prompt_layout` batch: one
+    forward, the LM head only at the positions that predict a response token (``logits_to_keep``). Equal to
+    :func:`summed_logprobs` of each side on its own (to float tolerance)."""
+    ids, seg, src = layout["input_ids"], layout["segment_ids"], layout["source_index"]
+    B, W = ids.shape
+    target = seg > 0
+    # position P-1 predicts both first response tokens: kept once, read twice
+    keep = torch.zeros((B, W), dtype=torch.int32, device=ids.device).scatter_add_(1, src, target.int()) > 0
+    logits = model(input_ids=ids, attention_mask=layout["attention_mask"], position_ids=layout["position_ids"],
+                   use_cache=False, logits_to_keep=keep).logits  # [N, V], kept positions in row-major order
+    row = (keep.flatten().cumsum(0) - 1).view(B, W).gather(1, src)[target]
+    per_token = torch.zeros((B, W), dtype=torch.float32, device=ids.device).masked_scatter(
+        target, label_logprobs(logits[row], ids[target]))
+    return (per_token * (seg == 1)).sum(-1), (per_token * (seg == 2)).sum(-1)
 
 
 def completion_labels(input_ids: torch.Tensor, response_mask: torch.Tensor,

@@ -44,6 +44,7 @@ from rlhf.pairs import (
     pair_length,
 )
 from rlhf.reward_model import model_max_length, reward_scores, score_sequences
+from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
 
 
 @dataclass
@@ -88,11 +89,35 @@ class RewardConfig(TrainConfig):
 
 # ----------------------------------------------------------------------------- loss and evaluation
 def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward over the stacked ``[2B, T]``."""
+    """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward: one row per pair with the prompt
+    computed once (:func:`rlhf.sequence.shared_prompt_layout`; the scalar head read at each response's last
+    token) when the model supports it, else the stacked ``[2B, T]`` batch. The same numbers either way
+    (tests/rlhf/test_speed_equivalence.py)."""
+    layout = shared_prompt_layout(batch)
+    head = getattr(core_model(model), "score", None)  # transformers' sequence-classification head
+    if (layout is not None and isinstance(head, torch.nn.Module)
+            and supports_shared_prompt(model, layout["input_ids"].shape[1])):
+        return _shared_prompt_rewards(model, head, layout)
     both = concat_pairs(batch)
     rewards = reward_scores(model, both["input_ids"], both["attention_mask"])
     chosen, rejected = rewards.chunk(2)
     return chosen, rejected
+
+
+def _shared_prompt_rewards(model: torch.nn.Module, head: torch.nn.Module, layout: dict[str, torch.Tensor]
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    # The model pools its score at the row's last token only; the head's per-position output [B, W, 1] (read by
+    # a forward hook, so DDP's forward still runs) has both responses' last tokens.
+    captured: list[torch.Tensor] = []
+    handle = head.register_forward_hook(lambda module, args, out: captured.append(out))
+    try:
+        model(input_ids=layout["input_ids"], attention_mask=layout["attention_mask"],
+              position_ids=layout["position_ids"], use_cache=False)
+    finally:
+        handle.remove()
+    per_position = captured[-1][..., 0].float()  # [B, W]
+    return (per_position.gather(1, layout["chosen_last"][:, None]).squeeze(1),
+            per_position.gather(1, layout["rejected_last"][:, None]).squeeze(1))
 
 
 def _margin(batch: dict[str, torch.Tensor], default: float) -> torch.Tensor | float | None:
