@@ -219,8 +219,9 @@ def main() -> None:
     print(f"{'algo':<5} {'wall-clock ours/SB3':>20} {'env steps ours/SB3':>19}")
     for algo, r in report["algos"].items():
         rt = r["ratio"]
-        print(f"{algo:<5} {'-' if rt is None else f'{rt['wall_clock']:.2f}':>20} "
-              f"{'-' if rt is None else f'{rt['env_steps']:.2f}':>19}")
+        wall = "-" if rt is None else f"{rt['wall_clock']:.2f}"
+        steps = "-" if rt is None else f"{rt['env_steps']:.2f}"
+        print(f"{algo:<5} {wall:>20} {steps:>19}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ algo: dqn
 total_env_steps: 100000
 num_envs: 1
 vectorization: vector_entry_point
-hidden_sizes: [256, 256]
+hidden_sizes: [64, 64]
 activation: relu
 lr: 0.0023
 gamma: 0.99

@@ -190,3 +190,16 @@ def test_linear_schedule():
     assert linear_schedule(1.0, 0.05, 100, 100) == 0.05
     assert linear_schedule(1.0, 0.05, 100, 10**6) == 0.05
     assert linear_schedule(1.0, 0.05, 0, 0) == 0.05
+
+
+def test_offpolicy_and_trust_region_modules_import_torch_only():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = "import rl_core.offpolicy, rl_core.trust_region, sys, json; print(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                         text=True, check=True)
+    mods = set(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert not {"gymnasium", "transformers", "rlhf", "rl_core.control", "rl_core.infra"} & mods
