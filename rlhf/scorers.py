@@ -25,7 +25,8 @@ from typing import Any
 from rl_core.infra.config import UserError
 from rlhf.reward_model import RewardModel
 
-__all__ = ["Scorer", "is_function_ref", "load_function", "load_scorer", "call_scorer"]
+__all__ = ["Scorer", "is_function_ref", "load_function", "load_scorer", "call_scorer", "scorer_name", "load_scorers",
+           "score_each"]
 
 Scorer = Callable[[Sequence[str], Sequence[str]], Sequence[float]]
 
@@ -80,3 +81,32 @@ def call_scorer(scorer: Scorer, prompts: Sequence[str], responses: Sequence[str]
         raise UserError(f"{name} returned a non-finite score ({scores[i]}) for pair {i}: "
                         f"prompt={prompts[i]!r} response={responses[i]!r}")
     return scores
+
+
+# ----------------------------------------------------------------------------- several rewards
+def scorer_name(spec: str) -> str:
+    """The name a reward is logged under: a function's name, or a reward-model directory's last component."""
+    return spec.partition(":")[2] if is_function_ref(spec) else Path(spec).expanduser().name
+
+
+def load_scorers(specs: Sequence[str], *, device: Any = None, batch_size: int = 32,
+                 what: Sequence[str] | None = None) -> list[tuple[str, Scorer]]:
+    """``[(name, scorer)]`` of several reward specs (:func:`load_scorer` each); names are made unique by
+    appending ``_<index>`` to a repeated one. ``what`` names each spec's config field in errors."""
+    out: list[tuple[str, Scorer]] = []
+    seen: set[str] = set()
+    for i, spec in enumerate(specs):
+        name = scorer_name(spec)
+        name = f"{name}_{i}" if name in seen else name
+        seen.add(name)
+        out.append((name, load_scorer(spec, device=device, batch_size=batch_size,
+                                      what=what[i] if what else f"reward {i}")))
+    return out
+
+
+def score_each(scorers: Sequence[tuple[str, Scorer]], prompts: Sequence[str], responses: Sequence[str]) -> Any:
+    """``[N, K]`` float32 tensor: column k is scorer k's checked scores (:func:`call_scorer`) of the N pairs."""
+    import torch  # heavy import: only where scores become tensors
+
+    cols = [torch.tensor(call_scorer(s, prompts, responses, name), dtype=torch.float32) for name, s in scorers]
+    return torch.stack(cols, dim=1)

@@ -37,6 +37,17 @@ Algorithms (``algo``):
   reward-to-go of the shaped rewards minus a baseline -- the batch's mean return (``batch_mean``) or a moving
   average of it over steps (``moving_average``, Williams' running average); plain policy-gradient loss, one epoch.
 
+Several rewards: ``extra_rewards`` adds reward-model directories or ``module:function`` scorers beside
+``reward_model`` (e.g. ``rlhf.rewards:response_words`` with a negative weight: a length penalty); every reward
+scores every response, each one's mean is logged as ``rewards/<name>/mean``, and
+:func:`rl_core.advantages.combine_rewards` makes one score of them with ``reward_weights``, summing the raw
+rewards (``sum_then_normalize``, TRL's default: the algorithm's own baseline and scaling come after) or each
+standardised first (``normalize_then_sum``: per prompt group for rloo/grpo, over the batch for ppo/reinforce).
+GRPO's TRL flags: ``scale_rewards`` (group | batch | none, :func:`rl_core.advantages.scaled_group_advantages`),
+``loss_aggregation`` (dapo | bnpo | grpo | dr_grpo, :func:`rl_core.losses.aggregate_token_loss`; it applies to
+every algorithm's clipped loss) and ``clip_eps_high``; the KL-in-the-loss term is k3 times the ratio
+(``rl_core.ppo.ppo_update``'s ``ref_kl_importance_correction``, docs/kl.md).
+
 Output directory (besides ``config.yaml``, ``metrics.jsonl``, ``summary.json`` of :mod:`rlhf.engine`)::
 
     output_dir/                   the final policy as a plain HF directory (safetensors, config, tokenizer)
@@ -72,18 +83,28 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.advantages import gae, group_advantages, leave_one_out_advantages, reward_to_go
+from rl_core.advantages import (
+    REWARD_AGGREGATIONS,
+    REWARD_SCALINGS,
+    combine_rewards,
+    gae,
+    group_advantages,
+    leave_one_out_advantages,
+    reward_to_go,
+    scaled_group_advantages,
+)
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rl_core.infra.guard import NonFiniteGuard, guarded_clip_grad_norm
 from rl_core.infra.runs import atomic_write_text
 from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_rewards
+from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
 from rlhf.engine import Run, TrainConfig, start_run
 from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
-from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorer
+from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
 from rlhf.sequence import (
     forward_logits,
     gather_token_logprobs,
@@ -153,7 +174,23 @@ class PPOConfig(SamplingConfig, TrainConfig):
     whiten_rewards: bool = option(False, "whiten the shaped per-token rewards (masked, mean kept; TRL's "
                                   "whiten_rewards)")
     grpo_kl: Literal["loss", "reward"] = option("loss", "grpo: KL as a k3 penalty in the loss (TRL) or in the reward")
-    grpo_scale_std: bool = option(True, "grpo: divide group-centred scores by the group std (false: Dr. GRPO)")
+    grpo_scale_std: bool = option(True, "grpo: divide group-centred scores by the group std (false: Dr. GRPO, "
+                                  "the same as scale_rewards: none)")
+    scale_rewards: Literal["group", "batch", "none"] = option(
+        "group", "grpo: scale the group-centred scores by the group's std, the whole batch's std, or not at all "
+                 "(TRL's scale_rewards; none is Dr. GRPO)")
+    loss_aggregation: Literal["dapo", "bnpo", "grpo", "dr_grpo"] = option(
+        "dapo", "how a minibatch's per-token clipped loss is reduced (TRL's GRPO loss_type): dapo/bnpo token mean, "
+                "grpo mean of per-sequence means, dr_grpo sum / (rows * max_new_tokens)")
+    clip_eps_high: float | None = option(None, "upper ratio clip 1 + clip_eps_high (DAPO's clip-higher; null = "
+                                         "clip_eps)")
+    extra_rewards: list[str] = option([], "further rewards beside reward_model: reward-model directories or "
+                                      "'module:function' scorers (e.g. rlhf.rewards:response_words), each logged as "
+                                      "rewards/<name>/mean")
+    reward_weights: list[float] = option([], "one weight per reward, reward_model first (empty = all 1)")
+    reward_aggregation: Literal["sum_then_normalize", "normalize_then_sum"] = option(
+        "sum_then_normalize", "several rewards: the weighted sum of the raw rewards, or of each standardised first "
+                              "(per prompt group for rloo/grpo, over the batch for ppo/reinforce)")
     reinforce_baseline: Literal["batch_mean", "moving_average"] = option(
         "moving_average", "reinforce baseline: this batch's mean return, or a moving average over steps")
     baseline_decay: float = option(0.9, "reinforce moving-average baseline: weight of the old value")
@@ -186,6 +223,16 @@ class PPOConfig(SamplingConfig, TrainConfig):
         check(self.micro_batch_size is None or self.micro_batch_size > 0, "micro_batch_size must be > 0 or null")
         check(bool(self.model.strip()), "model must name the policy's starting model")
         check(bool(self.reward_model.strip()), "reward_model must name a reward-model directory or 'module:function'")
+        check(not self.reward_weights or len(self.reward_weights) == 1 + len(self.extra_rewards),
+              f"reward_weights needs one weight per reward (reward_model + {len(self.extra_rewards)} extra_rewards = "
+              f"{1 + len(self.extra_rewards)}), got {len(self.reward_weights)}")
+        check(self.clip_eps_high is None or self.clip_eps_high > 0, "clip_eps_high must be > 0 or null")
+        for name, allowed in (("loss_aggregation", GRPO_LOSS_TYPES), ("scale_rewards", REWARD_SCALINGS),
+                              ("reward_aggregation", REWARD_AGGREGATIONS)):
+            check(getattr(self, name) in allowed,
+                  f"{name} must be one of {'|'.join(allowed)}, got {getattr(self, name)!r}")
+        if self.reward_aggregation == "normalize_then_sum" and self.algo not in ("rloo", "grpo"):
+            check(self.rollout_prompts >= 2, "normalize_then_sum standardises over the batch: it needs >= 2 responses")
         if self.algo in ("rloo", "grpo"):
             check(self.num_samples_per_prompt >= 2,
                   f"algo {self.algo} compares the k samples of a prompt: num_samples_per_prompt must be >= 2, "
@@ -297,13 +344,21 @@ def generate(policy: torch.nn.Module, tokenizer: Any, prompts: list[str], cfg: P
     return rollout, decode_responses(tokenizer, rollout)
 
 
-def score(scorer: Scorer, prompts: list[str], responses: list[str], rollout: Rollout, eos_id: int,
-          missing_eos_penalty: float | None, device: Any) -> torch.Tensor:
-    """2. ``[N]`` scores of the decoded pairs, minus ``missing_eos_penalty`` where a response never ended."""
-    scores = torch.tensor(call_scorer(scorer, prompts, responses, "reward_model"), device=device)
-    if missing_eos_penalty is not None:
-        scores = torch.where(rollout.ended_with_eos(eos_id), scores, scores - missing_eos_penalty)
-    return scores
+def score(scorers: list[tuple[str, Scorer]], prompts: list[str], responses: list[str], rollout: Rollout, eos_id: int,
+          cfg: PPOConfig, device: Any) -> tuple[torch.Tensor, dict[str, float]]:
+    """2. ``([N] scores, means)``: the rewards of the decoded pairs, minus ``missing_eos_penalty`` where a response
+    never ended. With ``extra_rewards``, every reward scores every pair (``rewards/<name>/mean`` in ``means``)
+    and :func:`rl_core.advantages.combine_rewards` makes one score of them (weights, ``reward_aggregation``)."""
+    per_reward = score_each(scorers, prompts, responses).to(device)
+    if len(scorers) == 1:
+        scores, means = per_reward[:, 0], {}
+    else:
+        group = cfg.num_samples_per_prompt if cfg.algo in ("rloo", "grpo") else None
+        scores = combine_rewards(per_reward, cfg.reward_weights or None, cfg.reward_aggregation, group_size=group)
+        means = {f"rewards/{name}/mean": float(per_reward[:, j].mean()) for j, (name, _) in enumerate(scorers)}
+    if cfg.missing_eos_penalty is not None:
+        scores = torch.where(rollout.ended_with_eos(eos_id), scores, scores - cfg.missing_eos_penalty)
+    return scores, means
 
 
 @torch.no_grad()
@@ -356,7 +411,10 @@ def grpo_advantages(scores: torch.Tensor, rewards: torch.Tensor, ref_logprobs: t
     """5 (grpo). (score - group mean) / group std (Shao et al. 2024, eq. 3's A-hat), of the raw scores when the KL
     is a loss term (then the reference log-probs ride along for ppo_update) or of the KL-shaped sequence reward."""
     group_scores = scores if cfg.ref_kl_in_loss else rewards.sum(-1)
-    out = {"advantages": group_advantages(group_scores, k, normalize_std=cfg.grpo_scale_std)}
+    if cfg.scale_rewards == "group" or not cfg.grpo_scale_std:  # GRPO's group std, or Dr. GRPO's none
+        out = {"advantages": group_advantages(group_scores, k, normalize_std=cfg.grpo_scale_std)}
+    else:  # TRL's other scale_rewards: the batch's std, or none
+        out = {"advantages": scaled_group_advantages(group_scores, k, cfg.scale_rewards)}
     if cfg.ref_kl_in_loss:
         out["ref_logprobs"] = ref_logprobs
     return out
@@ -412,6 +470,8 @@ def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, to
         max_grad_norm=cfg.max_grad_norm or None, target_kl=cfg.target_kl,
         value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
         loss_kind=cfg.loss_kind, ref_kl_coef=kl_coef if cfg.ref_kl_in_loss else 0.0,
+        loss_aggregation=cfg.loss_aggregation, clip_eps_high=cfg.clip_eps_high,
+        max_completion_length=cfg.max_new_tokens,
         generator=generator, backward=run.accelerator.backward,
         clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes)
 
@@ -456,7 +516,9 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     run = start_run(cfg, stage=cfg.algo, resume=resume)
     run.require_full_weights("sampling rollouts (each process generates for its own prompts)")
     device = run.accelerator.device
-    scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model")
+    scorers = load_scorers([cfg.reward_model, *cfg.extra_rewards], device=device, batch_size=cfg.reward_batch_size,
+                           what=["reward_model"] + ["extra_rewards"] * len(cfg.extra_rewards))
+    scorer = scorers[0][1]  # held-out evaluation reports the reward model's score (eval/score)
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
     tokenizer, model, ref = load_models(cfg, device)
@@ -498,7 +560,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
                                       device)
         t_generated = time.perf_counter()
         # 2. score: reward model / function on the decoded pairs; penalise responses that never ended
-        scores = score(scorer, prompts, responses, rollout, eos_id, cfg.missing_eos_penalty, device)
+        scores, reward_means = score(scorers, prompts, responses, rollout, eos_id, cfg, device)
         # 3. reference logprobs and the critic's old values (old logprobs: the sampler's)
         ref_logprobs, old_values = reference_logprobs(ref, trained, rollout, cfg.temperature)
         # 4. KL-shaped rewards: -kl_coef * KL_t on every response token, + score on the last one
@@ -520,6 +582,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         run.track({
             **step_metrics(scores, shaped, rollout, batch, up, trained.has_values, kl_ctl.value, eos_id, optimizer,
                            guard.skipped),
+            **reward_means,
             "time/rollout_s": t_generated - t_start,
             "time/step_s": t_end - t_start,
             "time/step_cpu_s": time.process_time() - cpu_start,  # CPU seconds: comparable on a shared machine
