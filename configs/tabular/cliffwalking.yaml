@@ -3,9 +3,9 @@
 # path away from the cliff: Sutton & Barto 2018, example 6.6; set epsilon_start/epsilon_end to 0.1.)
 env_id: CliffWalking-v1
 gamma: 0.99
-eval_policy: uniform
-eval_episodes: 1000
-record_at: [10, 30, 100, 300, 1000]
+# no MC / TD(0) here: a uniform random walk takes thousands of steps to reach the goal (a fall only
+# sends it back to the start), and the optimal policy is deterministic (one episode gives its exact value)
+methods: [policy_evaluation, policy_iteration, value_iteration, sarsa, q_learning]
 control_episodes: 200
 max_episode_steps: 100
 alpha: 0.5
