@@ -23,8 +23,8 @@ class OfflineConfig:
     mode: Literal["collect", "train"] = option("train", "collect: record a data set; train: fit algo to a data set")
     env_id: str = option("CartPole-v1", "Gymnasium environment id (collect: where the data come from; train: where "
                                         "the agent is evaluated)")
-    output_dir: str = option("runs/offline", "run directory: config.yaml, summary.json (+ train: metrics.jsonl, "
-                                             "checkpoint.pt, learning_curve.png)")
+    output_dir: str = option("runs/offline/run", "run directory (never datasets_dir or above it): config.yaml, "
+                                                 "summary.json (+ train: metrics.jsonl, checkpoint.pt, learning_curve.png)")
     seed: int = option(0, "seed of torch, minibatch sampling, the collected episodes and the evaluation episodes")
     torch_threads: int = option(1, "torch intra-op threads (1 is fastest for tiny MLPs)")
     datasets_dir: str = option("runs/offline/datasets", "root of the local Minari data sets "
