@@ -17,7 +17,8 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, Union
 
-from rl_core.infra.config import ConfigError, UserError
+from rl_core.infra.config import ConfigError, UserError, check_values
+from rl_core.infra.runs import os_error_text
 
 _MISSING = object()
 
@@ -178,6 +179,7 @@ def build_config(cls: type, data: dict[str, Any] | None, *, prefix: str = "", fr
         else:
             kwargs[key_norm] = coerce(value, tp, f"{prefix}{key_norm}", from_cli)
     try:
+        check_values(cls, kwargs)  # finite floats, ints in range, declared bounds: before __post_init__ uses them
         return cls(**kwargs)
     except ConfigError as e:
         raise ConfigError(f"{prefix}{e}" if prefix else str(e)) from None
@@ -196,6 +198,12 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     import yaml
 
     p = Path(path)
+    try:
+        p.stat()  # is_file() alone calls a file that may not be read "not found"
+    except PermissionError as e:
+        raise UserError(f"config file {p}: {os_error_text(e)}") from None
+    except OSError:
+        pass
     if not p.is_file():
         raise UserError(f"config file not found: {p}")
     try:

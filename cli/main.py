@@ -165,6 +165,8 @@ def build_parser(name: str, spec: Command, cls: type) -> argparse.ArgumentParser
     if spec.run_dir:
         g.add_argument("--overwrite", action="store_true", help="replace an output_dir that already holds a run")
         g.add_argument("--resume", action="store_true", help="continue the run in output_dir from its latest checkpoint")
+        g.add_argument("--resume_changed_inputs", "--resume-changed-inputs", action="store_true",
+                       help="with --resume: continue although a model or data file changed since the run started")
     g.add_argument("--threads", type=int, default=None, metavar="N",
                    help="torch CPU threads (default: all cores / processes per machine, or $RLHF_THREADS)")
     if name in DISTRIBUTED:
@@ -213,8 +215,11 @@ def run_command(name: str, argv: list[str]) -> Any:
     if spec.run_dir:
         def prepare() -> None:
             print(f"# rlhf {name}: resolved config\n{config_yaml(cfg)}", file=sys.stderr, flush=True)
+            # the pipeline redoes the stages whose inputs changed; every other command refuses to resume on them
             prepare_output_dir(cfg.output_dir, cfg, overwrite=ns.overwrite, resume=ns.resume,
-                               check_config=not spec.resume_any_config)
+                               check_config=not spec.resume_any_config, inputs={"config": ns.config},
+                               record_inputs=not spec.resume_any_config,
+                               accept_changed_inputs=ns.resume_changed_inputs)
 
         if getattr(ns, "accelerate_config", None) and not _launched():
             # refuse a bad config or output_dir here, in one line, before any process starts; the launched

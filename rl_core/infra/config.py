@@ -17,6 +17,7 @@ import math
 from typing import Any
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1  # what a torch/numpy integer holds: the default bounds of an int field
+SEED_MAX = 2**32 - 1  # numpy's seeding takes [0, 2**32): the default bounds of every field named `seed`
 
 
 class UserError(Exception):
@@ -81,7 +82,8 @@ def check_values(cls: type, values: dict[str, Any]) -> None:
     """The generic numeric checks on the values a config class is about to be built from (before its
     ``__post_init__``, which may then rely on them): every float (and each float of a list) finite unless the
     field says ``finite=False``, every number within the field's ``min``/``max``, every int within int64 when
-    the field gives no bounds. Nested sections are configs of their own, checked when they are built.
+    the field gives no bounds (a ``seed`` within [0, 2**32 - 1]). Nested sections are configs of their own,
+    checked when they are built.
 
     Outside these a value fails deep inside torch with a traceback (an int beyond int64, an lr beyond
     float32), or runs without a single usable step (``dpo --beta inf``)."""
@@ -90,8 +92,11 @@ def check_values(cls: type, values: dict[str, Any]) -> None:
         if key not in fields:
             continue
         items = value if isinstance(value, (list, tuple)) else [value]
+        md = fields[key].metadata
+        if key == "seed" and "min" not in md and "max" not in md:
+            md = {**md, "min": 0, "max": SEED_MAX}
         for i, v in enumerate(items):
-            _check_number(key if items is not value else f"{key}[{i}]", v, fields[key].metadata)
+            _check_number(key if items is not value else f"{key}[{i}]", v, md)
 
 
 def _check_number(name: str, value: Any, md: Any) -> None:

@@ -46,6 +46,7 @@ _NOT_RUN = {CONFIG_FILE, LOCK_FILE, INPUTS_FILE}
 
 _held: dict[str, int] = {}  # resolved output dir -> fd of its flock'ed .lock, held by this process
 _pending: set[Path] = set()  # resolved output dirs whose old run this process moved aside
+_pending_inputs: dict[Path, dict[str, Any]] = {}  # inputs.json of resumed runs, written once they have started
 
 
 def holds_run(path: Path) -> bool:
@@ -112,7 +113,12 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
             raise UserError(f"output_dir {out} already holds a run; pass --resume to continue it "
                             "or --overwrite to replace it")
     if prints is not None:
-        write_json(out / INPUTS_FILE, {"format": "rlhf.inputs/1", "inputs": prints})
+        record = {"format": "rlhf.inputs/1", "inputs": prints}
+        if resume and (out / INPUTS_FILE).is_file():
+            # a resume on accepted changes records them once it has started: one that fails first changes nothing
+            _pending_inputs[out.resolve()] = record
+        else:
+            write_json(out / INPUTS_FILE, record)
     save_config(cfg, out / CONFIG_FILE)
     return out
 
@@ -390,10 +396,18 @@ def run_started(run_dir: str | Path) -> None:
     """The run writing ``run_dir`` has started cleanly (it logged its first row): the run an ``--overwrite``
     of ``run_dir`` or of a directory above it (the pipeline's) moved aside is deleted now."""
     d = Path(run_dir).resolve()
+    _write_pending_inputs(lambda out: _within(d, out))
     for out in _pending | {Path(k) for k in _env_locks()}:
         if _within(d, out) and (out / ASIDE_DIR).is_dir():
             shutil.rmtree(out / ASIDE_DIR, ignore_errors=True)
             _pending.discard(out)
+
+
+def _write_pending_inputs(which: Any) -> None:
+    for out in [o for o in _pending_inputs if which(o)]:
+        record = _pending_inputs.pop(out)
+        if (out / INPUTS_FILE).is_file():
+            write_json(out / INPUTS_FILE, record)
 
 
 def end_runs(ok: bool) -> str:
@@ -401,6 +415,8 @@ def end_runs(ok: bool) -> str:
     the new run failed before it started, put back; then the output-directory locks are released. Returns what
     a failure's error line should add ('' when nothing was put back)."""
     restored = []
+    _write_pending_inputs(lambda out: ok)
+    _pending_inputs.clear()
     for out in list(_pending):
         if (out / ASIDE_DIR).is_dir():
             try:

@@ -115,6 +115,15 @@ def test_wrong_type(tmp_path, capsys, where, argv_extra, text, needle):
     (["control", "--num_envs", "0"], "num_envs must be > 0"),
     (["control", "--gamma", "1.5"], "gamma must be in [0.0, 1.0]"),
     (["pipeline", "--dpo.beta", "0"], "dpo.beta must be > 0"),
+    # the generic checks of every numeric field: finite floats, ints within int64, seeds numpy can take
+    (["dpo", "--beta", "inf"], "beta must be finite, got inf"),
+    (["sft", "--lr", "nan"], "lr must be a number, got nan"),
+    (["ppo", "--kl_coef", "nan"], "kl_coef must be a number, got nan"),
+    (["control", "--gamma", "nan"], "gamma must be a number, got nan"),
+    (["sft", "--max_steps", "1e30"], "max_steps must fit a 64-bit integer"),
+    (["sft", "--seed", "99999999999"], "seed must be in [0, 4294967295], got 99999999999"),
+    (["control", "--seed", "-1"], "seed must be in [0, 4294967295], got -1"),
+    (["pipeline", "--sft.seed", "4294967296"], "sft.seed must be in [0, 4294967295]"),
 ])
 def test_out_of_range_values(tmp_path, capsys, argv, needle):
     one_line_error(main([*argv, "--output_dir", str(tmp_path / "o")]), capsys, needle)
@@ -292,7 +301,8 @@ def test_existing_run_is_untouched_by_bad_input(finished_sft, tmp_path, capsys):
     one_line_error(main([*argv, "--config", str(tmp_path / "bad.yaml")]), capsys, "did you mean 'batch_size'")
     one_line_error(main(argv), capsys, "already holds a run")
     data.write_text(data.read_text() + '{"prompt": "oops"\n')
-    one_line_error(main([*argv, "--resume"]), capsys, f"{data} line 65: malformed JSON")
+    one_line_error(main([*argv, "--resume"]), capsys, f"train_data: {data} changed")  # refused: the data changed
+    one_line_error(main([*argv, "--resume", "--resume_changed_inputs"]), capsys, f"{data} line 65: malformed JSON")
     assert snapshot(run) == before
 
 

@@ -350,3 +350,25 @@ def test_resume_refuses_inputs_that_changed_since_the_run_started(tmp_path, caps
     data.unlink()
     with pytest.raises(UserError, match="data .* is gone"):
         resume()
+
+
+def test_resume_on_changed_training_data_through_the_cli(finished, tmp_path, capsys):
+    argv, run = finished
+    data = Path(argv[argv.index("--train_data") + 1])
+    before = snapshot(run)
+    data.write_text(data.read_text() + '{"prompt": "the plot", "completion": "was fine ."}\n')
+    capsys.readouterr()
+    one_line_error(main([*argv, "--output_dir", str(run), "--resume"]), capsys,
+                   f"--resume: train_data: {data} changed (", "--resume_changed_inputs")
+    assert snapshot(run) == before
+    assert main([*argv, "--output_dir", str(run), "--resume", "--resume_changed_inputs"]) == 0
+    assert "warning: --resume_changed_inputs: train_data:" in capsys.readouterr().err
+
+
+def test_overwrite_refuses_a_config_file_inside_the_output_dir(finished, capsys):
+    argv, run = finished
+    before = snapshot(run)
+    capsys.readouterr()
+    code = main([*argv, "--output_dir", str(run), "--config", str(run / "config.yaml"), "--overwrite"])
+    one_line_error(code, capsys, f"--overwrite would delete config {run / 'config.yaml'}")
+    assert snapshot(run) == before
