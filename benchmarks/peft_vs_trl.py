@@ -200,6 +200,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--contenders", default="", help="run only these stage/impl/variant names (e.g. "
+                   "dpo/rlhf/lora,dpo/trl/lora); default: every stage x variant x implementation")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "peft_vs_trl.json"))
     p.add_argument("--worker", default="", help=argparse.SUPPRESS)
     p.add_argument("--model_dir", default="", help=argparse.SUPPRESS)
@@ -221,6 +223,10 @@ def main() -> None:
               f"{args.repeats} repeats; load {os.getloadavg()[0]:.2f}", flush=True)
         for stage in stages:
             contenders = [f"{stage}/{impl}/{v}" for v in variants for impl in ("rlhf", "trl")]
+            if args.contenders:
+                contenders = [c for c in contenders if c in args.contenders.split(",")]
+            if not contenders:
+                continue
             rate = "tokens_per_s" if stage == "sft" else "pairs_per_s"
             runs |= run_contenders(__file__, contenders, args, keys, model, sft_data if stage == "sft" else pairs,
                                    env, lambda r, rate=rate: f"{r['s_per_step']:6.2f} s/step  {r[rate]:8.1f} "
