@@ -26,6 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
+from rl_core.infra.checkpoint import io_errors, io_reason
 from rl_core.infra.config import UserError
 
 PAD_TOKEN = "<pad>"
@@ -139,8 +140,8 @@ def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None
         with quiet_loading(local_only):
             model = AutoModelForCausalLM.from_pretrained(source, local_files_only=local_only,
                                                          dtype=dtype or torch.float32)
-    except (OSError, ValueError) as e:
-        raise UserError(f"model {name}: could not be loaded as a causal LM ({str(e).splitlines()[0]})") from None
+    except load_errors() as e:
+        raise load_failure(name, "a causal LM", e) from None
     if tokenizer is not None:
         match_tokenizer(model, tokenizer)
     return model
@@ -232,11 +233,50 @@ def save_model_atomic(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
     out = Path(out_dir)
     tmp = out.parent / f".tmp-{out.name}"
     shutil.rmtree(tmp, ignore_errors=True)
-    save_model(model, tokenizer, tmp)
+    try:
+        save_model(model, tokenizer, tmp)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk leaves no half-written directory behind
+        if isinstance(e, io_errors()):
+            raise UserError(f"could not save the model {out} ({io_reason(e, out.parent)})") from None
+        raise
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
     return out
+
+
+def load_errors() -> tuple[type[BaseException], ...]:
+    """What ``from_pretrained`` raises for a model that is missing, damaged or does not fit its config."""
+    from safetensors import SafetensorError
+
+    return (OSError, ValueError, RuntimeError, SafetensorError)
+
+
+def load_failure(name: str, what: str, e: BaseException) -> UserError:
+    """The one line for a model that would not load: damaged weights name their file, weights that do not
+    fit ``config.json`` say so, anything else gives the loader's first line."""
+    first = str(e).splitlines()[0] if str(e) else type(e).__name__
+    if type(e).__name__ == "SafetensorError":
+        bad = next((f.name for f in sorted(Path(name).glob("*.safetensors")) if _unreadable_safetensors(f)), None)
+        return UserError(f"model {name}: {bad or 'a .safetensors file'} is damaged (truncated or corrupted: "
+                         f"{first}); save or copy it again")
+    if "mismatch" in str(e).lower():
+        return UserError(f"model {name}: the weights do not match its config.json (tensor shapes differ: the "
+                         "config or the weights were replaced)")
+    return UserError(f"model {name}: could not be loaded as {what} ({first})")
+
+
+def _unreadable_safetensors(path: Path) -> bool:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            for key in f.keys():
+                f.get_slice(key)
+        return False
+    except Exception:  # noqa: BLE001 -- any failure to open it is the answer
+        return True
 
 
 # ----------------------------------------------------------------------------- reward models
@@ -273,8 +313,8 @@ def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = N
         with quiet_loading(local_only):
             model = AutoModelForSequenceClassification.from_pretrained(
                 source, num_labels=1, local_files_only=local_only, dtype=dtype or torch.float32)
-    except (OSError, ValueError, KeyError, RuntimeError) as e:
-        raise UserError(f"model {name}: could not be loaded as a reward model ({str(e).splitlines()[0]})") from None
+    except (*load_errors(), KeyError) as e:
+        raise load_failure(name, "a reward model", e) from None
     finally:
         log.removeFilter(quiet)
     if model.config.num_labels != 1:

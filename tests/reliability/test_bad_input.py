@@ -462,11 +462,39 @@ def _damaged_copy(model_dir: Path, dst: Path, how: str) -> Path:
 def test_damaged_model_weights(how, sft_argv, tiny_model_dir, tmp_path, capsys):
     model = _damaged_copy(tiny_model_dir, tmp_path / "model", how)
     argv = [*_with(sft_argv, "--model", str(model)), "--output_dir", str(tmp_path / "o")]
-    one_line_error(main(argv), capsys, "safetensors file", "damaged")
+    one_line_error(main(argv), capsys, f"model {model}: model.safetensors is damaged")
+
+
+def test_weights_that_do_not_match_config_json(sft_argv, tiny_model_dir, tmp_path, capsys):
+    model = _damaged_copy(tiny_model_dir, tmp_path / "model", "none")
+    config = json.loads((model / "config.json").read_text())
+    config["intermediate_size"] *= 2
+    (model / "config.json").write_text(json.dumps(config))
+    argv = [*_with(sft_argv, "--model", str(model)), "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, f"model {model}: the weights do not match its config.json")
 
 
 @pytest.mark.parametrize("how", ["truncated", "corrupted header"])
 def test_damaged_reward_model(how, stage_argv, ppo_world, tmp_path, capsys):
     rm = _damaged_copy(ppo_world["rm"], tmp_path / "rm", how)
+    from rlhf.reward_model import RewardModel
+
     argv = [*_with(stage_argv["ppo"], "--reward_model", str(rm)), "--output_dir", str(tmp_path / "o")]
-    one_line_error(main(argv), capsys, "safetensors file", "damaged")
+    one_line_error(main(argv), capsys, f"model {rm}: model.safetensors is damaged")
+    with pytest.raises(UserError, match="model.safetensors is damaged"):
+        RewardModel.from_pretrained(str(rm))
+
+
+def test_disk_full_saving_an_intermediate_model_removes_its_temporary_dir(tmp_path, monkeypatch):
+    """PPO's and DPO's models/step-N (save_model_atomic): the soak found the half-written .tmp-step-N left."""
+    import rlhf.models
+
+    def full(model, tokenizer, out, state_dict=None):
+        Path(out).mkdir(parents=True)
+        (Path(out) / "model.safetensors").write_bytes(b"\0" * 10)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(rlhf.models, "save_model", full)
+    with pytest.raises(UserError, match=r"could not save the model .*step-0000003 \(No space left on device; .* free"):
+        rlhf.models.save_model_atomic(None, None, tmp_path / "models" / "step-0000003")
+    assert not list((tmp_path / "models").iterdir())
