@@ -148,6 +148,19 @@ def run_contenders(script: str, contenders: list[str], args: argparse.Namespace,
     return runs
 
 
+def run_worker(worker: Callable[[argparse.Namespace], dict], args: argparse.Namespace) -> dict:
+    """Run a contender with every temporary directory it makes (output dirs, saved models) inside one that is
+    removed when it returns: a 135M-shape run writes half a gigabyte."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bench_worker_") as tmp:
+        tempfile.tempdir = tmp
+        try:
+            return worker(args)
+        finally:
+            tempfile.tempdir = None
+
+
 def bench_env() -> dict[str, str]:
     """The subprocesses' environment: offline, quiet, the repository importable."""
     return {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",

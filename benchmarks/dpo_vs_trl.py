@@ -52,6 +52,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _pairs import (  # noqa: E402
+    run_worker,
     announce,
     add_model_arguments,
     bench_env,
@@ -170,7 +171,7 @@ def main() -> None:
     p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
-        print("RESULT " + json.dumps(_worker(args)), flush=True)
+        print("RESULT " + json.dumps(run_worker(_worker, args)), flush=True)
         return
 
     contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]

@@ -40,6 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _pairs import (  # noqa: E402
+    run_worker,
     announce,
     DEMO,
     add_model_arguments,
@@ -140,7 +141,7 @@ def main() -> None:
     ap.add_argument("--data_file", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print("RESULT " + json.dumps(_worker(args)), flush=True)
+        print("RESULT " + json.dumps(run_worker(_worker, args)), flush=True)
         return
     contenders = [c.strip() for c in args.contenders.split(",") if c.strip()]
     if "rlhf" not in contenders or "trl" not in contenders or set(contenders) - set(CONTENDERS):
