@@ -816,6 +816,10 @@ class Run:
         self._signals.restore()
         if self._signals.requested:  # a signal during the final phase: the run is complete, stop after it
             raise StopRequested(f"{self.stage}: finished, then stopped by {self._signals.name}", self._signals.signum)
+        if self.step and self.skipped_steps >= self.step:
+            # no silent success: a run that never updated its model (e.g. every loss NaN) must not exit 0
+            raise UserError(f"{self.stage}: every one of the {self.step} steps was skipped (a NaN/inf loss or "
+                            f"gradient each time): the model in {self.out} is unchanged; check the data and lr")
         return full
 
     # ------------------------------------------------------------------ internals

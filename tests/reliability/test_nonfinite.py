@@ -152,3 +152,17 @@ def test_nonfinite_weights_are_never_checkpointed(stage_argv, tmp_path, monkeypa
     assert harness.checkpoint_steps(run / "checkpoints") == [1]
     assert _all_finite(run / "checkpoints" / "step-0000001")
     assert not (run / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize("stage", ["sft", "dpo"])
+def test_a_run_whose_every_step_was_skipped_exits_non_zero(stage, stage_argv, tmp_path, monkeypatch, capsys):
+    """No silent failure (the issue's `dpo --beta inf`, which the config now refuses): fewer steps than the
+    ten-in-a-row stop, every one skipped, used to exit 0 with an unchanged model."""
+    import importlib
+
+    module, attr, _ = TARGETS[stage]
+    _poison(monkeypatch, importlib.import_module(module), attr, set(range(1, 100)))
+    run = tmp_path / "run"
+    code = main([*stage_argv[stage], "--output_dir", str(run), "--max_steps", "3", "--on_nonfinite", "skip"])
+    line = _error_line(capsys)
+    assert code == 2 and line.startswith(f"error: {stage}: every one of the 3 steps was skipped"), line
