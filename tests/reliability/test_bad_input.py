@@ -498,3 +498,13 @@ def test_disk_full_saving_an_intermediate_model_removes_its_temporary_dir(tmp_pa
     with pytest.raises(UserError, match=r"could not save the model .*step-0000003 \(No space left on device; .* free"):
         rlhf.models.save_model_atomic(None, None, tmp_path / "models" / "step-0000003")
     assert not list((tmp_path / "models").iterdir())
+
+
+@pytest.mark.parametrize("p, needle", [(1.5, "must be a probability in [0, 1], got 1.5"),
+                                       (-0.2, "must be a probability in [0, 1], got -0.2")])
+def test_pair_probabilities_outside_0_1(p, needle, stage_argv, pairs_files, tmp_path, capsys):
+    rows = [json.loads(ln) for ln in pairs_files["test"].read_text().splitlines()]
+    rows[1]["p_chosen"] = p
+    bad = write_jsonl(tmp_path / "eval.jsonl", rows)
+    argv = [*_with(stage_argv["reward"], "--eval_data", str(bad)), "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, f"{bad} line 2: field 'p_chosen' {needle}")
