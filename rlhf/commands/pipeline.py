@@ -11,6 +11,10 @@ Stages, in order, each in its own subdirectory of ``output_dir`` (its ``config.y
     dpo/      rlhf dpo         DPO on the preference pairs                    (run_dpo)
     rloo/     rlhf ppo         algo rloo                                      (run_rloo)
     grpo/     rlhf ppo         algo grpo                                      (run_grpo)
+    kto/      rlhf kto         KTO on the pairs, unpaired (chosen good, rejected bad) (run_kto)
+    orpo/     rlhf dpo         loss_type orpo (reference-free)                (run_orpo)
+    simpo/    rlhf dpo         loss_type simpo (reference-free)               (run_simpo)
+    online_dpo/ rlhf online_dpo  pairs sampled from the policy, labelled by the reward model (run_online_dpo)
     eval/     rlhf evaluate    SFT, every policy and its intermediate models, on held-out prompts
     report.md rlhf report      tables and figures/ from the files above
 
@@ -54,6 +58,8 @@ from rl_core.infra.runs import CONFIG_FILE, config_diff, load_config_dict, prepa
 from rlhf.engine import run_on_main
 from rlhf.commands.dpo import DPOConfig
 from rlhf.commands.evaluate import EvaluateConfig
+from rlhf.commands.kto import KTOConfig
+from rlhf.commands.online_dpo import OnlineDPOConfig
 from rlhf.commands.ppo import PPOConfig
 from rlhf.commands.preferences import PreferencesConfig
 from rlhf.commands.report import write_report
@@ -63,10 +69,10 @@ from rlhf.tasks.config import TaskConfig
 
 MARKER = "pipeline_stage.json"
 STATE_FILE = "pipeline.json"
-POLICIES = ("ppo", "dpo", "rloo", "grpo")
+POLICIES = ("ppo", "dpo", "rloo", "grpo", "kto", "orpo", "simpo", "online_dpo")
 # Stages that train on rlhf.engine: under `accelerate launch` every process runs them (data parallel); the
 # others (task files, preference sampling, evaluation) run on the main process only.
-DATA_PARALLEL = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo")
+DATA_PARALLEL = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo", "kto", "orpo", "simpo", "online_dpo")
 
 
 @dataclass(frozen=True)
@@ -87,11 +93,16 @@ STAGES = (
     Stage("dpo", "rlhf.commands.dpo:train_dpo", ("sft", "prefs"), "summary.json"),
     Stage("rloo", "rlhf.commands.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
     Stage("grpo", "rlhf.commands.ppo:train_ppo", ("task", "sft", "reward"), "summary.json"),
+    Stage("kto", "rlhf.commands.kto:train_kto", ("sft", "prefs"), "summary.json"),
+    Stage("orpo", "rlhf.commands.dpo:train_dpo", ("sft", "prefs"), "summary.json"),
+    Stage("simpo", "rlhf.commands.dpo:train_dpo", ("sft", "prefs"), "summary.json"),
+    Stage("online_dpo", "rlhf.commands.online_dpo:train_online_dpo", ("task", "sft", "reward"), "summary.json"),
     Stage("eval", "rlhf.commands.evaluate:run_evaluate", ("task", "sft", "reward", *POLICIES), "eval.json"),
 )
 # The config section of each stage (a stage directory name is not always its section's name).
 SECTION = {"task": "task", "base": "pretrain", "sft": "sft", "prefs": "preferences", "reward": "reward",
-           "ppo": "ppo", "dpo": "dpo", "rloo": "rloo", "grpo": "grpo", "eval": "evaluate"}
+           "ppo": "ppo", "dpo": "dpo", "rloo": "rloo", "grpo": "grpo", "kto": "kto",
+           "orpo": "orpo", "simpo": "simpo", "online_dpo": "online_dpo", "eval": "evaluate"}
 # Fields the pipeline derives from the run directory: setting them in a section is an error (null, where a stage
 # accepts it for an optional input, switches that input off).
 DERIVED = {
@@ -105,6 +116,8 @@ DERIVED = {
     "evaluate": ("output_dir", "models", "names", "reference", "prompts", "reward_model"),
 }
 DERIVED["rloo"] = DERIVED["grpo"] = DERIVED["ppo"]
+DERIVED["kto"] = DERIVED["orpo"] = DERIVED["simpo"] = DERIVED["dpo"]
+DERIVED["online_dpo"] = ("output_dir", "model", "reward_model", "train_prompts")
 
 
 @dataclass
@@ -116,6 +129,10 @@ class PipelineConfig:
     run_dpo: bool = option(True, "train a policy with DPO (dpo/)")
     run_rloo: bool = option(False, "train a policy with RLOO (rloo/)")
     run_grpo: bool = option(False, "train a policy with GRPO (grpo/)")
+    run_kto: bool = option(False, "train a policy with KTO on the unpaired preference data (kto/)")
+    run_orpo: bool = option(False, "train a policy with ORPO, reference-free (orpo/)")
+    run_simpo: bool = option(False, "train a policy with SimPO, reference-free (simpo/)")
+    run_online_dpo: bool = option(False, "train a policy with online DPO, labels from the reward model (online_dpo/)")
     eval_intermediate: bool = option(True, "evaluate the policies' intermediate models too (the gold-vs-KL frontier)")
     task: TaskConfig = option(TaskConfig(), "the task's data sets (rlhf task)")
     pretrain: PretrainConfig = option(PretrainConfig(), "the base model (rlhf pretrain)")
@@ -126,6 +143,10 @@ class PipelineConfig:
     dpo: DPOConfig = option(DPOConfig(), "DPO (rlhf dpo)")
     rloo: PPOConfig = option(PPOConfig(algo="rloo", num_samples_per_prompt=4), "RLOO (rlhf ppo, algo rloo)")
     grpo: PPOConfig = option(PPOConfig(algo="grpo", num_samples_per_prompt=4), "GRPO (rlhf ppo, algo grpo)")
+    kto: KTOConfig = option(KTOConfig(), "KTO (rlhf kto)")
+    orpo: DPOConfig = option(DPOConfig(loss_type="orpo", beta=0.5), "ORPO (rlhf dpo, loss_type orpo)")
+    simpo: DPOConfig = option(DPOConfig(loss_type="simpo", beta=2.0, simpo_gamma=1.0), "SimPO (rlhf dpo, loss_type simpo)")
+    online_dpo: OnlineDPOConfig = option(OnlineDPOConfig(), "online DPO (rlhf online_dpo)")
     evaluate: EvaluateConfig = option(EvaluateConfig(), "the evaluation of SFT and every policy (rlhf evaluate)")
 
     def __post_init__(self) -> None:
@@ -140,6 +161,8 @@ class PipelineConfig:
                                       f"({getattr(value, f)!r} given); remove it")
         check(self.rloo.algo == "rloo", f"rloo.algo must be rloo, got {self.rloo.algo!r}")
         check(self.grpo.algo == "grpo", f"grpo.algo must be grpo, got {self.grpo.algo!r}")
+        check(self.orpo.loss_type == "orpo", f"orpo.loss_type must be orpo, got {self.orpo.loss_type!r}")
+        check(self.simpo.loss_type == "simpo", f"simpo.loss_type must be simpo, got {self.simpo.loss_type!r}")
 
     def enabled(self, stage: str) -> bool:
         return getattr(self, f"run_{stage}", True)
@@ -197,9 +220,12 @@ def stage_config(cfg: PipelineConfig, stage: str) -> Any:
                        reward_model=str(r / "reward"), critic_model=None,
                        train_prompts=str(task / "rl_prompts_train.jsonl"),
                        test_prompts=_maybe(sec.test_prompts, task / "rl_prompts_test.jsonl"))
-    if stage == "dpo":
-        return replace(sec, output_dir=str(r / "dpo"), model=str(r / "sft"), train_data=str(r / "prefs" / "train.jsonl"),
+    if stage in ("dpo", "kto", "orpo", "simpo"):
+        return replace(sec, output_dir=str(r / stage), model=str(r / "sft"), train_data=str(r / "prefs" / "train.jsonl"),
                        eval_data=_maybe(sec.eval_data, r / "prefs" / "test.jsonl"))
+    if stage == "online_dpo":
+        return replace(sec, output_dir=str(r / stage), model=str(r / "sft"), reward_model=str(r / "reward"),
+                       train_prompts=str(task / "rl_prompts_train.jsonl"))
     if stage == "eval":
         # SFT (the reference) first, then each policy's intermediate models and final model: these exist once
         # the policy stages are done, which is why this config is built right before the stage runs.

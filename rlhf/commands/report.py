@@ -3,8 +3,8 @@
 Inputs (whatever of them exists; a missing piece is skipped with a note, so a partial run still renders)::
 
     RUN_DIR/eval/eval.json        rlhf evaluate's results: "sft", "<method>@<step>" (intermediate models) and
-                                  "<method>" (final models) for method in ppo, dpo, rloo, grpo
-    RUN_DIR/<stage>/metrics.jsonl each stage's training curves (base, sft, reward, ppo, dpo, rloo, grpo)
+                                  "<method>" (final models) for method in ppo, dpo, rloo, grpo, kto, orpo, simpo, online_dpo
+    RUN_DIR/<stage>/metrics.jsonl each stage's training curves (base, sft, reward and every policy stage)
     RUN_DIR/<stage>/summary.json  steps (where a final model sits on its method's line), reward accuracy
     RUN_DIR/prefs/stats.json      the Bayes-optimal accuracy of the simulated annotators
     RUN_DIR/pipeline.json         per-stage status and wall time (rlhf pipeline)
@@ -37,14 +37,14 @@ from rlhf.evaluation import COLUMNS, metrics_table
 
 REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
-METHODS = ("ppo", "dpo", "rloo", "grpo")
+METHODS = ("ppo", "dpo", "rloo", "grpo", "kto", "orpo", "simpo", "online_dpo")
 # A method "trades fluency for score" from the first checkpoint whose grammatical fraction lies this far below
 # SFT's while its gold score is above SFT's: a judge that cannot see coherence is being exploited from there on.
 # 0.05 is about two standard errors of a 400-sample fraction near 0.6 (sqrt(0.24 / 400) = 0.024).
 FLUENCY_DROP = 0.05
 # Stages whose training curves are drawn, in pipeline order, and the metrics shown first for each
 # (any other numeric metric of the stage follows, up to MAX_PANELS panels).
-CURVE_STAGES = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo")
+CURVE_STAGES = ("base", "sft", "reward", "ppo", "dpo", "rloo", "grpo", "kto", "orpo", "simpo", "online_dpo")
 PREFERRED = {
     "base": ["train/loss", "eval/loss", "eval/perplexity"],
     "sft": ["train/loss", "eval/loss"],
@@ -211,7 +211,8 @@ def _numeric_series(rows: list[dict[str, Any]]) -> dict[str, tuple[list[int], li
 
 def curve_keys(stage: str, series: dict[str, Any]) -> list[str]:
     """The metrics drawn for a stage: its preferred ones that exist, then others, up to MAX_PANELS."""
-    preferred = PREFERRED.get("ppo" if stage in ("rloo", "grpo") else stage, [])
+    preferred = PREFERRED.get({"rloo": "ppo", "grpo": "ppo", "kto": "dpo", "orpo": "dpo", "simpo": "dpo",
+                               "online_dpo": "dpo"}.get(stage, stage), [])
     keys = [k for k in preferred if k in series]
     # the rest, skipping bookkeeping (data/*, learning rate, throughput)
     rest = [k for k in series if k not in keys and not k.startswith(("data/", "train/learning_rate", "train/tokens"))

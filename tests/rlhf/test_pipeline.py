@@ -65,7 +65,7 @@ def test_tiny_pipeline_end_to_end(built):
     run = root / RUN
     # CPU time, not wall time: CI machines are shared (about 15 s on an idle core; 2 minutes is the budget)
     assert cpu_seconds < 120, f"the tiny pipeline took {cpu_seconds:.0f} CPU seconds"
-    assert statuses(state) == {s.name: "ran" for s in STAGES if s.name not in ("rloo", "grpo")} | {"report": "ran"}
+    assert statuses(state) == {s.name: "ran" for s in STAGES if PipelineConfig().enabled(s.name)} | {"report": "ran"}
     for stage in ("task", "base", "sft", "prefs", "reward", "ppo", "dpo", "eval"):
         assert (run / stage / "config.yaml").is_file() and (run / stage / "pipeline_stage.json").is_file(), stage
     for stage in ("base", "sft", "reward", "ppo", "dpo"):
@@ -91,7 +91,7 @@ def test_second_run_skips_every_stage(run_copy):
     stamps = {p: p.stat().st_mtime_ns for p in run_copy.glob("*/summary.json")}
     state = run_pipeline(tiny_config(), resume=True)
     assert {k: v for k, v in statuses(state).items() if k != "report"} == \
-        {s.name: "skipped" for s in STAGES if s.name not in ("rloo", "grpo")}
+        {s.name: "skipped" for s in STAGES if PipelineConfig().enabled(s.name)}
     assert {p: p.stat().st_mtime_ns for p in run_copy.glob("*/summary.json")} == stamps
 
 
