@@ -470,6 +470,42 @@ def encode_messages(tokenizer: Any, messages: list[dict[str, str]], *,
     return ids, (assistant if assistant_only_loss else [1] * len(ids)), first
 
 
+UNKNOWN_SHARE_WARNING = 0.05  # more unknown tokens than this share of a data set's tokens: a warning
+
+
+def warn_unknown_tokens(tokenizer: Any, sequences: Sequence[Sequence[int]], source: str) -> float:
+    """Warn (stderr) when more than :data:`UNKNOWN_SHARE_WARNING` of the tokens are the tokenizer's unknown
+    token: the data is in a script or alphabet the tokenizer does not cover, and training on it would learn
+    ``<unk>``. Returns the share."""
+    unk = getattr(tokenizer, "unk_token_id", None)
+    total = sum(len(s) for s in sequences)
+    if unk is None or not total:
+        return 0.0
+    share = sum(list(s).count(unk) for s in sequences) / total
+    if share > UNKNOWN_SHARE_WARNING:
+        print(f"warning: {source}: {share:.0%} of the tokens are unknown to the tokenizer "
+              f"({tokenizer.unk_token}); is it the tokenizer this data was meant for?", file=sys.stderr, flush=True)
+    return share
+
+
+def _check_renders(row: dict[str, Any], where: str, fmt: str, conversational: bool, tokenizer: Any) -> None:
+    """DataError naming the row when it is not of the file's kind (text or chat, as the first row) or the
+    tokenizer's chat template refuses it."""
+    if fmt == "prompt_completion" and is_conversational_value(row["prompt"]) != conversational:
+        kinds = ("a message list", "a string")
+        raise DataError(f"{where}: field 'prompt' is {kinds[conversational]} but the first row's is "
+                        f"{kinds[not conversational]}; a data file is all text or all chat")
+    if fmt == "messages" or conversational:
+        msgs = row["messages"] if fmt == "messages" else [*row["prompt"], *row["completion"]]
+        if not getattr(tokenizer, "chat_template", None):
+            return  # encode_messages says so, once
+        try:
+            tokenizer.apply_chat_template(msgs, tokenize=False)
+        except Exception as e:  # noqa: BLE001 -- jinja's TemplateError, or whatever the template raises
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise DataError(f"{where}: the chat template refuses this conversation ({first})") from None
+
+
 def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train", format: Format = "auto",
                      max_length: int = 128, truncation: Truncation = "truncate", completion_only_loss: bool = True,
                      skip_invalid: bool = False) -> tuple[list[dict[str, list[int]]], DataStats]:
@@ -493,6 +529,10 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
     if conversational_pc:
         from trl.data_utils import apply_chat_template  # heavy import: only for chat-formatted pairs
 
+    # every row rendered once before any is encoded: a row of the other kind, or one the chat template refuses
+    # (roles out of order, a missing system message...), is named here rather than failing deep in the loop
+    for row, where in zip(rows.rows, rows.where):
+        _check_renders(row, where, fmt, conversational_pc, tokenizer)
     examples = []
     for row, where in zip(rows.rows, rows.where):
         if fmt == "prompt_completion":
@@ -524,6 +564,7 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
         stats.tokens += len(ids)
         stats.loss_tokens += sum(mask[1:])
     stats.examples = len(examples)
+    warn_unknown_tokens(tokenizer, [ex["input_ids"] for ex in examples], str(source))
     if stats.dropped_too_long or stats.truncated:
         print(f"note: {source}: {stats.truncated} examples truncated and {stats.dropped_too_long} dropped "
               f"at max_length {max_length} (truncation: {truncation})", file=sys.stderr, flush=True)

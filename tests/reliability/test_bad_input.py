@@ -508,3 +508,51 @@ def test_pair_probabilities_outside_0_1(p, needle, stage_argv, pairs_files, tmp_
     bad = write_jsonl(tmp_path / "eval.jsonl", rows)
     argv = [*_with(stage_argv["reward"], "--eval_data", str(bad)), "--output_dir", str(tmp_path / "o")]
     one_line_error(main(argv), capsys, f"{bad} line 2: field 'p_chosen' {needle}")
+
+
+# ----------------------------------------------------------------------------- chat rows, unknown tokens
+def test_sft_file_mixing_text_and_chat_rows(sft_argv, tmp_path, capsys):
+    chat = {"prompt": [{"role": "user", "content": "the movie was"}],
+            "completion": [{"role": "assistant", "content": "great ."}]}
+    mixed = write_jsonl(tmp_path / "mixed.jsonl", [GOOD, GOOD, chat])
+    argv = [*_with(sft_argv, "--train_data", str(mixed)), "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, f"{mixed} line 3: field 'prompt' is a message list but the first row's is "
+                   "a string")
+
+
+STRICT_TEMPLATE = ("{% for m in messages %}{% if (m['role'] == 'user') != (loop.index0 % 2 == 0) %}"
+                   "{{ raise_exception('Conversation roles must alternate user/assistant/user/assistant/...') }}"
+                   "{% endif %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
+                   "{% if add_generation_prompt %}assistant:{% endif %}")
+
+
+def test_chat_rows_the_template_refuses_name_the_row(sft_argv, tiny_model_dir, tmp_path, capsys):
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model_dir, model)
+    cfg_path = model / "tokenizer_config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg.pop("chat_template", None)
+    cfg_path.write_text(json.dumps(cfg))
+    (model / "chat_template.jinja").write_text(STRICT_TEMPLATE)
+    ok = {"messages": [{"role": "user", "content": "the movie was"}, {"role": "assistant", "content": "great ."}]}
+    bad = {"messages": [{"role": "user", "content": "the movie"}, {"role": "user", "content": "was"},
+                        {"role": "assistant", "content": "great ."}]}
+    data = write_jsonl(tmp_path / "chat.jsonl", [ok, ok, bad])
+    argv = [*_with(_with(sft_argv, "--model", str(model)), "--train_data", str(data)),
+            "--output_dir", str(tmp_path / "o")]
+    one_line_error(main(argv), capsys, f"{data} line 3: the chat template refuses this conversation",
+                   "roles must alternate")
+
+
+def test_mostly_unknown_tokens_warn(tokenizer, capsys):
+    from rlhf.data import warn_unknown_tokens
+
+    if tokenizer.unk_token_id is None:
+        pytest.skip("this tokenizer has no unknown token")
+    ids = tokenizer("映画は素晴らしかった 映画はひどかった", add_special_tokens=False)["input_ids"]
+    share = warn_unknown_tokens(tokenizer, [ids], "x.jsonl")
+    assert share > 0.5
+    err = capsys.readouterr().err
+    assert "warning: x.jsonl:" in err and "of the tokens are unknown to the tokenizer" in err
+    ok = tokenizer("the movie was great .", add_special_tokens=False)["input_ids"]
+    assert warn_unknown_tokens(tokenizer, [ok], "y.jsonl") == 0.0 and "warning" not in capsys.readouterr().err
