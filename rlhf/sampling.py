@@ -19,6 +19,7 @@ same samples:
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,6 +28,7 @@ import torch
 
 from rl_core.infra.config import UserError, check, option
 from rlhf.data import is_conversational_value, load_rows
+from rlhf.reward_model import model_max_length
 from rlhf.rollout import Rollout, decode_responses, encode_prompts, sample
 from rlhf.sequence import forward_logits, gather_token_logprobs, shift_mask
 
@@ -99,12 +101,27 @@ def load_prompts(source: str, tokenizer: Any, *, split: str = "train", skip_inva
 
 
 # ----------------------------------------------------------------------------- the sampler
+_WARNED: list[int] = []  # the position-limit warning is given once per process
+
+
 @torch.no_grad()
 def sample_batch(model: Any, tokenizer: Any, prompts: Sequence[str], *, max_new_tokens: int,
                  temperature: float = 1.0, top_k: int = 0, top_p: float = 1.0, generator: torch.Generator | None = None,
                  max_prompt_length: int | None = None, device: Any = None) -> Rollout:
     """One batch of responses, one per prompt, from the KV-cache sampler (``temperature`` 0: greedy)."""
-    ids, attn, _ = encode_prompts(tokenizer, list(prompts), max_prompt_length=max_prompt_length, device=device)
+    # a prompt and its response must fit the model's positions (beyond them: an IndexError deep in the model):
+    # longer prompts keep their last tokens, with a warning; a max_new_tokens that leaves no room is refused
+    limit = model_max_length(model, tokenizer)
+    room = limit - max_new_tokens
+    if room < 1:
+        raise UserError(f"max_new_tokens {max_new_tokens} leaves no room for a prompt: the model takes {limit} "
+                        "positions in all; lower max_new_tokens")
+    cut = room if max_prompt_length is None else min(max_prompt_length, room)
+    ids, attn, n_cut = encode_prompts(tokenizer, list(prompts), max_prompt_length=cut, device=device)
+    if n_cut and cut == room and (max_prompt_length is None or room < max_prompt_length) and not _WARNED:
+        _WARNED.append(room)
+        print(f"warning: prompts longer than {room} tokens keep their last {room}: the model takes {limit} positions "
+              f"and max_new_tokens is {max_new_tokens}", file=sys.stderr, flush=True)
     greedy = temperature == 0
     return sample(model, ids, attn, max_new_tokens=max_new_tokens, eos_token_id=tokenizer.eos_token_id,
                   pad_token_id=tokenizer.pad_token_id, temperature=1.0 if greedy else temperature, top_k=top_k,

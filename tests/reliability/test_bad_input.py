@@ -556,3 +556,18 @@ def test_mostly_unknown_tokens_warn(tokenizer, capsys):
     assert "warning: x.jsonl:" in err and "of the tokens are unknown to the tokenizer" in err
     ok = tokenizer("the movie was great .", add_special_tokens=False)["input_ids"]
     assert warn_unknown_tokens(tokenizer, [ok], "y.jsonl") == 0.0 and "warning" not in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- the model's positions
+def test_prompt_plus_response_beyond_the_models_positions(tiny_model_dir, tmp_path, capsys):
+    """The tiny model takes 128 positions: a longer prompt used to fail with an IndexError inside the model."""
+    from transformers import AutoConfig
+
+    limit = AutoConfig.from_pretrained(tiny_model_dir).max_position_embeddings
+    prompts = write_jsonl(tmp_path / "p.jsonl", [{"prompt": " ".join(["the movie was great"] * limit)}])
+    base = ["generate", "--model", str(tiny_model_dir), "--prompts_file", str(prompts), "--threads", "1"]
+    assert main([*base, "--max_new_tokens", "4", "--output_file", str(tmp_path / "out.jsonl")]) == 0
+    err = capsys.readouterr().err
+    assert f"keep their last {limit - 4}: the model takes {limit} positions" in err, err[-2000:]
+    one_line_error(main([*base, "--max_new_tokens", str(limit)]), capsys,
+                   f"max_new_tokens {limit} leaves no room for a prompt: the model takes {limit} positions")
