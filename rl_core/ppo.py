@@ -86,6 +86,7 @@ def ppo_update(
     backward: Callable[[torch.Tensor], None] | None = None,
     clip_grad_norm: Callable[[list[torch.nn.Parameter], float], torch.Tensor | float] | None = None,
     reduce_stat: Callable[[float], float] | None = None,
+    reduce_count: Callable[[float], float] | None = None,
 ) -> dict[str, float]:
     """Run ``n_epochs`` of minibatch gradient steps on a rollout batch; return mean diagnostics.
 
@@ -152,6 +153,11 @@ def ppo_update(
             minibatch's ``approx_kl`` before the target-KL test, so that every worker stops at the same
             minibatch (a worker that stopped alone would leave the others waiting in the gradient
             all-reduce). Default: the local value (one worker).
+        reduce_count: ``reduce_count(x) -> mean of x over data-parallel workers``, applied to each minibatch's
+            number of real elements for the ``dapo`` aggregation: a micro-batch's weight is its count over that
+            mean, so that after the workers' gradient average (DDP's all-reduce, FSDP's reduce-scatter) the step
+            is the mean over every real element of the global minibatch -- what one worker on all of it computes
+            -- rather than the mean of per-worker means. Default: the local count (one worker).
 
     Returns:
         Means over the performed minibatches (those that took an optimizer step):
@@ -228,7 +234,8 @@ def ppo_update(
             else:
                 keep = torch.broadcast_to(mask != 0, old_logprobs.shape)
                 counts = keep.reshape(keep.shape[0], -1).sum(dim=1).to(torch.float64).cpu()
-            total_count = max(float(counts.sum()), 1.0)
+            total_count = float(counts.sum()) if reduce_count is None else float(reduce_count(float(counts.sum())))
+            total_count = max(total_count, 1.0)
             rows = old_logprobs.shape[0]
             n_micro = -(-rows // micro)
 

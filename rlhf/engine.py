@@ -662,18 +662,70 @@ class Run:
         return list(gather_object(part))
 
     @property
+    def fsdp(self) -> bool:
+        """True under FSDP (GPUs, or CPU processes switched by :func:`shard_on_cpu`)."""
+        return "FSDP" in str(self.accelerator.distributed_type).upper()
+
+    @property
     def sharded(self) -> bool:
         """True when no process holds the full weights (FSDP, DeepSpeed ZeRO-3)."""
         acc = self.accelerator
         dtype = str(acc.distributed_type).upper()
-        if "FSDP" in dtype:
+        if self.fsdp:
             return True
         plugin = getattr(acc.state, "deepspeed_plugin", None)
         return "DEEPSPEED" in dtype and plugin is not None and int(getattr(plugin, "zero_stage", 0) or 0) == 3
 
+    def full_weights(self, model: torch.nn.Module) -> Any:
+        """A context in which every process holds ``model``'s full weights, so that it can run the model (or a
+        submodule) alone, as often as it likes: PPO's sampling (each process generates for its own prompts and
+        stops when its own rows end), a main-process-only evaluation. Under FSDP2 each sharded module is
+        all-gathered once on entry (resharding after forward off) and resharded on exit -- the full model's
+        memory for the duration, as DeepSpeed-Chat's hybrid engine gathers for generation (Yao et al. 2023).
+        Elsewhere it does nothing. Every process must enter it."""
+        import contextlib
+
+        return _Unsharded(model) if self.fsdp else contextlib.nullcontext()
+
+    def grad_clipper(self, model: torch.nn.Module) -> Callable[[Iterable[torch.nn.Parameter], float], Any]:
+        """``clip(params, max_norm) -> total norm`` (:func:`rl_core.ppo.ppo_update`'s ``clip_grad_norm``):
+        ``accelerator.clip_grad_norm_``. Under FSDP2 it clips ``model.parameters()`` as they are at the call: the
+        root module's parameters are other objects between a no-grad forward and the next backward (kept
+        unsharded), and accelerate's FSDP clip needs exactly the model's current parameters."""
+        acc = self.accelerator
+        if not self.fsdp:
+            return acc.clip_grad_norm_
+        return lambda _params, max_norm: acc.clip_grad_norm_(list(model.parameters()), max_norm)
+
+    def full_state_dict(self, model: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor] | None:
+        """The full (gathered) state dict of the prepared ``model`` under FSDP / ZeRO-3, the keys under ``prefix``
+        with the prefix removed (``"policy."`` for one submodule); None when the weights are not sharded (save the
+        module itself). A collective: every process must call it; the dict is the main process's."""
+        if not self.sharded:
+            return None
+        state = dict(self.accelerator.get_state_dict(model) or {})
+        # tied parameters (lm_head and embed_tokens) come back as separate gathered copies: one tensor again, as
+        # in the model, so that save_pretrained leaves the tied name out as it does on a single process
+        aliases: dict[int, list[str]] = {}
+        for name, p in self.accelerator.unwrap_model(model).named_parameters(remove_duplicate=False):
+            aliases.setdefault(id(p), []).append(name)
+        for names in aliases.values():
+            present = [n for n in names if n in state]
+            for n in present[1:]:
+                state[n] = state[present[0]]
+        return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+
+    def sum_over_processes(self, value: torch.Tensor) -> torch.Tensor:
+        """A tensor summed over all processes (every process must call it; one process: itself), e.g.
+        :func:`rl_core.masked.masked_whiten`'s ``all_reduce``."""
+        if self.accelerator.num_processes == 1:
+            return value
+        return self.accelerator.reduce(value.clone(), "sum")
+
     def require_full_weights(self, what: str) -> None:
-        """A one-line UserError when ``what`` needs the full model on one process but the weights are sharded."""
-        if self.sharded:
+        """A one-line UserError when ``what`` needs the full model on one process but the weights are sharded by
+        DeepSpeed ZeRO-3 (under FSDP the stage gathers them: :meth:`full_weights`, :meth:`full_state_dict`)."""
+        if self.sharded and not self.fsdp:
             raise UserError(f"{self.stage}: {what} needs the full weights on each process, which "
                             f"{self.accelerator.distributed_type} shards; use configs/accelerate/ddp_multi_gpu.yaml "
                             "or deepspeed_zero2.yaml (docs/distributed.md)")
@@ -776,9 +828,12 @@ class Run:
         return final
 
     # ------------------------------------------------------------------ the end
-    def finish(self, model: torch.nn.Module | None, tokenizer: Any, summary: dict[str, Any]) -> dict[str, Any]:
+    def finish(self, model: torch.nn.Module | None, tokenizer: Any, summary: dict[str, Any],
+               state_dict: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
         """Save the final model as a plain HF directory in ``output_dir`` (when ``model`` is given) and
-        write ``summary.json`` (the stage's summary plus steps, runtime, throughput). Returns the summary."""
+        write ``summary.json`` (the stage's summary plus steps, runtime, throughput). Returns the summary.
+        ``state_dict``: the model's weights when the stage gathered them itself (a submodule of the prepared
+        model under FSDP, :meth:`full_state_dict`); otherwise they are gathered here when sharded."""
         if self._bar is not None:
             self._bar.close()
             self._bar = None
@@ -797,7 +852,8 @@ class Run:
             full["loop_tokens_per_second"] = self.metrics.total_tokens / max(self.metrics.loop_time, 1e-9)
         full.update(summary)
         # FSDP / ZeRO-3 shard the weights: gathering them is a collective, on every process (DDP: nothing to do)
-        state_dict = acc.get_state_dict(model) if model is not None and self.sharded else None
+        if state_dict is None and model is not None and self.sharded:
+            state_dict = self.full_state_dict(model)
         if self.is_main:
             try:
                 if model is not None:
@@ -840,6 +896,84 @@ def use_cpu() -> bool:
 def num_launched_processes() -> int:
     """How many processes `accelerate launch` / torchrun started for this run (1 when not launched)."""
     return int(os.environ.get("WORLD_SIZE", "1") or 1)
+
+
+def shard_on_cpu(accelerator: Any) -> None:
+    """FSDP without an accelerator: switch a gloo ``MULTI_CPU`` run launched with an FSDP config
+    (``ACCELERATE_USE_FSDP`` and the ``FSDP_*`` variables the launcher sets) to accelerate's FSDP code path.
+
+    accelerate 1.16 enables FSDP only for accelerator process groups (``AcceleratorState`` sets
+    ``DistributedType.FSDP`` when the type is ``MULTI_GPU``, ``MULTI_XPU``, ...; ``MULTI_CPU`` is not among them),
+    so with ``cpu=True`` it keeps the FSDP variables and silently runs plain data parallelism. torch's FSDP2
+    (``fully_shard``) itself runs on a CPU device mesh with gloo (all-gather and reduce-scatter are gloo
+    collectives), so the state is switched to ``DistributedType.FSDP`` with the plugin the launch describes;
+    ``prepare``, ``clip_grad_norm_``, ``save_state``/``load_state`` (sharded, ``torch.distributed.checkpoint``) and
+    ``get_state_dict`` then take their FSDP branches. A no-op elsewhere (GPUs: accelerate does it itself).
+    """
+    from accelerate.state import PartialState
+    from accelerate.utils import DistributedType, FullyShardedDataParallelPlugin
+
+    state = accelerator.state
+    if not (use_cpu() and accelerator.num_processes > 1):
+        return
+    if os.environ.get("ACCELERATE_USE_DEEPSPEED", "false").lower() == "true":
+        _deepspeed_on_cpu(state)
+        return
+    wanted = os.environ.get("ACCELERATE_USE_FSDP", "false").lower() == "true"
+    if not wanted or getattr(state, "fsdp_plugin", None) is not None:
+        return
+    plugin = FullyShardedDataParallelPlugin()  # from the launch's FSDP_* variables
+    if plugin.fsdp_version != 2:
+        raise UserError("FSDP on CPU needs FSDP2: set fsdp_version: 2 in the accelerate config "
+                        "(configs/accelerate/fsdp_cpu.yaml)")
+    if state.mixed_precision != "no":
+        plugin.set_mixed_precision(state.mixed_precision)
+    state.fsdp_plugin = plugin
+    # AcceleratorState copies PartialState's shared dict whenever it is built again: set the type in both
+    state.distributed_type = PartialState._shared_state["distributed_type"] = DistributedType.FSDP
+
+
+def _deepspeed_on_cpu(state: Any) -> None:
+    """:func:`shard_on_cpu` for a DeepSpeed launch (``ACCELERATE_USE_DEEPSPEED``): accelerate 1.16 selects
+    ``DistributedType.DEEPSPEED`` only without ``cpu=True``; DeepSpeed's CPU accelerator runs ZeRO over gloo."""
+    from accelerate.state import PartialState
+    from accelerate.utils import DeepSpeedPlugin, DistributedType
+
+    if getattr(state, "deepspeed_plugins", None) is not None:
+        return
+    plugin = DeepSpeedPlugin()  # from the launch's ACCELERATE_DEEPSPEED_* variables
+    plugin.set_mixed_precision(state.mixed_precision)
+    plugin.select(_from_accelerator_state=True)
+    state.deepspeed_plugins = plugin
+    state.distributed_type = PartialState._shared_state["distributed_type"] = DistributedType.DEEPSPEED
+
+
+class _Unsharded:
+    """Every FSDP2 module of ``model`` all-gathered on entry and kept so through forwards; resharded on exit."""
+
+    def __init__(self, model: torch.nn.Module):
+        from torch.distributed.fsdp import FSDPModule
+
+        self.modules = [m for m in model.modules() if isinstance(m, FSDPModule)]
+        self.saved: list[bool] = []
+
+    def __enter__(self) -> None:
+        if self.modules:
+            # the root's lazy initialisation (a root forward's first act) before any submodule runs alone: a block
+            # run first would initialise as a root of its own, and the real root's forward would then fail
+            self.modules[0]._get_fsdp_state()._lazy_init()
+        for m in self.modules:
+            groups = m._get_fsdp_state()._fsdp_param_groups
+            # (a group reshards after forward iff it has a post-forward mesh: what set_reshard_after_forward sets)
+            self.saved.append(any(g.post_forward_mesh_info is not None for g in groups) if groups else True)
+            m.set_reshard_after_forward(False, recurse=False)
+            m.unshard()
+
+    def __exit__(self, *exc: Any) -> None:
+        for m, saved in zip(self.modules, self.saved):
+            m.reshard()
+            m.set_reshard_after_forward(saved, recurse=False)
+        self.saved = []
 
 
 def run_on_main(fn: Callable[[], Any]) -> Any:
@@ -906,6 +1040,7 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
                               log_with=log_with, step_scheduler_with_optimizer=False,
                               project_config=ProjectConfiguration(project_dir=str(out),
                                                                   logging_dir=str(out / "tensorboard")))
+    shard_on_cpu(accelerator)
     if "DEEPSPEED" in str(accelerator.distributed_type).upper() and cfg.grad_accum_steps > 1:
         # accelerate's DeepSpeed backward also steps the DeepSpeed engine, on every micro-batch of our groups
         raise UserError(f"{stage}: grad_accum_steps {cfg.grad_accum_steps} under DeepSpeed: the DeepSpeed engine "
@@ -952,6 +1087,12 @@ def resume_position(epoch: int, batch_in_epoch: int, epoch_batches: int, saved_p
     ``num_epochs`` rather than ``max_steps`` (the number of steps, and so the learning-rate schedule, would
     change mid-run).
     """
+    if saved_type and now_type and ("FSDP" in saved_type.upper()) != ("FSDP" in now_type.upper()):
+        # an FSDP checkpoint holds each process's shard (torch.distributed.checkpoint), a DDP / 1-process one full
+        # copies: accelerate loads each only under its own kind
+        kind = "sharded by FSDP" if "FSDP" in saved_type.upper() else f"unsharded ({saved_type})"
+        raise UserError(f"cannot resume: the checkpoint is {kind} and this run is {now_type}; resume with the "
+                        f"accelerate config that wrote it ({saved_processes} process(es))")
     if saved_processes == processes:
         return epoch, batch_in_epoch
     where = f"the checkpoint was written by {saved_processes} process(es), this run has {processes}"

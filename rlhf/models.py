@@ -225,7 +225,8 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict
     return out
 
 
-def save_model_atomic(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
+def save_model_atomic(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict[str, Any] | None = None
+                      ) -> Path:
     """:func:`save_model` into a temporary directory, then a rename, so a run killed while saving never
     leaves a half-written model directory (e.g. ``models/step-N``) behind."""
     import shutil
@@ -234,7 +235,7 @@ def save_model_atomic(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
     tmp = out.parent / f".tmp-{out.name}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        save_model(model, tokenizer, tmp)
+        save_model(model, tokenizer, tmp, state_dict=state_dict)
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)  # a full disk leaves no half-written directory behind
         if isinstance(e, io_errors()):

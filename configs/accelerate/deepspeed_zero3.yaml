@@ -1,12 +1,13 @@
-# DeepSpeed ZeRO-3: parameters sharded too (needs `pip install deepspeed`). SFT, reward and DPO (with
-# save_models: false) run under it; the full 16-bit weights are gathered at the end so the output is a plain
+# DeepSpeed ZeRO-3: parameters sharded too (needs `pip install -e .[deepspeed]`). SFT, reward and DPO (with
+# save_models: false) are meant to run under it (SFT has run: 2 CPU processes, equal to one process); the full 16-bit weights are gathered at the end so the output is a plain
 # Hugging Face directory. PPO, DPO's save_models and reward's gold_eval_data need the full weights on one
 # process and stop with a one-line error: use deepspeed_zero2.yaml or ddp_multi_gpu.yaml for those.
 #   accelerate launch --config_file configs/accelerate/deepspeed_zero3.yaml -m cli.main sft --config configs/sentiment/sft.yaml --precision bf16
 # As for ZeRO-2: grad_accum_steps: 1, clipping by gradient_clipping, --resume on the same process count.
 # zero3_init_flag is false: with it, transformers would partition EVERY model a stage loads at from_pretrained
 # (DPO's frozen reference included), not only the one accelerate prepares.
-# Not exercised by the CPU test suite (it needs GPUs and deepspeed).
+# On CPU (--num_processes 2; rlhf's engine switches a CPU launch to DeepSpeed) tests/distributed/test_deepspeed.py
+# runs it (slow: deepspeed JIT-compiles a communication op on its first run).
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:

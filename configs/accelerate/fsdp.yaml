@@ -1,11 +1,10 @@
 # Fully sharded data parallel (FSDP2): parameters, gradients and optimizer state sharded over the GPUs, per
-# transformer block, for models that do not fit one GPU with DDP. SFT, reward and DPO (with save_models:
-# false) run under it; the final model is gathered (accelerator.get_state_dict) and saved as a plain HF
-# directory. PPO, DPO's save_models and reward's gold_eval_data need the full weights on one process and
-# stop with a one-line error: use ddp_multi_gpu.yaml for those (docs/distributed.md).
+# transformer block, for models that do not fit one GPU with DDP. Every stage runs under it: the final model is
+# gathered (every process) and saved as a plain HF directory; PPO/RLOO/GRPO sample with the policy gathered once
+# per rollout (the reference and reward models are replicated). docs/distributed.md ("FSDP2") has the details.
 #   accelerate launch --config_file configs/accelerate/fsdp.yaml -m cli.main sft --config configs/sentiment/sft.yaml --model meta-llama/Llama-3.2-1B --precision bf16
-# Checkpoints are sharded (SHARDED_STATE_DICT, torch.distributed.checkpoint): --resume on the same number
-# of processes. Not exercised by the CPU test suite (it needs GPUs).
+# Checkpoints are sharded (SHARDED_STATE_DICT, torch.distributed.checkpoint): --resume under FSDP.
+# Not run on GPUs here; its code path is what fsdp_cpu.yaml (these settings on 2 CPU processes) runs in CI.
 compute_environment: LOCAL_MACHINE
 distributed_type: FSDP
 num_processes: 8

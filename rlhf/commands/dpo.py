@@ -324,8 +324,10 @@ def evaluate_pairs(run: Run, policy: torch.nn.Module, eval_dl: Any, cfg: DPOConf
 
 def save_policy(run: Run, policy: torch.nn.Module, tokenizer: Any, cfg: DPOConfig) -> None:
     """The policy as a plain HF directory ``models/step-NNNNNNN`` (``save_models``; main process)."""
+    state = run.full_state_dict(policy) if cfg.save_models else None  # FSDP: gathered (every process)
     if cfg.save_models and run.is_main:
-        save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}")
+        save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}",
+                          state_dict=state)
     run.accelerator.wait_for_everyone()
 
 

@@ -100,12 +100,13 @@ from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_reward
 from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
+from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
 from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
-from rlhf.sequence import (
+from rlhf.sequence import (, is_stop_token
     forward_logits,
     gather_token_logprobs,
     last_token_index,
@@ -286,6 +287,9 @@ class PolicyAndCritic(torch.nn.Module):
         super().__init__()
         self.policy = policy
         self.critic = critic
+        # FSDP's transformer-based auto wrap shards the blocks the wrapped models name (LlamaDecoderLayer, ...)
+        self._no_split_modules = sorted({name for m in (policy, critic.model if critic is not None else None)
+                                         if m is not None for name in getattr(m, "_no_split_modules", None) or []})
         self.value_head: torch.nn.Linear | None = None
         if value_head:
             hidden = policy.get_input_embeddings().weight.shape[1]
@@ -344,7 +348,7 @@ def generate(policy: torch.nn.Module, tokenizer: Any, prompts: list[str], cfg: P
     return rollout, decode_responses(tokenizer, rollout)
 
 
-def score(scorers: list[tuple[str, Scorer]], prompts: list[str], responses: list[str], rollout: Rollout, eos_id: int,
+def score(scorers: list[tuple[str, Scorer]], prompts: list[str], responses: list[str], rollout: Rollout, eos_id: list[int],
           cfg: PPOConfig, device: Any) -> tuple[torch.Tensor, dict[str, float]]:
     """2. ``([N] scores, means)``: the rewards of the decoded pairs, minus ``missing_eos_penalty`` where a response
     never ended. With ``extra_rewards``, every reward scores every pair (``rewards/<name>/mean`` in ``means``)
@@ -378,25 +382,27 @@ def reference_logprobs(ref: torch.nn.Module, trained: PolicyAndCritic, rollout: 
 
 
 def shaped_rewards(scores: torch.Tensor, rollout: Rollout, ref_logprobs: torch.Tensor, kl_coef: float,
-                   cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
+                   cfg: PPOConfig, all_reduce: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
     """4. ``(rewards [N, L], stats)``: -kl_coef * KL_t on every response token, + the score on the last one
-    (:func:`rl_core.kl.kl_shaped_rewards`); whitened (mean kept) with ``whiten_rewards``."""
+    (:func:`rl_core.kl.kl_shaped_rewards`); whitened (mean kept) with ``whiten_rewards``, over every process's
+    rollout with ``all_reduce`` (a sum over processes)."""
     mask = rollout.token_mask
     rewards, shaped = kl_shaped_rewards(scores, rollout.logprobs, ref_logprobs, mask, kl_coef, cfg.kl_estimator)
     if cfg.whiten_rewards:
-        rewards = masked_whiten(rewards, mask, shift_mean=False)
+        rewards = masked_whiten(rewards, mask, shift_mean=False, all_reduce=all_reduce)
     return rewards, shaped
 
 
-def ppo_advantages(rewards: torch.Tensor, old_values: torch.Tensor, mask: torch.Tensor, cfg: PPOConfig
-                   ) -> dict[str, torch.Tensor]:
+def ppo_advantages(rewards: torch.Tensor, old_values: torch.Tensor, mask: torch.Tensor, cfg: PPOConfig,
+                   all_reduce: Any = None) -> dict[str, torch.Tensor]:
     """5 (ppo). GAE (Schulman et al. 2016, eq. 16) over the response tokens; the episode ends at the last response
-    token: V after it is 0 (terminated, no bootstrap). Whitened over the batch (masked) with ``whiten_advantages``."""
+    token: V after it is 0 (terminated, no bootstrap). Whitened over the batch (masked) with ``whiten_advantages``:
+    with ``all_reduce`` (a sum over processes) over the whole batch of every process, as one process would."""
     last = torch.arange(mask.shape[1], device=mask.device) == last_token_index(mask).unsqueeze(-1)
     next_values = torch.cat([old_values[:, 1:], torch.zeros_like(old_values[:, :1])], dim=1)
     advantages, returns = gae(rewards, old_values, next_values, last, last, cfg.gamma, cfg.lam, mask)
     if cfg.whiten_advantages:
-        advantages = masked_whiten(advantages, mask)
+        advantages = masked_whiten(advantages, mask, all_reduce=all_reduce)
     return {"advantages": advantages, "returns": returns, "old_values": old_values}
 
 
@@ -441,7 +447,7 @@ def advantages_for(run: Run, cfg: PPOConfig, scores: torch.Tensor, rewards: torc
     """5. The algorithm's advantages (and what its update needs besides), as entries of the update batch."""
     k = cfg.num_samples_per_prompt
     if cfg.algo == "ppo":
-        return ppo_advantages(rewards, old_values, mask, cfg)
+        return ppo_advantages(rewards, old_values, mask, cfg, all_reduce=run.sum_over_processes)
     if cfg.algo == "rloo":
         return rloo_advantages(rewards, k)
     if cfg.algo == "grpo":
@@ -473,11 +479,11 @@ def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, to
         loss_aggregation=cfg.loss_aggregation, clip_eps_high=cfg.clip_eps_high,
         max_completion_length=cfg.max_new_tokens,
         generator=generator, backward=run.accelerator.backward,
-        clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes)
+        clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes, reduce_count=run.mean_over_processes)
 
 
 def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollout, batch: dict[str, torch.Tensor],
-                 up: dict[str, float], has_values: bool, kl_coef: float, eos_id: int, optimizer: Any,
+                 up: dict[str, float], has_values: bool, kl_coef: float, eos_id: list[int], optimizer: Any,
                  skipped: int) -> dict[str, float]:
     """7. The step's training metrics, TRL's names (see the module docstring; the ``time/*`` ones are added by
     the loop)."""
@@ -497,7 +503,7 @@ def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollou
         "loss/policy": up["policy_loss"],
         **critic_metrics,
         "val/ratio": up["ratio"],
-        "val/num_eos_tokens": float((rollout.response_ids == eos_id).sum()),
+        "val/num_eos_tokens": float(is_stop_token(rollout.response_ids, eos_id).sum()),
         "val/response_length": float(mask.sum(-1).mean()),
         "val/advantages_mean": float(masked_mean(batch["advantages"], mask if batch["advantages"].dim() == 2
                                                  else None)),
@@ -522,7 +528,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
     tokenizer, model, ref = load_models(cfg, device)
-    eos_id = tokenizer.eos_token_id
+    eos_id = stop_token_ids(tokenizer)  # EOS and the chat template's end of turn: a response ends at either
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
     test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
                                  max_prompts=cfg.num_eval_prompts) if cfg.test_prompts else [])
@@ -539,13 +545,14 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     # the non-finite guard of ppo_update's optimizer steps (rl_core.infra.guard), checkpointed in extra_state
     guard = NonFiniteGuard(cfg.algo, cfg.on_nonfinite, update="minibatch update", warn=run.print)
     guard.skipped = int(run.extra_state.get("skipped_minibatches", 0))
-    clip_grad_norm = guarded_clip_grad_norm(guard, run.accelerator.clip_grad_norm_, where=lambda: f"step {run.step + 1}")
+    clip_grad_norm = guarded_clip_grad_norm(guard, run.grad_clipper(model), where=lambda: f"step {run.step + 1}")
 
     def evaluate() -> dict[str, float]:  # held-out prompts: the gold-score-vs-KL curve, step 0 = the SFT model
         if not test_prompts:
             return {}
-        metrics = evaluate_policy(trained.policy, ref, tokenizer, test_prompts, cfg, scorer, gold, grammar,
-                                  out_file=run.out / "eval" / f"step-{run.step:07d}.jsonl" if run.is_main else None)
+        with run.full_weights(model):  # FSDP: gathered once, so each process samples alone
+            metrics = evaluate_policy(trained.policy, ref, tokenizer, test_prompts, cfg, scorer, gold, grammar,
+                                      out_file=run.out / "eval" / f"step-{run.step:07d}.jsonl" if run.is_main else None)
         run.extra_state.setdefault("eval_curve", []).append({"step": run.step, **metrics})
         return metrics
 
@@ -556,15 +563,16 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         step = run.step + 1
         t_start, cpu_start = time.perf_counter(), time.process_time()
         # 1. generate: KV-cache sampling from the current policy
-        rollout, responses = generate(trained.policy, tokenizer, prompts, cfg, _step_generator(cfg.seed, step, 0, rank),
-                                      device)
+        with run.full_weights(model):  # FSDP: gathered once per rollout, so each process samples alone
+            rollout, responses = generate(trained.policy, tokenizer, prompts, cfg,
+                                          _step_generator(cfg.seed, step, 0, rank), device)
         t_generated = time.perf_counter()
         # 2. score: reward model / function on the decoded pairs; penalise responses that never ended
         scores, reward_means = score(scorers, prompts, responses, rollout, eos_id, cfg, device)
         # 3. reference logprobs and the critic's old values (old logprobs: the sampler's)
         ref_logprobs, old_values = reference_logprobs(ref, trained, rollout, cfg.temperature)
         # 4. KL-shaped rewards: -kl_coef * KL_t on every response token, + score on the last one
-        rewards, shaped = shaped_rewards(scores, rollout, ref_logprobs, kl_ctl.value, cfg)
+        rewards, shaped = shaped_rewards(scores, rollout, ref_logprobs, kl_ctl.value, cfg, run.sum_over_processes)
         # 5. advantages: GAE (ppo), or the critic-free baselines of rloo / grpo / reinforce
         batch = {"input_ids": rollout.input_ids, "attention_mask": rollout.attention_mask,
                  "old_logprobs": rollout.logprobs, "mask": rollout.token_mask,
@@ -592,15 +600,19 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
             run.log(evaluate())
         if run.due(cfg.save_every):
             # the model dir before the checkpoint: a run killed in between re-saves it on resume
+            policy_state = run.full_state_dict(model, prefix="policy.")  # FSDP: gathered (every process)
             if run.is_main:
-                save_model_atomic(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}")
+                save_model_atomic(trained.policy, tokenizer, run.out / "models" / f"step-{run.step:07d}",
+                                  state_dict=policy_state)
             run.save_checkpoint()
 
     # 8. the stage epilogue (final checkpoint, held-out evaluation), the plain HF model directories, summary.json
     final = run.final_evaluation(evaluate)
+    critic_state = run.full_state_dict(model, prefix="critic.model.") if trained.critic is not None else None
     if run.is_main and trained.critic is not None:
-        save_model_atomic(trained.critic.model, tokenizer, run.out / "critic")
-    return run.finish(trained.policy, tokenizer, summarize(cfg, trained, run, final, kl_ctl.value))
+        save_model_atomic(trained.critic.model, tokenizer, run.out / "critic", state_dict=critic_state)
+    return run.finish(trained.policy, tokenizer, summarize(cfg, trained, run, final, kl_ctl.value),
+                      state_dict=run.full_state_dict(model, prefix="policy."))
 
 
 def summarize(cfg: PPOConfig, trained: PolicyAndCritic, run: Run, final: dict[str, float], kl_coef: float

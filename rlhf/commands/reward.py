@@ -248,9 +248,11 @@ def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: An
     out = {}
     if eval_dl is not None:
         out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
-    if gold and run.is_main:
-        out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs, gold,
-                                                cfg.eval_batch_size)
+    if gold:
+        with run.full_weights(model):  # FSDP: gathered, so the main process can score alone
+            if run.is_main:
+                out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs,
+                                                        gold, cfg.eval_batch_size)
     return out
 
 

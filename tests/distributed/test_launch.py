@@ -36,9 +36,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def accelerate_config(path: Path) -> Path:
-    """configs/accelerate/multi_cpu.yaml with a free main_process_port (tests may run beside other runs)."""
-    cfg = yaml.safe_load((REPO / "configs" / "accelerate" / "multi_cpu.yaml").read_text())
+def accelerate_config(path: Path, name: str = "multi_cpu.yaml") -> Path:
+    """configs/accelerate/``name`` with a free main_process_port (tests may run beside other runs)."""
+    cfg = yaml.safe_load((REPO / "configs" / "accelerate" / name).read_text())
     cfg["main_process_port"] = _free_port()
     path.write_text(yaml.safe_dump(cfg))
     return path
@@ -56,15 +56,52 @@ def _max_diff(a: Path, b: Path) -> float:
     return max(float((wa[k] - wb[k]).abs().max()) for k in wa)
 
 
-@pytest.fixture(scope="module")
-def pipeline_2proc(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dist")
+def launch_pipeline(root: Path, config: str = "multi_cpu.yaml") -> tuple[Path, str]:
+    """The tiny pipeline (pipeline_2proc.yaml) under ``accelerate launch`` with configs/accelerate/``config``."""
     out = root / "run"
-    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(accelerate_config(root / "acc.yaml")),
-           "-m", "cli.main", "pipeline", "--config", str(PIPELINE), "--output_dir", str(out)]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
+           str(accelerate_config(root / "acc.yaml", config)), "-m", "cli.main", "pipeline", "--config", str(PIPELINE),
+           "--output_dir", str(out)]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=500)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return out, proc.stderr
+
+
+def check_equals_one_process(out: Path, stage: str, tmp_path: Path) -> float:
+    """Run ``stage`` of a 2-process pipeline again on 1 process with twice the batch; assert the weights agree
+    to 1e-5 and the logged losses to 1e-5 (relative). Returns the max abs weight difference."""
+    cfg = yaml.safe_load((out / stage / "config.yaml").read_text())
+    cfg["batch_size"] *= 2
+    cfg["output_dir"] = str(tmp_path / "one")
+    (tmp_path / "one.yaml").write_text(yaml.safe_dump(cfg))
+    assert main([stage, "--config", str(tmp_path / "one.yaml"), "--threads", "1"]) == 0
+    assert json.loads((tmp_path / "one" / "summary.json").read_text())["num_processes"] == 1
+    start = Path(cfg["model"])
+    if stage != "reward":  # (the reward model's head is new: nothing to compare the start with)
+        assert _max_diff(start, out / stage) > 1e-4, "training did not move the weights"
+    diff = _max_diff(tmp_path / "one", out / stage)
+    assert diff < 1e-5
+    one = [r["train/loss"] for r in read_metrics(tmp_path / "one") if "train/loss" in r]
+    two = [r["train/loss"] for r in read_metrics(out / stage) if "train/loss" in r]
+    assert one == pytest.approx(two, rel=1e-5)  # the logged loss is the global mean too
+    return diff
+
+
+def cut_after_first_checkpoint(stage_dir: Path, run: Path) -> Path:
+    """A copy of a finished 2-step run ``stage_dir`` at ``run``, as if killed after its step-1 checkpoint (the
+    step-2 checkpoint and summary.json gone, config.yaml pointing at the copy). Returns ``run``."""
+    shutil.copytree(stage_dir, run)
+    shutil.rmtree(run / "checkpoints" / "step-0000002")
+    (run / "summary.json").unlink()
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    cfg["output_dir"] = str(run)
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return run
+
+
+@pytest.fixture(scope="module")
+def pipeline_2proc(tmp_path_factory):
+    return launch_pipeline(tmp_path_factory.mktemp("dist"))
 
 
 def test_every_stage_runs_on_two_processes_and_writes_one_set_of_outputs(pipeline_2proc):
@@ -100,32 +137,13 @@ def test_two_processes_equal_one_process_with_twice_the_batch(pipeline_2proc, tm
     # (the order is a function of seed and epoch; accelerate deals batch j to process j % 2). SFT's loss is
     # normalised by the global target-token count, reward and DPO losses are means over equally many pairs,
     # and DPO's reference log-probs were computed half on each process then gathered.
-    out, _ = pipeline_2proc
-    cfg = yaml.safe_load((out / stage / "config.yaml").read_text())
-    cfg["batch_size"] *= 2
-    cfg["output_dir"] = str(tmp_path / "one")
-    (tmp_path / "one.yaml").write_text(yaml.safe_dump(cfg))
-    assert main([stage, "--config", str(tmp_path / "one.yaml"), "--threads", "1"]) == 0
-    assert json.loads((tmp_path / "one" / "summary.json").read_text())["num_processes"] == 1
-    start = Path(cfg["model"])
-    if stage != "reward":  # (the reward model's head is new: nothing to compare the start with)
-        assert _max_diff(start, out / stage) > 1e-4, "training did not move the weights"
-    assert _max_diff(tmp_path / "one", out / stage) < 1e-5
-    one = [r["train/loss"] for r in read_metrics(tmp_path / "one") if "train/loss" in r]
-    two = [r["train/loss"] for r in read_metrics(out / stage) if "train/loss" in r]
-    assert one == pytest.approx(two, rel=1e-5)  # the logged loss is the global mean too
+    check_equals_one_process(pipeline_2proc[0], stage, tmp_path)
 
 
 def test_resume_on_another_number_of_processes(pipeline_2proc, tmp_path, capsys):
     out, _ = pipeline_2proc
     # (a) a 2-process DPO checkpoint continued on 1 process (in-process): step 1 of 2 -> 2 batches consumed
-    run = tmp_path / "dpo"
-    shutil.copytree(out / "dpo", run)
-    shutil.rmtree(run / "checkpoints" / "step-0000002")
-    (run / "summary.json").unlink()
-    cfg = yaml.safe_load((run / "config.yaml").read_text())
-    cfg["output_dir"] = str(run)
-    (run / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    run = cut_after_first_checkpoint(out / "dpo", tmp_path / "dpo")
     assert main(["dpo", "--config", str(run / "config.yaml"), "--resume", "--threads", "1"]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["num_processes"] == 1 and summary["steps"] == 2
