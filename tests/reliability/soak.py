@@ -79,7 +79,7 @@ def plan(n: int, seed: int, kinds: tuple[str, ...] = KINDS, stages: tuple[str, .
     cases = []
     for i in range(n):
         stage = stages[i % len(stages)]
-        kind = kinds[(i + i // len(stages)) % len(kinds)]
+        kind = kinds[(i % len(stages) + i // len(stages)) % len(kinds)]  # round r: stage j meets kind j + r
         cases.append({"i": i, "stage": stage, "kind": kind, "u": rng.random(), "v": rng.random()})
     return cases
 
@@ -148,7 +148,7 @@ def run_case(case: dict[str, Any], argv: list[str], ref: dict[str, Any], root: P
     try:
         t0 = time.perf_counter()
         if kind == "random":
-            delay = ref["seconds"] * (0.05 + 0.9 * case["u"])
+            delay = ref["seconds"] * (0.05 + 0.75 * case["u"])
             o = harness.run_until(args, cwd=root, log=root / "fault.log", when=lambda: True, delay=delay,
                                   patches=PATCHES)
             result["delay_s"] = round(delay, 3)
