@@ -195,8 +195,8 @@ def headline(median: dict[str, dict[str, float]], metric: str, ours: str, peer_d
 
 def medians(runs: dict[str, list[dict]], keys: Sequence[str]) -> dict[str, dict[str, float]]:
     """Per contender, the median over its repeats of each key."""
-    return {c: {k: statistics.median(x[k] for x in rs) for k in keys if all(k in x for x in rs)}
-            for c, rs in runs.items()}
+    return {c: {k: statistics.median(x[k] for x in rs) if all(x[k] is not None for x in rs) else None
+                for k in keys if all(k in x for x in rs)} for c, rs in runs.items()}
 
 
 def write_record(out: str, record: dict) -> None:

@@ -163,7 +163,8 @@ def main() -> None:
     print(f"\n| contender | tokens | loop s | tokens/s | vs rlhf | MFU | last logged loss |\n|---|---:|---:|---:|---:|---:|---:|")
     for c, m in med.items():
         print(f"| {c} | {m['tokens']:,.0f} | {m['seconds']:.2f} | {m['tokens_per_s']:,.0f} | "
-              f"{med['rlhf']['tokens_per_s'] / m['tokens_per_s']:.2f}x | {m['mfu']:.1%} | {m.get('loss', float('nan')):.3f} |")
+              f"{med['rlhf']['tokens_per_s'] / m['tokens_per_s']:.2f}x | {m['mfu']:.1%} | "
+              f"{'-' if m.get('loss') is None else format(m['loss'], '.3f')} |")
     print(f"\nratio rlhf / trl (defaults): {heads['ratio_vs_peer_default']:.2f}x; rlhf / {heads['peer_fastest']} "
           f"(TRL's fastest here): {heads['ratio_vs_peer_fastest']:.2f}x; load {os.getloadavg()[0]:.1f}")
     write_record(out, {**heads, "stage": "sft", "model": model, "shape": args.shape, "parameters": params,
