@@ -722,10 +722,11 @@ class Run:
             return value
         return self.accelerator.reduce(value.clone(), "sum")
 
-    def require_full_weights(self, what: str) -> None:
-        """A one-line UserError when ``what`` needs the full model on one process but the weights are sharded by
-        DeepSpeed ZeRO-3 (under FSDP the stage gathers them: :meth:`full_weights`, :meth:`full_state_dict`)."""
-        if self.sharded and not self.fsdp:
+    def require_full_weights(self, what: str, *, gathered: bool = False) -> None:
+        """A one-line UserError when ``what`` needs the full model on one process but the weights are sharded.
+        ``gathered=True``: the stage gathers them itself under FSDP (:meth:`full_weights`, :meth:`full_state_dict`),
+        so only DeepSpeed ZeRO-3 is refused."""
+        if self.sharded and not (gathered and self.fsdp):
             raise UserError(f"{self.stage}: {what} needs the full weights on each process, which "
                             f"{self.accelerator.distributed_type} shards; use configs/accelerate/ddp_multi_gpu.yaml "
                             "or deepspeed_zero2.yaml (docs/distributed.md)")

@@ -337,7 +337,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
     run = start_run(cfg, stage="dpo", resume=resume)
     if cfg.save_models:
-        run.require_full_weights("save_models (intermediate models written by the main process; set it false)")
+        run.require_full_weights("save_models (intermediate models written by the main process; set it false)",
+                                 gathered=True)
 
     # 2. tokenizer and the policy; the reference is the same starting model, frozen
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device)

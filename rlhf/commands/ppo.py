@@ -519,7 +519,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     """RL fine-tuning of ``cfg.model`` (see the module docstring); returns the summary (also summary.json)."""
     # 0. run context, models, scorers, prompts, optimiser; --resume restores weights/optimiser/position
     run = start_run(cfg, stage=cfg.algo, resume=resume)
-    run.require_full_weights("sampling rollouts (each process generates for its own prompts)")
+    run.require_full_weights("sampling rollouts (each process generates for its own prompts)", gathered=True)
     device = run.accelerator.device
     scorers = load_scorers([cfg.reward_model, *cfg.extra_rewards], device=device, batch_size=cfg.reward_batch_size,
                            what=["reward_model"] + ["extra_rewards"] * len(cfg.extra_rewards))

@@ -282,7 +282,7 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 1. run context: accelerator, seeds, output dir, the checkpoint to resume from (if any)
     run = start_run(cfg, stage="reward", resume=resume)
     if cfg.gold_eval_data:
-        run.require_full_weights("gold_eval_data (scored on the main process; set it null)")
+        run.require_full_weights("gold_eval_data (scored on the main process; set it null)", gathered=True)
 
     # 2. tokenizer and model: the LM's transformer with a new scalar head read at the last real token
     tokenizer, model = load_model(cfg)
