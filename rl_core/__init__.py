@@ -62,6 +62,18 @@ Modules
                 grpo_loss, aggregate_token_loss (grpo|dapo|dr_grpo|bnpo)
 ``preference``  bradley_terry_loss, dpo_loss, cpo_loss, simpo_loss, orpo_loss, kto_loss
 ``ppo``         ppo_update
+``trust_region`` conjugate_gradient, fisher_vector_product, natural_step, backtracking_line_search,
+                trust_region_update (NPG / TRPO)
+``offpolicy``   td_target, q_learning_target (DQN / double DQN), clipped_double_q_target (TD3),
+                soft_q_target (SAC), q_regression_loss, deterministic_actor_loss, soft_actor_loss,
+                entropy_temperature_loss, polyak_update, linear_schedule
+``tabular``     bellman_expectation_backup, bellman_optimality_backup, policy_evaluation, evaluate_exact,
+                policy_iteration, value_iteration, greedy_policy
+``offline``     bc_loss, expectile_loss, advantage_weights, awr_loss (IQL's extraction), cql_penalty
+
+Beside the math: ``rl_core.infra`` is the plumbing both applications share (typed configs, run
+directories, checkpoints, the non-finite guard) and ``rl_core.control`` the Gymnasium application
+(on-policy, off-policy, tabular and offline agents). The language-model application is ``rlhf``.
 
 This package only re-exports, lazily: ``import rl_core`` imports nothing heavy (not even torch);
 the math modules import torch only, and never transformers, gymnasium or rlhf.
