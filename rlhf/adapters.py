@@ -24,17 +24,17 @@ directory reloads to exactly the trained model.
 from __future__ import annotations
 
 import contextlib
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from rl_core.infra.config import UserError, check, check_positive, option
-from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model
+from rlhf.models import (ADAPTER_CONFIG, adapter_base, adapter_task, count_parameters, is_adapter_dir,
+                         load_causal_lm, load_reward_model, load_tokenizer, save_model)
 
-ADAPTER_CONFIG = "adapter_config.json"
 TaskType = Literal["CAUSAL_LM", "SEQ_CLS"]
+BASE_MODEL_DIR = "base_model"  # a LoRA stage started from an adapter dir: the merged start, the new adapter's base
 
 
 @dataclass
@@ -148,42 +148,31 @@ def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing:
     return wrap(model, cfg, task_type) if cfg.enabled else model
 
 
-def starting_model(model: Any, cfg: PeftConfig, save_dir: str | Path, tokenizer: Any, *, write: bool = True) -> Any:
-    """What a stage starts from when ``name`` (its ``--model``) may be an adapter directory: the adapter merged
-    into its base. With LoRA on, a fresh adapter goes on top of that merged model, so the merged model is written
-    to ``save_dir`` (a plain HF directory) and becomes the new adapter's base; the reference (adapter off) is then
-    exactly the starting model. ``model`` is what :func:`load_causal_lm_any` / :func:`load_reward_model_any`
-    returned; ``write`` is False on all but the main process (every process records the same base path)."""
-    if not is_peft_model(model):
+def starting_model(model: Any, name: str, cfg: PeftConfig, save_dir: str | Path, tokenizer: Any, *,
+                   write: bool = True) -> Any:
+    """Record where a LoRA stage's base lives, so its adapter directory names a base that reloads anywhere.
+
+    ``model`` is what :func:`rlhf.models.load_causal_lm` / ``load_reward_model`` returned for ``name`` (the
+    stage's ``--model``). A local directory is recorded as an absolute path. An adapter directory came back
+    merged into its base; with LoRA on, a fresh adapter goes on top of that merged model, so it is written to
+    ``save_dir`` (a plain HF directory) and becomes the new adapter's base; the reference (adapter off) is then
+    exactly the starting model. ``write`` is False on all but the main process."""
+    if not cfg.enabled:
         return model
-    merged = merge(model)
-    if cfg.enabled:
+    path = None
+    if is_adapter_dir(name):
         if write:
-            save_model(merged, tokenizer, save_dir)
+            save_model(model, tokenizer, save_dir)
         path = str(Path(save_dir).resolve())
-        merged.name_or_path = path
-        merged.config._name_or_path = path
-    return merged
+    elif Path(str(name)).expanduser().is_dir():
+        path = str(Path(str(name)).expanduser().resolve())
+    if path is not None:
+        model.name_or_path = path
+        model.config._name_or_path = path
+    return model
 
 
 # ----------------------------------------------------------------------------- adapter directories
-def is_adapter_dir(path: str | Path) -> bool:
-    """True for a PEFT adapter directory (``adapter_config.json``)."""
-    return Path(str(path)).expanduser().joinpath(ADAPTER_CONFIG).is_file()
-
-
-def adapter_base(path: str | Path) -> str:
-    """The base model an adapter directory was trained on (``base_model_name_or_path``)."""
-    file = Path(str(path)).expanduser() / ADAPTER_CONFIG
-    try:
-        base = json.loads(file.read_text()).get("base_model_name_or_path")
-    except (OSError, json.JSONDecodeError) as e:
-        raise UserError(f"{file}: not a readable adapter config ({e})") from None
-    if not base:
-        raise UserError(f"{file}: names no base_model_name_or_path; cannot tell which model the adapter belongs to")
-    return str(base)
-
-
 def _apply_adapter(base_model: Any, path: str | Path, trainable: bool) -> Any:
     from peft import PeftModel
 
@@ -215,16 +204,7 @@ def load_reward_model_any(name: str, tokenizer: Any | None = None, *, dtype: Any
 
 def save_adapter(model: Any, tokenizer: Any, out_dir: str | Path) -> Path:
     """Write a PEFT adapter directory (adapter config and weights) with the tokenizer beside it."""
-    import warnings
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        # PEFT announces that it saves the resized embedding rows; saving them is what makes the reload exact
-        warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
-        model.save_pretrained(str(out))
-    tokenizer.save_pretrained(str(out))
-    return out
+    return save_model(model, tokenizer, out_dir)
 
 
 def merge(model: Any) -> Any:
@@ -238,8 +218,7 @@ def merge_to_dir(adapter_dir: str | Path, out_dir: str | Path, *, kind: Literal[
     if not is_adapter_dir(adapter_dir):
         raise UserError(f"{adapter_dir}: not an adapter directory (no {ADAPTER_CONFIG})")
     if kind == "auto":
-        task = json.loads((Path(adapter_dir) / ADAPTER_CONFIG).read_text()).get("task_type")
-        kind = "reward" if task == "SEQ_CLS" else "causal_lm"
+        kind = "reward" if adapter_task(adapter_dir) == "SEQ_CLS" else "causal_lm"
     tokenizer = load_tokenizer(str(adapter_dir), padding_side="right")
     load = load_reward_model_any if kind == "reward" else load_causal_lm_any
     model = merge(load(str(adapter_dir), tokenizer))

@@ -56,6 +56,7 @@ from typing import Any, Literal
 import torch
 
 from rl_core.infra.config import UserError
+from rlhf.chat import end_at_last_stop, stop_token_ids
 
 FieldKind = Literal["text", "messages", "text_or_messages", "int", "float", "bool", "any"]
 Format = Literal["auto", "prompt_completion", "text", "messages"]
@@ -425,11 +426,18 @@ def _with_eos(ids: list[int], eos: int) -> list[int]:
     return ids if ids and ids[-1] == eos else [*ids, eos]
 
 
-def encode_prompt_completion(tokenizer: Any, prompt: str, completion: str, *,
-                             completion_only_loss: bool = True) -> tuple[list[int], list[int], int]:
-    """``(input_ids, response_mask, prompt_length)`` for one pair: prompt ids + completion ids + EOS."""
+def encode_prompt_completion(tokenizer: Any, prompt: str, completion: str, *, completion_only_loss: bool = True,
+                             conversational: bool = False) -> tuple[list[int], list[int], int]:
+    """``(input_ids, response_mask, prompt_length)`` for one pair: prompt ids + completion ids + EOS.
+
+    ``conversational``: the texts are a chat template's rendering, and the completion ends at its last end of
+    turn instead (:func:`rlhf.chat.end_at_last_stop`: no EOS appended after the template's own, as TRL; EOS
+    only when the template writes no stop token at all)."""
     p = encode_text(tokenizer, prompt)
-    c = _with_eos(encode_text(tokenizer, completion), tokenizer.eos_token_id)
+    c = encode_text(tokenizer, completion)
+    c = end_at_last_stop(c, tokenizer) if conversational else c
+    if not conversational or not c or c[-1] not in stop_token_ids(tokenizer):
+        c = _with_eos(c, tokenizer.eos_token_id)
     mask = ([0] * len(p) if completion_only_loss else [1] * len(p)) + [1] * len(c)
     return p + c, mask, len(p)
 
@@ -541,12 +549,16 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
                 rendered = apply_chat_template({"prompt": prompt, "completion": completion}, tokenizer)
                 prompt, completion = rendered["prompt"], rendered["completion"]
             ids, mask, first = encode_prompt_completion(tokenizer, prompt, completion,
-                                                        completion_only_loss=completion_only_loss)
+                                                        completion_only_loss=completion_only_loss,
+                                                        conversational=conversational_pc)
         elif fmt == "text":
             ids = _with_eos(encode_text(tokenizer, row["text"]), tokenizer.eos_token_id)
             mask, first = [1] * len(ids), 1
         else:
             ids, mask, first = encode_messages(tokenizer, row["messages"], assistant_only_loss=completion_only_loss)
+            # the conversation ends at its last end of turn, where the sampler stops (not the template's newline)
+            ids = end_at_last_stop(ids, tokenizer)
+            mask = mask[: len(ids)]
         if len(ids) > max_length:
             if truncation == "error":
                 raise DataError(f"{where}: {len(ids)} tokens is longer than max_length {max_length} "

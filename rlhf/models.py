@@ -28,8 +28,10 @@ from typing import Any, Literal
 
 from rl_core.infra.checkpoint import io_errors, io_reason
 from rl_core.infra.config import UserError
+from rlhf.chat import stop_token_ids
 
 PAD_TOKEN = "<pad>"
+ADAPTER_CONFIG = "adapter_config.json"
 PaddingSide = Literal["left", "right"]
 
 
@@ -135,6 +137,8 @@ def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None
     import torch
     from transformers import AutoModelForCausalLM
 
+    if is_adapter_dir(name):  # a LoRA adapter directory: its base with the adapter merged in
+        return _merged_adapter(name, load_causal_lm(adapter_base(name), tokenizer, dtype=dtype))
     source, local_only = resolve_model_source(name)
     try:
         with quiet_loading(local_only):
@@ -145,6 +149,44 @@ def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None
     if tokenizer is not None:
         match_tokenizer(model, tokenizer)
     return model
+
+
+def is_adapter_dir(path: str | Path) -> bool:
+    """True for a PEFT adapter directory (``adapter_config.json`` beside the adapter weights)."""
+    return Path(str(path)).expanduser().joinpath(ADAPTER_CONFIG).is_file()
+
+
+def _adapter_config(path: str | Path) -> dict[str, Any]:
+    import json
+
+    file = Path(str(path)).expanduser() / ADAPTER_CONFIG
+    try:
+        return json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{file}: not a readable adapter config ({e})") from None
+
+
+def adapter_base(path: str | Path) -> str:
+    """The base model an adapter directory was trained on (its ``base_model_name_or_path``)."""
+    base = _adapter_config(path).get("base_model_name_or_path")
+    if not base:
+        raise UserError(f"{path}: the adapter names no base_model_name_or_path; cannot tell which model it adapts")
+    return str(base)
+
+
+def adapter_task(path: str | Path) -> str | None:
+    """The PEFT task type of an adapter directory (``CAUSAL_LM``, ``SEQ_CLS``, ...)."""
+    return _adapter_config(path).get("task_type")
+
+
+def _merged_adapter(path: str, base: Any) -> Any:
+    """``base`` with the adapter of ``path`` applied and merged into its weights (a plain model again)."""
+    from peft import PeftModel
+
+    try:
+        return PeftModel.from_pretrained(base, str(path)).merge_and_unload()
+    except (OSError, ValueError, RuntimeError, KeyError) as e:
+        raise UserError(f"adapter {path}: could not be applied to its base ({str(e).splitlines()[0]})") from None
 
 
 def match_tokenizer(model: Any, tokenizer: Any) -> None:
@@ -159,6 +201,10 @@ def match_tokenizer(model: Any, tokenizer: Any) -> None:
         cfg.eos_token_id = tokenizer.eos_token_id
         if tokenizer.bos_token_id is not None:
             cfg.bos_token_id = tokenizer.bos_token_id
+    gen = getattr(model, "generation_config", None)
+    stops = stop_token_ids(tokenizer)
+    if gen is not None and len(stops) > 1:
+        gen.eos_token_id = stops  # EOS and the chat template's end of turn: generate() stops on either (as TRL)
 
 
 def build_tiny_lm(tokenizer: Any, arch: Literal["llama", "gpt2"] = "llama", *, hidden_size: int = 128,
@@ -216,11 +262,17 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     match_tokenizer(model, tokenizer)
-    gen = getattr(model, "generation_config", None)
-    if gen is not None:
-        # Sampling defaults stay the caller's choice; only the token ids are recorded.
-        gen.pad_token_id, gen.eos_token_id = tokenizer.pad_token_id, tokenizer.eos_token_id
-    model.save_pretrained(out, state_dict=state_dict)
+    gen = getattr(model, "generation_config", None)  # its token ids were set by match_tokenizer
+    if hasattr(model, "peft_config"):  # a LoRA model: PEFT writes the adapter (and resized embedding rows)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
+            model.save_pretrained(out, state_dict=state_dict)
+        if gen is not None:
+            gen.save_pretrained(out)  # the stop tokens, for generate() on the adapter or the merged model
+    else:
+        model.save_pretrained(out, state_dict=state_dict)
     tokenizer.save_pretrained(out)
     return out
 
@@ -306,6 +358,16 @@ def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = N
                     if "|" in ln and ("MISSING" in ln or "UNEXPECTED" in ln)]
             return not keys or not all(k.startswith(("score.", "lm_head.")) for k in keys)
 
+    if is_adapter_dir(name):
+        if adapter_task(name) == "SEQ_CLS":  # a LoRA reward model
+            return _merged_adapter(name, load_reward_model(adapter_base(name), tokenizer, dtype=dtype))
+        # a causal-LM adapter (a LoRA SFT model): merged, then a reward model initialised from the merged LM
+        import tempfile
+
+        tok = tokenizer if tokenizer is not None else load_tokenizer(name)
+        with tempfile.TemporaryDirectory(prefix="rlhf-merged-") as tmp:
+            save_model(load_causal_lm(name, tok, dtype=dtype), tok, tmp)
+            return load_reward_model(tmp, tokenizer, dtype=dtype)
     source, local_only = resolve_model_source(name)
     log = logging.getLogger("transformers.modeling_utils")
     quiet = HeadSwapReport()

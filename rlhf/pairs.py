@@ -173,7 +173,8 @@ def load_preference_rows(source: str | Path, *, split: str = "train", skip_inval
 
 # ----------------------------------------------------------------------------- tokenisation
 def encode_prompt_response(tokenizer: Any, prompt: Any, response: Any) -> tuple[list[int], list[int]]:
-    """``(prompt_ids, response_ids)`` of one prompt/response, response ids ending with EOS.
+    """``(prompt_ids, response_ids)`` of one prompt/response, response ids ending with EOS (conversational: with
+    the template's end of turn, :mod:`rlhf.chat`).
 
     Text: each encoded on its own with no special tokens (as :func:`rlhf.data.encode_prompt_completion`
     and generation do). Conversational (``prompt`` a message list; ``response`` a message list or a plain
@@ -189,6 +190,8 @@ def encode_prompt_response(tokenizer: Any, prompt: Any, response: Any) -> tuple[
             response = [{"role": "assistant", "content": response}]
         rendered = apply_chat_template({"prompt": list(prompt), "completion": list(response)}, tokenizer)
         prompt, response = rendered["prompt"], rendered["completion"]
+        ids, _, n = encode_prompt_completion(tokenizer, prompt, response, conversational=True)  # ends at end of turn
+        return ids[:n], ids[n:]
     ids, _, n = encode_prompt_completion(tokenizer, prompt, response)  # the SFT encoding: p + c + EOS
     return ids[:n], ids[n:]
 

@@ -36,7 +36,7 @@ import torch
 
 from rl_core.infra.config import UserError
 from rlhf.data import pad_sequences
-from rlhf.models import load_reward_model, load_tokenizer, resolve_model_source
+from rlhf.models import adapter_task, is_adapter_dir, load_reward_model, load_tokenizer, resolve_model_source
 from rlhf.pairs import encode_prompt_response, fit_to_length
 from rlhf.sequence import position_ids_from_mask
 
@@ -127,9 +127,12 @@ class RewardModel:
         """
         from transformers import AutoConfig
 
-        source, local_only = resolve_model_source(path_or_hub_id)
-        config = AutoConfig.from_pretrained(source, local_files_only=local_only)
-        archs = list(getattr(config, "architectures", None) or [])
+        if is_adapter_dir(path_or_hub_id):  # a LoRA reward model: the adapter's task type says what it is
+            archs = [] if adapter_task(path_or_hub_id) == "SEQ_CLS" else ["a causal-LM adapter"]
+        else:
+            source, local_only = resolve_model_source(path_or_hub_id)
+            config = AutoConfig.from_pretrained(source, local_files_only=local_only)
+            archs = list(getattr(config, "architectures", None) or [])
         if archs and not any(a.endswith("ForSequenceClassification") for a in archs):
             raise UserError(f"{path_or_hub_id} is not a reward model (architectures: {', '.join(archs)}); "
                             "train one with `rlhf reward`, or pass a sequence-classification model")

@@ -44,7 +44,7 @@ from typing import Literal
 import torch
 
 from rlhf.data import encode_text, pad_sequences
-from rlhf.sequence import position_ids_from_mask, response_mask_after_eos
+from rlhf.sequence import is_stop_token, position_ids_from_mask, response_mask_after_eos
 
 __all__ = ["Rollout", "encode_prompts", "filter_logits", "draw_tokens", "sample", "decode_responses"]
 
@@ -75,9 +75,10 @@ class Rollout:
         """``[B]`` response lengths in tokens (the EOS included)."""
         return self.response_mask[:, self.prompt_length:].sum(-1)
 
-    def ended_with_eos(self, eos_token_id: int) -> torch.Tensor:
-        """``[B]`` bool: the response contains an EOS (it finished rather than hitting ``max_new_tokens``)."""
-        return (self.response_ids == eos_token_id).any(-1)
+    def ended_with_eos(self, eos_token_id: int | Sequence[int]) -> torch.Tensor:
+        """``[B]`` bool: the response contains an EOS (or any stop token of a list): it finished rather than
+        hitting ``max_new_tokens``."""
+        return is_stop_token(self.response_ids, eos_token_id).any(-1)
 
 
 def encode_prompts(tokenizer, prompts: Sequence[str], *, max_prompt_length: int | None = None,
@@ -168,7 +169,7 @@ def sample(
     attention_mask: torch.Tensor,
     *,
     max_new_tokens: int,
-    eos_token_id: int,
+    eos_token_id: int | Sequence[int],
     pad_token_id: int,
     temperature: float = 1.0,
     top_k: int = 0,
@@ -185,7 +186,8 @@ def sample(
             (transformers 5 names the KV cache argument ``cache``; it was ``past_key_values`` before).
         input_ids, attention_mask: ``[B, P]`` prompts, LEFT-padded (see :func:`encode_prompts`).
         max_new_tokens: the most tokens sampled per row.
-        eos_token_id: a row that samples it stops; the loop ends when every row has stopped.
+        eos_token_id: a row that samples it (or any id of a list: EOS and the chat template's end of turn,
+            :func:`rlhf.chat.stop_token_ids`) stops; the loop ends when every row has stopped.
         pad_token_id: written after a row's end (must differ from EOS for the masks to be unambiguous).
         temperature, top_k, top_p: as in ``model.generate`` (``top_k=0`` and ``top_p=1`` disable them).
         do_sample: ``False`` is greedy decoding (argmax of the logits).
@@ -203,7 +205,7 @@ def sample(
         raise ValueError(f"temperature must be > 0, got {temperature}")
     if max_new_tokens < 1:
         raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
-    if pad_token_id == eos_token_id:
+    if bool(is_stop_token(torch.tensor([pad_token_id]), eos_token_id)):
         raise ValueError("pad_token_id must differ from eos_token_id (else padding reads as end-of-response)")
     from transformers import DynamicCache
 
@@ -244,7 +246,7 @@ def sample(
         tokens[rows[live], t] = next_tokens[live]
         token_logprobs[rows[live], t] = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1)[live]
         steps = t + 1
-        done = done | (next_tokens == eos_token_id)
+        done = done | is_stop_token(next_tokens, eos_token_id)
         if bool(done.all()) or t == max_new_tokens - 1:
             break
         # Dropping rows copies the KV cache once (about what one decode step's cache append costs), so wait

@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from rl_core.infra.config import UserError, check, option
+from rlhf.chat import stop_token_ids
 from rlhf.data import is_conversational_value, load_rows
 from rlhf.reward_model import model_max_length
 from rlhf.rollout import Rollout, decode_responses, encode_prompts, sample
@@ -123,7 +124,7 @@ def sample_batch(model: Any, tokenizer: Any, prompts: Sequence[str], *, max_new_
         print(f"warning: prompts longer than {room} tokens keep their last {room}: the model takes {limit} positions "
               f"and max_new_tokens is {max_new_tokens}", file=sys.stderr, flush=True)
     greedy = temperature == 0
-    return sample(model, ids, attn, max_new_tokens=max_new_tokens, eos_token_id=tokenizer.eos_token_id,
+    return sample(model, ids, attn, max_new_tokens=max_new_tokens, eos_token_id=stop_token_ids(tokenizer),
                   pad_token_id=tokenizer.pad_token_id, temperature=1.0 if greedy else temperature, top_k=top_k,
                   top_p=top_p, do_sample=not greedy, generator=generator)
 
@@ -167,7 +168,7 @@ def sample_responses(model: Any, tokenizer: Any, prompts: Sequence[str], *, max_
             out.prompts += batch
             out.responses += decode_responses(tokenizer, rollout)
             out.lengths += [int(n) for n in rollout.lengths.tolist()]
-            out.ended += [bool(e) for e in rollout.ended_with_eos(tokenizer.eos_token_id).tolist()]
+            out.ended += [bool(e) for e in rollout.ended_with_eos(stop_token_ids(tokenizer)).tolist()]
             out.rollouts.append(rollout)
     finally:
         model.train(was_training)

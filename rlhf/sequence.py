@@ -24,6 +24,7 @@ Two ways of doing less work, each with the same numbers as the plain computation
 from __future__ import annotations
 
 import inspect
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -199,8 +200,17 @@ def completion_labels(input_ids: torch.Tensor, response_mask: torch.Tensor,
     return torch.where(response_mask.bool(), input_ids, torch.full_like(input_ids, ignore_index))
 
 
-def response_mask_after_eos(response_ids: torch.Tensor, eos_token_id: int, pad_token_id: int | None = None) -> torch.Tensor:
-    """Mask ``[B, L]`` of generated tokens up to and including the first EOS.
+def is_stop_token(ids: torch.Tensor, stop_ids: int | Sequence[int]) -> torch.Tensor:
+    """Bool mask of ``ids`` that are a stop token: EOS, or any of several (EOS and a chat template's end of
+    turn, :func:`rlhf.chat.stop_token_ids`)."""
+    if isinstance(stop_ids, int):
+        return ids == stop_ids
+    return torch.isin(ids, torch.as_tensor(list(stop_ids), dtype=ids.dtype, device=ids.device))
+
+
+def response_mask_after_eos(response_ids: torch.Tensor, eos_token_id: int | Sequence[int],
+                            pad_token_id: int | None = None) -> torch.Tensor:
+    """Mask ``[B, L]`` of generated tokens up to and including the first EOS (or any stop token of a list).
 
     Everything after the first EOS (whatever the sampler wrote there, usually padding) is
     0, so no reward, KL or loss is ever placed beyond the end of a response. Rows with no
@@ -213,11 +223,11 @@ def response_mask_after_eos(response_ids: torch.Tensor, eos_token_id: int, pad_t
                 mask[b, t] = 1
                 if response_ids[b, t] == eos: break
     """
-    is_eos = response_ids == eos_token_id
+    is_eos = is_stop_token(response_ids, eos_token_id)
     # Number of EOS strictly before position t; a token is kept while that count is 0.
     eos_before = torch.cumsum(is_eos.long(), dim=-1) - is_eos.long()
     mask = (eos_before == 0).long()
-    if pad_token_id is not None and pad_token_id != eos_token_id:
+    if pad_token_id is not None and not bool(is_stop_token(torch.tensor([pad_token_id]), eos_token_id)):
         mask = mask * (response_ids != pad_token_id).long()
     return mask
 

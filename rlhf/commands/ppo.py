@@ -100,6 +100,7 @@ from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_reward
 from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
+from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
 from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
 from rlhf.rollout import Rollout, decode_responses
@@ -108,6 +109,7 @@ from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, lo
 from rlhf.sequence import (
     forward_logits,
     gather_token_logprobs,
+    is_stop_token,
     last_token_index,
     position_ids_from_mask,
     token_entropy,
@@ -347,8 +349,8 @@ def generate(policy: torch.nn.Module, tokenizer: Any, prompts: list[str], cfg: P
     return rollout, decode_responses(tokenizer, rollout)
 
 
-def score(scorers: list[tuple[str, Scorer]], prompts: list[str], responses: list[str], rollout: Rollout, eos_id: int,
-          cfg: PPOConfig, device: Any) -> tuple[torch.Tensor, dict[str, float]]:
+def score(scorers: list[tuple[str, Scorer]], prompts: list[str], responses: list[str], rollout: Rollout,
+          eos_id: list[int], cfg: PPOConfig, device: Any) -> tuple[torch.Tensor, dict[str, float]]:
     """2. ``([N] scores, means)``: the rewards of the decoded pairs, minus ``missing_eos_penalty`` where a response
     never ended. With ``extra_rewards``, every reward scores every pair (``rewards/<name>/mean`` in ``means``)
     and :func:`rl_core.advantages.combine_rewards` makes one score of them (weights, ``reward_aggregation``)."""
@@ -482,7 +484,7 @@ def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, to
 
 
 def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollout, batch: dict[str, torch.Tensor],
-                 up: dict[str, float], has_values: bool, kl_coef: float, eos_id: int, optimizer: Any,
+                 up: dict[str, float], has_values: bool, kl_coef: float, eos_id: list[int], optimizer: Any,
                  skipped: int) -> dict[str, float]:
     """7. The step's training metrics, TRL's names (see the module docstring; the ``time/*`` ones are added by
     the loop)."""
@@ -502,7 +504,7 @@ def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollou
         "loss/policy": up["policy_loss"],
         **critic_metrics,
         "val/ratio": up["ratio"],
-        "val/num_eos_tokens": float((rollout.response_ids == eos_id).sum()),
+        "val/num_eos_tokens": float(is_stop_token(rollout.response_ids, eos_id).sum()),
         "val/response_length": float(mask.sum(-1).mean()),
         "val/advantages_mean": float(masked_mean(batch["advantages"], mask if batch["advantages"].dim() == 2
                                                  else None)),
@@ -527,7 +529,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
     tokenizer, model, ref = load_models(cfg, device)
-    eos_id = tokenizer.eos_token_id
+    eos_id = stop_token_ids(tokenizer)  # EOS and the chat template's end of turn: a response ends at either
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
     test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
                                  max_prompts=cfg.num_eval_prompts) if cfg.test_prompts else [])

@@ -161,7 +161,7 @@ def _conversation_files(root: Path) -> dict[str, Path]:
     }
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 bug: EOS appended after the template's end of turn")
+
 @pytest.mark.parametrize("variant", ["plain", "eos_is_eot"])
 def test_one_end_of_turn_per_conversational_example(toks, tmp_path, variant):
     """Every conversational example -- SFT as messages or as prompt/completion, both sides of a preference
@@ -189,7 +189,7 @@ def test_one_end_of_turn_per_conversational_example(toks, tmp_path, variant):
     assert sequences["messages"] == sequences["chat_pc"] == sequences["prefs_chat/chosen"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 bug: generation stops only on tokenizer.eos_token_id")
+
 def test_end_of_turn_stops_generation_when_it_is_not_eos(toks, tmp_path):
     """A GPT-2/Pythia-like tokenizer with a ChatML template: EOS is <|endoftext|>, the end of turn
     <|im_end|>. (a) After chat SFT the saved generation config stops on both. (b) A model that emits
