@@ -68,6 +68,8 @@ def coerce(value: Any, tp: Any, key: str, from_cli: bool = False) -> Any:
         return ConfigError(f"{key}: expected {expected or type_name(tp)}, got {value!r}")
 
     optional, inner = _is_optional(tp)
+    if from_cli and isinstance(value, list) and len(value) == 1:
+        value = value[0]  # a list flag given one value (`--models a,b` or `--models null`): parsed as a string
     if value is None or (from_cli and isinstance(value, str) and value.lower() in ("none", "null")):
         if optional:
             return None
@@ -87,7 +89,9 @@ def coerce(value: Any, tp: Any, key: str, from_cli: bool = False) -> Any:
     if origin in (list, tuple):
         (elem,) = typing.get_args(inner)[:1] or (Any,)
         if from_cli and isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()] if value.strip() else []
+            value = [value]
+        if from_cli and isinstance(value, list):  # `--models a b`, `--models a,b` or a mix: every part is one item
+            value = [p.strip() for v in value for p in str(v).split(",") if p.strip()]
         if not isinstance(value, (list, tuple)):
             raise bad()
         return [coerce(v, elem, f"{key}[{i}]", from_cli) for i, v in enumerate(value)]
@@ -279,6 +283,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str
         if inner is bool:
             # `--flag` alone means true; `--flag false` is also accepted.
             kwargs.update(nargs="?", const="true", metavar="BOOL")
+        elif typing.get_origin(inner) in (list, tuple):
+            kwargs.update(nargs="+")  # space-separated values (`--models a b`); commas are split too
         parser.add_argument(*flags, **kwargs)
 
 

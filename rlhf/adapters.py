@@ -113,6 +113,9 @@ class AdapterDisabled:
         with torch.no_grad(), adapter_disabled(self.model):
             return self.model(*args, **kwargs)
 
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        return self(*args, **kwargs)
+
     def eval(self) -> "AdapterDisabled":
         return self
 

@@ -83,6 +83,7 @@ from rl_core.infra.checkpoint import latest_checkpoint as _latest_in
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rl_core.infra.guard import MAX_CONSECUTIVE_NONFINITE, NonFiniteError, NonFiniteGuard, check_finite_parameters
 from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, write_json
+from rlhf.adapters import PeftConfig, parameter_report
 from rlhf import models
 
 LengthOrder = Literal["transformers", "shuffled_batches"]  # EpochSampler's length-grouped orders
@@ -123,6 +124,10 @@ class TrainConfig:
                                    "the order stays a function of seed and epoch)")
     on_nonfinite: Literal["skip", "stop"] = option("skip", "on a NaN/inf loss or gradient: skip the update, "
                                                    "or stop with an error")
+    peft: PeftConfig = option(PeftConfig(), "LoRA: train a low-rank adapter instead of every weight "
+                              "(--peft.enabled true --peft.r 16); the reference is the model with it disabled")
+    gradient_checkpointing: bool = option(False, "recompute activations in the backward pass instead of storing "
+                                          "them (less memory, more compute)")
 
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
@@ -398,6 +403,7 @@ class Run:
         Returns ``(model, optimizer, train_dl, eval_dl, scheduler)``, prepared (``eval_dl`` stays None when
         not given); ``run.total_steps`` and ``run.step`` are set.
         """
+        self.print(parameter_report(model, self.stage))  # trainable / total parameters and the weights' memory
         optimizer = self.optimizer(model)
         model, optimizer, train_dl = self.prepare(model, optimizer, train_dl)
         if eval_dl is not None:

@@ -53,6 +53,7 @@ import torch
 
 from rl_core.infra.config import ConfigError, UserError, check, check_positive, option
 from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
+from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
@@ -238,7 +239,7 @@ def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torc
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
     reference = None
-    if cfg.loss_type not in REFERENCE_FREE:
+    if cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled:  # LoRA: the reference is the adapter off
         reference = load_causal_lm(cfg.model, tokenizer)
         reference.requires_grad_(False).eval().to(device)
     if cfg.disable_dropout:
@@ -342,6 +343,10 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
 
     # 2. tokenizer and the policy; the reference is the same starting model, frozen
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device)
+    policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
+    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
+    if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
+        reference = AdapterDisabled(policy)  # LoRA: the starting model is the policy with its adapter disabled
     run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
               + ("; reference-free: no reference model loaded" if reference is None else ""))
 

@@ -100,6 +100,7 @@ from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_reward
 from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
+from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
 from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
@@ -317,16 +318,31 @@ class PolicyAndCritic(torch.nn.Module):
         return out.logits, values
 
 
-def load_models(cfg: PPOConfig, device: Any) -> tuple[Any, PolicyAndCritic, torch.nn.Module]:
+def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write: bool = True
+                ) -> tuple[Any, PolicyAndCritic, torch.nn.Module]:
     """``(tokenizer, model, ref)``: the tokenizer (left padding), the trained :class:`PolicyAndCritic` (the policy
     and, for ppo, its critic; in eval mode: no dropout anywhere in RL, so rollout, old and new log-probs come from
-    one function) and the frozen reference on ``device``."""
+    one function) and the frozen reference on ``device``. With LoRA (``cfg.peft``) the policy gets an adapter and
+    the reference is the policy with the adapter disabled (no second copy), and the critic is its own adapter on
+    the reward model; ``out_dir`` holds a merged starting model when ``model`` is an adapter directory."""
+    out = Path(out_dir or cfg.output_dir)
     tokenizer = load_tokenizer(cfg.model, padding_side="left")
     policy = load_causal_lm(cfg.model, tokenizer)
-    ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer).requires_grad_(False).eval().to(device)
+    policy = starting_model(policy, cfg.model, cfg.peft, out / BASE_MODEL_DIR, tokenizer, write=write)
+    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
+    if cfg.peft.enabled and not cfg.ref_model:
+        ref = AdapterDisabled(policy)
+    else:
+        ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer).requires_grad_(False).eval().to(device)
     critic = None
     if cfg.algo == "ppo" and cfg.critic == "reward_model":
-        critic = ValueModel(load_reward_model(cfg.critic_model or cfg.reward_model, tokenizer))
+        critic_init = cfg.critic_model or cfg.reward_model
+        value_model = load_reward_model(critic_init, tokenizer)
+        value_model = starting_model(value_model, critic_init, cfg.peft, out / "critic_base", tokenizer, write=write)
+        saved = prepare_for_training(value_model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
+                                     task_type="SEQ_CLS")
+        critic = ValueModel(value_model)  # the module tree the adapter (if any) was injected into
+        object.__setattr__(critic, "saved", saved)  # what critic/ is saved from: the adapter, or the model
     model = PolicyAndCritic(policy, critic, value_head=cfg.algo == "ppo" and cfg.critic == "value_head")
     model.eval()
     return tokenizer, model, ref
@@ -528,7 +544,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     scorer = scorers[0][1]  # held-out evaluation reports the reward model's score (eval/score)
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
-    tokenizer, model, ref = load_models(cfg, device)
+    tokenizer, model, ref = load_models(cfg, device, run.out, write=run.is_main)
     eos_id = stop_token_ids(tokenizer)  # EOS and the chat template's end of turn: a response ends at either
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
     test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
@@ -611,7 +627,8 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     final = run.final_evaluation(evaluate)
     critic_state = run.full_state_dict(model, prefix="critic.model.") if trained.critic is not None else None
     if run.is_main and trained.critic is not None:
-        save_model_atomic(trained.critic.model, tokenizer, run.out / "critic", state_dict=critic_state)
+        save_model_atomic(getattr(trained.critic, "saved", trained.critic.model), tokenizer, run.out / "critic",
+                          state_dict=critic_state)
     return run.finish(trained.policy, tokenizer, summarize(cfg, trained, run, final, kl_ctl.value),
                       state_dict=run.full_state_dict(model, prefix="policy."))
 

@@ -24,12 +24,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
 
 from rl_core.infra.config import UserError, check, check_positive, option
 from rl_core.preference import bradley_terry_loss
+from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import count_parameters, load_reward_model, load_tokenizer
@@ -208,11 +210,16 @@ def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], 
 
 
 # ----------------------------------------------------------------------------- the phases of train_reward
-def load_model(cfg: RewardConfig) -> tuple[Any, torch.nn.Module]:
+def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = True) -> tuple[Any, torch.nn.Module]:
     """``(tokenizer, model)``: the tokenizer (pad != EOS) and the LM's transformer with a new scalar head read at
     the last real token (or a reward model to continue training)."""
     tokenizer = load_tokenizer(cfg.model, padding_side=cfg.padding_side)
     model = load_reward_model(cfg.model, tokenizer)
+    model = starting_model(model, cfg.model, cfg.peft, Path(out_dir or cfg.output_dir) / BASE_MODEL_DIR, tokenizer,
+                           write=write)
+    # (with LoRA the new score head is trained in full and saved in the adapter: PEFT's SEQ_CLS modules_to_save)
+    model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
+                                 task_type="SEQ_CLS")
     positions = model_max_length(model, tokenizer)
     if cfg.max_length > positions:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {positions} positions")
@@ -285,7 +292,7 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
         run.require_full_weights("gold_eval_data (scored on the main process; set it null)", gathered=True)
 
     # 2. tokenizer and model: the LM's transformer with a new scalar head read at the last real token
-    tokenizer, model = load_model(cfg)
+    tokenizer, model = load_model(cfg, run.out, write=run.is_main)
     run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
 
     # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly; gold-eval rows

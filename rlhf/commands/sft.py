@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
 
 from rl_core.infra.config import UserError, check, check_positive, option
 from rl_core.masked import masked_mean, masked_sum
+from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataStats, Format, LMCollator, Truncation, build_lm_dataset
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
 from rlhf.models import build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer
@@ -127,9 +129,11 @@ def train_pretrain(cfg: PretrainConfig, resume: bool = False) -> dict[str, Any]:
     return _train_causal_lm(cfg, resume=resume, stage="pretrain")
 
 
-def load_model(cfg: SFTConfig | PretrainConfig) -> tuple[Any, torch.nn.Module]:
+def load_model(cfg: SFTConfig | PretrainConfig, out_dir: Path | None = None, write: bool = True
+               ) -> tuple[Any, torch.nn.Module]:
     """``(tokenizer, model)``: the tokenizer (pad != EOS, right padding for training) and the model, loaded for
-    SFT or built for pretraining; its positions must hold ``max_length`` tokens."""
+    SFT or built for pretraining; its positions must hold ``max_length`` tokens. With LoRA (``cfg.peft``) a fresh
+    adapter is put on it (``out_dir`` holds a merged starting model when ``model`` is an adapter directory)."""
     if isinstance(cfg, PretrainConfig):
         tokenizer = load_tokenizer(cfg.tokenizer, padding_side="right")
         model = build_tiny_lm(tokenizer, cfg.arch, hidden_size=cfg.hidden_size, num_layers=cfg.num_layers,
@@ -138,6 +142,9 @@ def load_model(cfg: SFTConfig | PretrainConfig) -> tuple[Any, torch.nn.Module]:
     else:
         tokenizer = load_tokenizer(cfg.model, padding_side="right")
         model = load_causal_lm(cfg.model, tokenizer)
+        model = starting_model(model, cfg.model, cfg.peft, Path(out_dir or cfg.output_dir) / BASE_MODEL_DIR, tokenizer,
+                               write=write)
+    model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
     max_pos = getattr(model.config, "max_position_embeddings", None) or getattr(model.config, "n_positions", None)
     if max_pos is not None and cfg.max_length > max_pos:
         raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
@@ -164,7 +171,7 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     run = start_run(cfg, stage=stage, resume=resume)
 
     # 2. tokenizer and model: loaded for SFT, built for pretraining
-    tokenizer, model = load_model(cfg)
+    tokenizer, model = load_model(cfg, run.out, write=run.is_main)
     run.print(f"{stage}: {count_parameters(model):,} parameters")
 
     # 3. data: validate, tokenise (masks: completion / assistant / all tokens), truncate explicitly
