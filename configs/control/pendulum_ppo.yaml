@@ -2,7 +2,7 @@
 # 4 envs x 1024 steps, gamma 0.9, GAE 0.95, 10 epochs of minibatches of 256, lr 1e-3 annealed
 # linearly (constant lr with minibatches of 64 solved early, then collapsed its entropy and regressed).
 # Target: deterministic eval mean >= -200. Measured 2026-12-15 (eval every 10000 steps, stop on solve): seeds 1
-# and 2 first reach it at 73728 env steps (-165, -188); seed 3 peaked at -203 (70k) and had not reached it by 180k.
+# and 2 first reach it at 73728 env steps (-165, -188), seed 3 at 253952 (-184; -203 at 70k, then regressed).
 env_id: Pendulum-v1
 algo: ppo
 total_env_steps: 300000
