@@ -24,8 +24,9 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
+# One pytest worker per core (pytest-xdist): the suite is CPU-bound and its tests are independent.
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 # The demo's models are tiny and dispatch-bound: one torch thread per process is as fast
 # on an idle machine and far faster on a shared one (intra-op threads spin against each

@@ -28,7 +28,7 @@ import torch
 
 from rl_core.infra.config import UserError, check, option
 from rlhf.chat import stop_token_ids
-from rlhf.data import is_conversational_value, load_rows
+from rlhf.data import DataError, is_conversational_value, load_rows
 from rlhf.reward_model import model_max_length
 from rlhf.rollout import Rollout, decode_responses, encode_prompts, sample
 from rlhf.sequence import forward_logits, gather_token_logprobs, shift_mask
@@ -97,7 +97,17 @@ def load_prompts(source: str, tokenizer: Any, *, split: str = "train", skip_inva
     if not source:
         raise UserError(f"{what}: give a prompt file (jsonl/json/csv/parquet/save_to_disk with a 'prompt' field)")
     rows = load_rows(source, fields={"prompt": "text_or_messages"}, split=split, skip_invalid=skip_invalid)
-    prompts = [render_prompt(row["prompt"], tokenizer) for row in rows.rows]
+    prompts = []
+    for row, where in zip(rows.rows, rows.where):
+        try:
+            prompts.append(render_prompt(row["prompt"], tokenizer))
+        except Exception as e:  # the chat template is the user's code: whatever it raises names the row
+            if skip_invalid:
+                continue
+            raise DataError(f"{where}: field 'prompt': the chat template refuses it "
+                            f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+    if not prompts:
+        raise DataError(f"{source}: no prompt the chat template can render")
     return prompts[:max_prompts] if max_prompts else prompts
 
 

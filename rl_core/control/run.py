@@ -259,7 +259,8 @@ class Session:
                 state["next_checkpoint"] += cfg.checkpoint_every
             self.save()
         if self.signals.requested:
-            path = self.save() if not saved else latest_checkpoint(self.out / CHECKPOINT_DIR)
+            # the checkpoint directory either way (as the LM stages name theirs), not the state file inside it
+            path = self.save().parent if not saved else latest_checkpoint(self.out / CHECKPOINT_DIR)
             self.signals.restore()
             self.bar.close()
             raise StopRequested(f"control: stopped by {self.signals.name} at env step {env_steps}; checkpoint "

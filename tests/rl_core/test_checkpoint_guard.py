@@ -64,7 +64,7 @@ def test_a_failed_write_leaves_earlier_checkpoints_and_says_so(tmp_path):
         (d / "half").write_text("x")
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    with pytest.raises(UserError, match=r"^t: could not write checkpoint .*step-0000002 \(No space left on device\); "
+    with pytest.raises(UserError, match=r"^t: could not write checkpoint .*step-0000002 \(No space left on device; [0-9.]+ \w+ free there\); "
                                         r"the last checkpoint .*step-0000001 is intact$"):
         write_checkpoint(root, 2, full_disk, keep=2, what="t")
     assert [p.name for p in root.iterdir()] == ["step-0000001"]
