@@ -44,6 +44,7 @@ from rl_core.control.agents import ActorCritic, action_spec, mlp, observation_di
 from rl_core.control.config import ControlConfig
 from rl_core.control.offline_config import OfflineConfig
 from rl_core.control.rollout import Normalizer, evaluate_episodes, make_vec_env
+from rl_core.control.run import plot_eval_curve
 from rl_core.control.train import build_agent
 from rl_core.infra.config import UserError
 from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, read_metrics, write_json
@@ -410,30 +411,8 @@ def load_offline_agent(path: str | Path) -> tuple[OfflineConfig, dict[str, nn.Mo
 
 def plot_learning_curve(out: Path, cfg: OfflineConfig, dataset_return: float) -> Path | None:
     """learning_curve.png: online eval return vs gradient steps, with the data set's mean return."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib not installed: no learning curve", file=sys.stderr)
-        return None
-    rows = [r for r in read_metrics(out) if "eval/mean_return" in r]
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-    if rows:
-        steps = np.array([r["step"] for r in rows])
-        mean = np.array([r["eval/mean_return"] for r in rows])
-        sd = np.array([r["eval/std_return"] for r in rows])
-        ax.plot(steps, mean, "o-", ms=3, color="tab:orange", label=f"{cfg.algo} ({cfg.eval_episodes} episodes)")
-        ax.fill_between(steps, mean - sd, mean + sd, color="tab:orange", alpha=0.2)
-    ax.axhline(dataset_return, color="gray", ls="--", lw=1, label="data set mean return")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("online episode return")
-    ax.set_title(f"{cfg.algo} on {cfg.dataset} (seed {cfg.seed})")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    path = out / CURVE_FILE
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return plot_eval_curve(
+        out / CURVE_FILE, [r for r in read_metrics(out) if "eval/mean_return" in r],
+        eval_label=f"{cfg.algo} ({cfg.eval_episodes} episodes)", xlabel="gradient steps",
+        ylabel="online episode return", title=f"{cfg.algo} on {cfg.dataset} (seed {cfg.seed})",
+        hline=dataset_return, hline_label="data set mean return")

@@ -174,8 +174,12 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ the plot
-def plot_learning_curve(out: Path, cfg: ControlConfig) -> Path | None:
-    """learning_curve.png: deterministic eval mean +- std and training episode returns vs env steps."""
+def plot_eval_curve(path: Path, evals: list[dict[str, Any]], *, eval_label: str, xlabel: str, ylabel: str,
+                    title: str, hline: float | None = None, hline_label: str = "",
+                    train: list[tuple[int, float]] | None = None) -> Path | None:
+    """A learning-curve PNG: evaluation mean +- std (``evals``: metrics rows with ``eval/mean_return`` and
+    ``eval/std_return``) against ``step``, optionally training returns and a horizontal reference line. Shared
+    by the online loops (env steps, solve threshold) and the offline one (gradient steps, data-set return)."""
     try:
         import matplotlib
 
@@ -184,28 +188,37 @@ def plot_learning_curve(out: Path, cfg: ControlConfig) -> Path | None:
     except ImportError:  # plotting is a convenience, not a reason to fail a finished run
         print("matplotlib not installed: no learning curve", file=sys.stderr)
         return None
-    rows = read_metrics(out)
-    train = [(r["step"], r["train/episode_return"]) for r in rows if "train/episode_return" in r]
-    evals = [(r["step"], r["eval/mean_return"], r["eval/std_return"]) for r in rows if "eval/mean_return" in r]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     if train:
         ax.plot(*zip(*train), color="tab:blue", alpha=0.35, lw=1, label="train episodes (mean per row)")
     if evals:
-        steps, mean, std = map(np.asarray, zip(*evals))
-        ax.plot(steps, mean, "o-", color="tab:orange", ms=3, label=f"eval ({cfg.eval_episodes} deterministic episodes)")
+        steps = np.array([r["step"] for r in evals])
+        mean = np.array([r["eval/mean_return"] for r in evals])
+        std = np.array([r["eval/std_return"] for r in evals])
+        ax.plot(steps, mean, "o-", color="tab:orange", ms=3, label=eval_label)
         ax.fill_between(steps, mean - std, mean + std, color="tab:orange", alpha=0.2)
-    if cfg.solve_threshold is not None:
-        ax.axhline(cfg.solve_threshold, color="gray", ls="--", lw=1, label=f"threshold {cfg.solve_threshold:g}")
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("episode return")
-    ax.set_title(f"{cfg.algo} on {cfg.env_id} (seed {cfg.seed})")
+    if hline is not None:
+        ax.axhline(hline, color="gray", ls="--", lw=1, label=hline_label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    path = out / CURVE_FILE
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def plot_learning_curve(out: Path, cfg: ControlConfig) -> Path | None:
+    """learning_curve.png: deterministic eval mean +- std and training episode returns vs env steps."""
+    rows = read_metrics(out)
+    return plot_eval_curve(
+        out / CURVE_FILE, [r for r in rows if "eval/mean_return" in r],
+        eval_label=f"eval ({cfg.eval_episodes} deterministic episodes)", xlabel="env steps", ylabel="episode return",
+        title=f"{cfg.algo} on {cfg.env_id} (seed {cfg.seed})", hline=cfg.solve_threshold,
+        hline_label="" if cfg.solve_threshold is None else f"threshold {cfg.solve_threshold:g}",
+        train=[(r["step"], r["train/episode_return"]) for r in rows if "train/episode_return" in r])
 
 
 # ------------------------------------------------------------------- the loops' common tail
