@@ -131,6 +131,25 @@ def bradley_terry_loss(
 
 
 # ----------------------------------------------------------------------------------------------- DPO
+def _margin_losses(d: torch.Tensor, kind: str, beta: float, label_smoothing: float = 0.0,
+                   gamma: float = 0.0) -> torch.Tensor:
+    """Per-pair losses ``[B]`` of a preference margin ``d`` ``[B]`` (DPO's log-ratio difference, or CPO/SimPO's
+    log-prob difference): the one place the margin-to-loss rules live.
+
+    * sigmoid-like (``sigmoid``, ``cdpo``, ``simpo``): ``-(1 - eps) log sigmoid(z) - eps log sigmoid(-z)`` with
+      ``z = beta d - gamma`` (``eps = 0``: plain ``-log sigmoid(z)``);
+    * ``hinge``: ``relu(1 - beta d)``;  * ``ipo``: ``(d - 1 / (2 beta))^2``.
+    """
+    if kind == "hinge":
+        return torch.relu(1.0 - beta * d)
+    if kind == "ipo":
+        return (d - 1.0 / (2.0 * beta)) ** 2
+    z = beta * d - gamma if gamma else beta * d
+    if not label_smoothing:
+        return -F.logsigmoid(z)
+    return -(1.0 - label_smoothing) * F.logsigmoid(z) - label_smoothing * F.logsigmoid(-z)
+
+
 __all__ += ["dpo_loss", "DPO_KINDS"]
 
 DPO_KINDS = ("sigmoid", "ipo", "cdpo", "hinge")
@@ -204,20 +223,13 @@ def dpo_loss(
     chosen_logratios = policy_chosen_logps - ref_chosen_logps.detach()
     rejected_logratios = policy_rejected_logps - ref_rejected_logps.detach()
     h = chosen_logratios - rejected_logratios
-    if kind == "sigmoid":
-        losses = -F.logsigmoid(beta * h)
-    elif kind == "cdpo":
-        losses = -(1.0 - label_smoothing) * F.logsigmoid(beta * h) - label_smoothing * F.logsigmoid(-beta * h)
-    elif kind == "hinge":
-        losses = torch.relu(1.0 - beta * h)
-    else:  # ipo
+    if kind == "ipo":
         if (chosen_lengths is None) != (rejected_lengths is None):
             raise ValueError("pass both chosen_lengths and rejected_lengths, or neither")
         if chosen_lengths is not None:
             n_c, n_r = _lengths(h, chosen_lengths, rejected_lengths)
             h = chosen_logratios / n_c - rejected_logratios / n_r
-        losses = (h - 1.0 / (2.0 * beta)) ** 2
-    loss = losses.mean()
+    loss = _margin_losses(h, kind, beta, label_smoothing).mean()
 
     stats = _pair_stats(loss, beta * chosen_logratios, beta * rejected_logratios, policy_chosen_logps,
                         policy_rejected_logps)
@@ -298,15 +310,7 @@ def cpo_loss(
     if kind in ("ipo", "simpo"):
         n_c, n_r = _lengths(lc, chosen_lengths, rejected_lengths)
         lc, lr = lc / n_c, lr / n_r
-    d = lc - lr
-    if kind in ("sigmoid", "simpo"):
-        z = beta * d - (gamma if kind == "simpo" else 0.0)
-        losses = -(1.0 - label_smoothing) * F.logsigmoid(z) - label_smoothing * F.logsigmoid(-z)
-    elif kind == "hinge":
-        losses = torch.relu(1.0 - beta * d)
-    else:  # ipo
-        losses = (d - 1.0 / (2.0 * beta)) ** 2
-    loss = losses.mean()
+    loss = _margin_losses(lc - lr, kind, beta, label_smoothing, gamma if kind == "simpo" else 0.0).mean()
     if nll_coef:
         if chosen_nll is None:
             if chosen_lengths is None:
