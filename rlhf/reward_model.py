@@ -40,7 +40,7 @@ from rlhf.models import adapter_task, is_adapter_dir, load_reward_model, load_to
 from rlhf.pairs import encode_prompt_response, fit_to_length
 from rlhf.sequence import position_ids_from_mask
 
-__all__ = ["RewardModel", "reward_scores", "score_sequences", "model_max_length"]
+__all__ = ["RewardModel", "reward_scores", "score_sequences", "model_max_length", "fit_max_length"]
 
 
 def reward_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
@@ -80,6 +80,21 @@ def model_max_length(model: Any, tokenizer: Any) -> int:
         limits.append(tok_max)
     found = [int(x) for x in limits if isinstance(x, int) and x > 0]
     return min(found) if found else 2048
+
+
+def fit_max_length(cfg: Any, model: Any, tokenizer: Any) -> Any:
+    """``cfg`` with ``max_length`` lowered to the model's positions (:func:`model_max_length`) when it is longer,
+    with one warning: a training sequence beyond the position table is an IndexError deep inside the model, so the
+    data are cut to what the model takes (the data set's note then says how many examples were cut)."""
+    import dataclasses
+    import sys
+
+    limit = model_max_length(model, tokenizer)
+    if cfg.max_length <= limit:
+        return cfg
+    print(f"warning: max_length {cfg.max_length} is longer than the model's {limit} positions: training sequences "
+          f"are cut to {limit} tokens (truncation: {cfg.truncation})", file=sys.stderr, flush=True)
+    return dataclasses.replace(cfg, max_length=limit)
 
 
 def _resolve_device(device: str | torch.device | None) -> torch.device:

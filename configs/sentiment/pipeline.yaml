@@ -91,6 +91,8 @@ grpo:
   gold_judge: rlhf.tasks.sentiment:gold_judge
   grammar_check: rlhf.tasks.sentiment:grammatical_fraction
 evaluate:
+  gold_judge: rlhf.tasks.sentiment:gold_judge
+  grammar: rlhf.tasks.sentiment:grammatical_fraction
   max_prompts: 200
   samples_per_prompt: 2
   max_new_tokens: 24

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import sys
 from typing import Any
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1  # what a torch/numpy integer holds: the default bounds of an int field
@@ -119,3 +120,16 @@ def _check_number(name: str, value: Any, md: Any) -> None:
 def to_dict(cfg: Any) -> dict[str, Any]:
     """Plain nested dict of a config (for printing and saving as YAML)."""
     return dataclasses.asdict(cfg)
+
+
+def paired_default(cfg: Any, name: str, partner: str) -> Any:
+    """``cfg.<name>``, except that its DEFAULT holds only while ``cfg.<partner>`` is at its default too: a default
+    held-out file belongs to the default training file (the embedded task's), so a user who gives their own
+    ``train_data`` gets no evaluation on the task's data (``None``) unless they name ``eval_data`` themselves."""
+    defaults = {f.name: f.default for f in dataclasses.fields(cfg)}
+    value = getattr(cfg, name)
+    if value is not None and value == defaults[name] and getattr(cfg, partner) != defaults[partner]:
+        print(f"note: {name}: none (its default {value} goes with the default {partner} only)",
+              file=sys.stderr, flush=True)
+        return None
+    return value

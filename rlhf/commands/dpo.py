@@ -51,13 +51,14 @@ import contextlib
 
 import torch
 
-from rl_core.infra.config import ConfigError, UserError, check, check_positive, option
+from rl_core.infra.config import ConfigError, check, check_positive, option, paired_default
 from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
 from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
 from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
+from rlhf.reward_model import fit_max_length
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -246,9 +247,6 @@ def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torc
         disable_dropout(policy)
         if reference is not None:
             disable_dropout(reference)
-    max_pos = getattr(policy.config, "max_position_embeddings", None) or getattr(policy.config, "n_positions", None)
-    if max_pos is not None and cfg.max_length > max_pos:
-        raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
     return tokenizer, policy, reference
 
 
@@ -258,8 +256,9 @@ def load_pairs(cfg: DPOConfig, tokenizer: Any, verbose: bool
     + EOS, truncated explicitly (``eval_set`` None without ``eval_data``; at most ``max_eval_pairs``)."""
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid, verbose=verbose)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
-    eval_set, eval_stats = (build_preference_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
-                            if cfg.eval_data else (None, None))
+    eval_data = paired_default(cfg, "eval_data", "train_data")  # the task's held-out file only with its train file
+    eval_set, eval_stats = (build_preference_dataset(eval_data, tokenizer, split=cfg.eval_split, **data_kw)
+                            if eval_data else (None, None))
     if eval_set is not None and cfg.max_eval_pairs:
         eval_set = eval_set[: cfg.max_eval_pairs]
     return train_set, eval_set, train_stats, eval_stats
@@ -350,7 +349,9 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
               + ("; reference-free: no reference model loaded" if reference is None else ""))
 
-    # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly
+    # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly (to the
+    #    model's positions where max_length is longer)
+    cfg = fit_max_length(cfg, policy, tokenizer)
     train_set, eval_set, train_stats, eval_stats = load_pairs(cfg, tokenizer, run.is_main)
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 

@@ -67,11 +67,11 @@ class EvaluateConfig(SamplingConfig):
     max_prompt_length: int = option(64, "prompts longer than this keep their last tokens")
     batch_size: int = option(64, "prompts per sampling / scoring batch")
     seed: int = option(0, "sampling seed (the same for every model)")
-    gold_judge: str | None = option("rlhf.tasks.sentiment:gold_judge",
-                                    "gold judge 'module:function' (prompts, responses) -> scores; null = none")
+    gold_judge: str | None = option(None, "gold judge 'module:function' (prompts, responses) -> scores, e.g. "
+                                    "rlhf.tasks.sentiment:gold_judge (the sentiment task's); null = none")
     reward_model: str | None = option(None, "reward-model directory to score responses with; null = none")
-    grammar: str | None = option("rlhf.tasks.sentiment:grammatical_fraction",
-                                 "'module:function' (prompts, responses) -> fraction grammatical; null = none")
+    grammar: str | None = option(None, "'module:function' (prompts, responses) -> fraction grammatical, e.g. "
+                                 "rlhf.tasks.sentiment:grammatical_fraction; null = none")
     num_shown: int = option(8, "sample completions per model kept in eval.json (for the report)")
 
     def __post_init__(self) -> None:
@@ -95,6 +95,13 @@ class EvaluateConfig(SamplingConfig):
     @property
     def model_names(self) -> list[str]:
         return list(self.names) if self.names else [Path(m).name for m in self.models]
+
+
+def judges_line(cfg: EvaluateConfig) -> str:
+    """The judges an evaluation uses, named as the config gives them (``none`` when there are none)."""
+    named = [f"gold {cfg.gold_judge}" if cfg.gold_judge else "", f"reward {cfg.reward_model}" if cfg.reward_model else "",
+             f"grammar {cfg.grammar}" if cfg.grammar else ""]
+    return ", ".join(n for n in named if n) or "none (give gold_judge, reward_model or grammar to score responses)"
 
 
 # ----------------------------------------------------------------------------- one model
@@ -138,6 +145,8 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
     if cfg.reward_model:
         scorers["reward"] = load_scorer(cfg.reward_model, batch_size=cfg.batch_size)
     grammar = load_function(cfg.grammar, "grammar") if cfg.grammar else None
+    # say which judges score the responses: none is a task default, so a user's data gets only what it names
+    print("evaluate: judges: " + judges_line(cfg), file=sys.stderr, flush=True)
     sampling = dict(**cfg.sampling_kwargs(), batch_size=cfg.batch_size, seed=cfg.seed,
                     max_prompt_length=cfg.max_prompt_length)
 

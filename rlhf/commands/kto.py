@@ -20,18 +20,20 @@ read it the same way.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, Literal
 
 import torch
 
-from rl_core.infra.config import ConfigError, check, check_positive, option
+from rl_core.infra.config import ConfigError, check, check_positive, option, paired_default
 from rl_core.preference import KTO_KINDS, kto_loss
 from rlhf.data import DataError, Truncation, load_rows, pad_sequences, read_records
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
 from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
 from rlhf.pairs import encode_prompt_response, fit_to_length, load_preference_rows
+from rlhf.reward_model import fit_max_length
 from rlhf.sequence import summed_logprobs
 
 LossType = Literal["kto", "apo_zero_unpaired"]
@@ -121,6 +123,9 @@ def build_kto_dataset(source: str, tokenizer: Any, *, split: str = "train", max_
             p, (c,) = fit_to_length(p, [c], max_length)
             truncated += 1
         examples.append({"prompt_ids": p, "completion_ids": c, "label": bool(row["label"])})
+    if truncated or dropped:  # as the other stages' data sets say it
+        print(f"note: {source}: {truncated} examples truncated and {dropped} dropped at max_length {max_length} "
+              f"(truncation: {truncation})", file=sys.stderr, flush=True)
     if not examples:
         raise DataError(f"{source}: no examples left after truncation at max_length {max_length}")
     n_good = sum(ex["label"] for ex in examples)
@@ -193,11 +198,14 @@ def train_kto(cfg: KTOConfig, resume: bool = False) -> dict[str, Any]:
     disable_dropout(reference)
     run.print(f"kto: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")
 
-    # 3. data: unpaired examples (pairs are unpaired), tokenised as prompt ids + completion ids + EOS
+    # 3. data: unpaired examples (pairs are unpaired), tokenised as prompt ids + completion ids + EOS, cut to the
+    #    model's positions where max_length is longer
+    cfg = fit_max_length(cfg, policy, tokenizer)
     kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_kto_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **kw)
-    eval_set, eval_stats = (build_kto_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **kw)
-                            if cfg.eval_data else (None, None))
+    eval_data = paired_default(cfg, "eval_data", "train_data")  # the task's held-out file only with its train file
+    eval_set, eval_stats = (build_kto_dataset(eval_data, tokenizer, split=cfg.eval_split, **kw)
+                            if eval_data else (None, None))
     if eval_set is not None and cfg.max_eval_examples:
         eval_set = eval_set[: cfg.max_eval_examples]
     run.print(f"kto: {train_stats['desirable']} desirable and {train_stats['undesirable']} undesirable training "

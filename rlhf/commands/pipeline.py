@@ -147,7 +147,10 @@ class PipelineConfig:
     orpo: DPOConfig = option(DPOConfig(loss_type="orpo", beta=0.5), "ORPO (rlhf dpo, loss_type orpo)")
     simpo: DPOConfig = option(DPOConfig(loss_type="simpo", beta=2.0, simpo_gamma=1.0), "SimPO (rlhf dpo, loss_type simpo)")
     online_dpo: OnlineDPOConfig = option(OnlineDPOConfig(), "online DPO (rlhf online_dpo)")
-    evaluate: EvaluateConfig = option(EvaluateConfig(), "the evaluation of SFT and every policy (rlhf evaluate)")
+    # the pipeline runs the sentiment task, so its evaluation has the task's judges (rlhf evaluate has none)
+    evaluate: EvaluateConfig = option(EvaluateConfig(gold_judge="rlhf.tasks.sentiment:gold_judge",
+                                                     grammar="rlhf.tasks.sentiment:grammatical_fraction"),
+                                      "the evaluation of SFT and every policy (rlhf evaluate)")
 
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")

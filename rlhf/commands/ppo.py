@@ -93,7 +93,7 @@ from rl_core.advantages import (
     reward_to_go,
     scaled_group_advantages,
 )
-from rl_core.infra.config import UserError, check, check_positive, check_range, option
+from rl_core.infra.config import UserError, check, check_positive, check_range, option, paired_default
 from rl_core.infra.guard import NonFiniteGuard, guarded_clip_grad_norm
 from rl_core.infra.runs import atomic_write_text
 from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_rewards
@@ -547,8 +547,9 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     tokenizer, model, ref = load_models(cfg, device, run.out, write=run.is_main)
     eos_id = stop_token_ids(tokenizer)  # EOS and the chat template's end of turn: a response ends at either
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
-    test_prompts = (load_prompts(cfg.test_prompts, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
-                                 max_prompts=cfg.num_eval_prompts) if cfg.test_prompts else [])
+    test_file = paired_default(cfg, "test_prompts", "train_prompts")  # the task's test prompts only with its train ones
+    test_prompts = (load_prompts(test_file, tokenizer, split=cfg.test_split, skip_invalid=cfg.skip_invalid,
+                                 max_prompts=cfg.num_eval_prompts) if test_file else [])
     run.print(f"{cfg.algo}: policy {count_parameters(model.policy):,} parameters"
               + (f", critic {count_parameters(model.critic):,}" if model.critic is not None else "")
               + f"; {len(train_prompts)} train prompts, {len(test_prompts)} test prompts")

@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.infra.config import UserError, check, check_positive, option
+from rl_core.infra.config import UserError, check, check_positive, option, paired_default
 from rl_core.preference import bradley_terry_loss
 from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
@@ -45,7 +45,7 @@ from rlhf.pairs import (
     load_preference_rows,
     pair_length,
 )
-from rlhf.reward_model import model_max_length, reward_scores, score_sequences
+from rlhf.reward_model import fit_max_length, reward_scores, score_sequences
 from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
 
 
@@ -220,9 +220,6 @@ def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = Tru
     # (with LoRA the new score head is trained in full and saved in the adapter: PEFT's SEQ_CLS modules_to_save)
     model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
                                  task_type="SEQ_CLS")
-    positions = model_max_length(model, tokenizer)
-    if cfg.max_length > positions:
-        raise UserError(f"max_length {cfg.max_length} exceeds the model's {positions} positions")
     return tokenizer, model
 
 
@@ -235,8 +232,9 @@ def load_data(cfg: RewardConfig, tokenizer: Any) -> tuple[list[dict[str, Any]], 
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = None, None
-    if cfg.eval_data:
-        eval_rows = load_preference_rows(cfg.eval_data, split=cfg.eval_split, skip_invalid=cfg.skip_invalid,
+    eval_data = paired_default(cfg, "eval_data", "train_data")  # the task's held-out file only with its train file
+    if eval_data:
+        eval_rows = load_preference_rows(eval_data, split=cfg.eval_split, skip_invalid=cfg.skip_invalid,
                                          keep={"p_chosen": "float"})
         if cfg.max_eval_pairs:
             n = cfg.max_eval_pairs
@@ -295,7 +293,9 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     tokenizer, model = load_model(cfg, run.out, write=run.is_main)
     run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
 
-    # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly; gold-eval rows
+    # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly (to the model's
+    #    positions where max_length is longer); gold-eval rows
+    cfg = fit_max_length(cfg, model, tokenizer)
     train_set, eval_set, train_stats, eval_stats, gold_seqs, gold = load_data(cfg, tokenizer)
     collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
     # group_by_length: megabatches of 8 batches sorted by length, then the batches shuffled (rlhf.engine.EpochSampler)

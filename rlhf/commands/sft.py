@@ -22,12 +22,13 @@ from typing import Any, Literal
 
 import torch
 
-from rl_core.infra.config import UserError, check, check_positive, option
+from rl_core.infra.config import check, check_positive, option, paired_default
 from rl_core.masked import masked_mean, masked_sum
 from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataStats, Format, LMCollator, Truncation, build_lm_dataset
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
 from rlhf.models import build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer
+from rlhf.reward_model import fit_max_length
 from rlhf.sequence import sequence_logprobs, shift_mask
 
 
@@ -145,9 +146,6 @@ def load_model(cfg: SFTConfig | PretrainConfig, out_dir: Path | None = None, wri
         model = starting_model(model, cfg.model, cfg.peft, Path(out_dir or cfg.output_dir) / BASE_MODEL_DIR, tokenizer,
                                write=write)
     model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
-    max_pos = getattr(model.config, "max_position_embeddings", None) or getattr(model.config, "n_positions", None)
-    if max_pos is not None and cfg.max_length > max_pos:
-        raise UserError(f"max_length {cfg.max_length} exceeds the model's {max_pos} positions")
     return tokenizer, model
 
 
@@ -159,8 +157,9 @@ def load_data(cfg: SFTConfig | PretrainConfig, tokenizer: Any
     data_kw = dict(format=cfg.format, max_length=cfg.max_length, truncation=cfg.truncation,
                    completion_only_loss=cfg.completion_only_loss, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_lm_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
-    eval_set, eval_stats = (build_lm_dataset(cfg.eval_data, tokenizer, split=cfg.eval_split, **data_kw)
-                            if cfg.eval_data else (None, None))
+    eval_data = paired_default(cfg, "eval_data", "train_data")  # the task's held-out file only with its train file
+    eval_set, eval_stats = (build_lm_dataset(eval_data, tokenizer, split=cfg.eval_split, **data_kw)
+                            if eval_data else (None, None))
     if eval_set is not None:
         eval_set = sorted(eval_set[: cfg.max_eval_examples or None], key=lambda x: len(x["input_ids"]))
     return train_set, eval_set, train_stats, eval_stats
@@ -173,6 +172,7 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     # 2. tokenizer and model: loaded for SFT, built for pretraining
     tokenizer, model = load_model(cfg, run.out, write=run.is_main)
     run.print(f"{stage}: {count_parameters(model):,} parameters")
+    cfg = fit_max_length(cfg, model, tokenizer)  # sequences longer than the model's positions are cut to them
 
     # 3. data: validate, tokenise (masks: completion / assistant / all tokens), truncate explicitly
     train_set, eval_set, train_stats, eval_stats = load_data(cfg, tokenizer)

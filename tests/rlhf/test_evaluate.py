@@ -136,10 +136,14 @@ def model_dirs(tmp_path_factory):
     return dirs, str(prompts)
 
 
+SENTIMENT_JUDGES = dict(gold_judge="rlhf.tasks.sentiment:gold_judge", grammar="rlhf.tasks.sentiment:grammatical_fraction")
+
+
 def _cfg(tmp_path, model_dirs, **kw):
     dirs, prompts = model_dirs
+    # the sentiment task's judges are named, as configs/sentiment/pipeline.yaml does: they are no default
     return EvaluateConfig(output_dir=str(tmp_path / "eval"), models=dirs, names=["ref", "other"], prompts=prompts,
-                          samples_per_prompt=2, max_new_tokens=6, batch_size=4, **kw)
+                          samples_per_prompt=2, max_new_tokens=6, batch_size=4, **(SENTIMENT_JUDGES | kw))
 
 
 def test_run_evaluate_writes_json_table_and_samples(tmp_path, model_dirs, capsys):
@@ -202,3 +206,20 @@ def test_evaluate_cli(tmp_path, model_dirs):
                  "--max_new_tokens", "4", "--output_dir", str(out), "--threads", "1"]) == 0
     assert len(json.loads((out / "eval.json").read_text())["models"]) == 2
     assert main(["evaluate", "--models", dirs[0], "--output_dir", str(tmp_path / "x")]) == 2  # no prompts: one line
+
+
+def test_evaluate_cli_user_data_gets_no_task_judge(tmp_path, model_dirs, capsys):
+    """A user's prompts are not scored by the sentiment task's gold judge or grammar unless named; the output
+    says which judges it used."""
+    from cli.main import main
+
+    dirs, prompts = model_dirs
+    out = tmp_path / "user_eval"
+    assert main(["evaluate", "--models", ",".join(dirs), "--prompts", prompts, "--max_new_tokens", "4",
+                 "--output_dir", str(out), "--threads", "1"]) == 0
+    assert "evaluate: judges: none" in capsys.readouterr().err
+    metrics = json.loads((out / "eval.json").read_text())["models"][1]["metrics"]
+    assert not {"gold_score", "grammatical", "win_rate_gold"} & set(metrics) and "kl" in metrics
+    assert main(["evaluate", "--models", dirs[0], "--prompts", prompts, "--max_new_tokens", "4", "--output_dir",
+                 str(tmp_path / "named"), "--threads", "1", "--gold_judge", SENTIMENT_JUDGES["gold_judge"]]) == 0
+    assert f"evaluate: judges: gold {SENTIMENT_JUDGES['gold_judge']}" in capsys.readouterr().err

@@ -177,7 +177,7 @@ def build_model(arch: str, tokenizer: Any, out: Path, *, seed: int = 0, **overri
     ids = dict(eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id,
                bos_token_id=tokenizer.bos_token_id)
     cls = getattr(transformers, spec.config_class)
-    config = cls(vocab_size=len(tokenizer), **_standard_sizes(spec), **spec.kwargs, **ids, **overrides)
+    config = cls(vocab_size=len(tokenizer), **(_standard_sizes(spec) | spec.kwargs | ids | overrides))
     torch.manual_seed(seed)
     model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)
     model.generation_config = GenerationConfig(**{k: v for k, v in ids.items() if v is not None})
