@@ -55,9 +55,9 @@ Modules
 ``masked``      masked_sum / masked_mean / masked_var / masked_whiten / explained_variance
 ``advantages``  reward_to_go, gae, group_advantages (GRPO), leave_one_out_advantages (RLOO),
                 scaled_group_advantages (scale_rewards group|batch|none), combine_rewards (several rewards)
-``kl``          kl_estimate (k1/k2/k3), kl_loss_terms / kl_loss (KL in the loss, optionally
-                importance-corrected), kl_shaped_rewards, Fixed/AdaptiveKLController,
-                ppo_penalty_coef_update
+``kl``          kl_estimate (k1/k2/k3), categorical_kl / diag_gaussian_kl (exact KL of distributions),
+                kl_loss_terms / kl_loss (KL in the loss, optionally importance-corrected), kl_shaped_rewards,
+                Fixed/AdaptiveKLController, ppo_penalty_coef_update
 ``losses``      policy_gradient_loss, ppo_clip_loss, ppo_kl_penalty_loss, value_loss, entropy_loss,
                 grpo_loss, aggregate_token_loss (grpo|dapo|dr_grpo|bnpo)
 ``preference``  bradley_terry_loss, dpo_loss, cpo_loss, simpo_loss, orpo_loss, kto_loss

@@ -23,6 +23,10 @@ depends on where the estimator goes (see docs/kl.md for the measured table):
   2025, "DeepSeek-V3.2", arXiv:2512.02556, its unbiased KL estimate) gives the exact gradient, on- and
   off-policy.
 
+Where the whole distribution is at hand (a small discrete action set, a diagonal Gaussian) the KL needs no
+estimate: :func:`categorical_kl` and :func:`diag_gaussian_kl` are exact, per state. TRPO's trust region uses them
+(Schulman et al. 2015, sec. 5: the KL between the action distributions at the sampled states).
+
 Shapes: ``logprobs``, ``ref_logprobs``, ``mask`` are ``[B, T]`` (time last); ``scores`` is ``[B]``.
 """
 
@@ -36,6 +40,8 @@ from rl_core.masked import masked_mean, masked_sum
 
 __all__ = [
     "kl_estimate",
+    "categorical_kl",
+    "diag_gaussian_kl",
     "kl_loss_terms",
     "kl_loss",
     "kl_shaped_rewards",
@@ -70,6 +76,34 @@ def kl_estimate(
         # expm1 is exact near logr = 0, where the policy starts (pi == ref).
         return torch.expm1(logr) - logr
     raise ValueError(f"kind must be one of 'k1', 'k2', 'k3', got {kind!r}")
+
+
+def categorical_kl(logits_p: torch.Tensor, logits_q: torch.Tensor) -> torch.Tensor:
+    """Exact KL(p || q) between categorical distributions given by (unnormalised) logits over the last dim.
+
+    ``sum_a p_a (log p_a - log q_a)`` with ``p = softmax(logits_p)``; shapes ``[..., n]`` -> ``[...]``.
+    Differentiable in both arguments (detach ``logits_p`` for KL(pi_old || pi_theta) in theta).
+
+    Naive loop::
+
+        for each row: lp, lq = log_softmax(logits_p), log_softmax(logits_q)
+                      kl = sum(exp(lp[a]) * (lp[a] - lq[a]) for a in range(n))
+    """
+    log_p = torch.log_softmax(logits_p, dim=-1)
+    log_q = torch.log_softmax(logits_q, dim=-1)
+    return (log_p.exp() * (log_p - log_q)).sum(dim=-1)
+
+
+def diag_gaussian_kl(mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
+                     ) -> torch.Tensor:
+    """Exact KL(p || q) between diagonal Gaussians, summed over the last (action) dim.
+
+    Per dim ``log(s_q / s_p) + (s_p^2 + (m_p - m_q)^2) / (2 s_q^2) - 1/2``; the four inputs broadcast
+    (a state-independent ``log_std`` is ``[dim]``, the means ``[..., dim]``); returns ``[...]``.
+    """
+    var_ratio = torch.exp(2.0 * (log_std_p - log_std_q))
+    mahalanobis = ((mean_p - mean_q) * torch.exp(-log_std_q)) ** 2
+    return (log_std_q - log_std_p + 0.5 * (var_ratio + mahalanobis) - 0.5).sum(dim=-1)
 
 
 def kl_loss_terms(

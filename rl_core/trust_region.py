@@ -8,11 +8,15 @@ step to the KL radius ``delta`` -- ``beta = sqrt(2 delta / s^T F s)``, from the 
 ``KL ~ 1/2 beta^2 s^T F s`` -- and backtracks until the sampled KL is within ``delta`` and the
 surrogate ``L(theta) = mean(exp(logprobs - old_logprobs) * advantages)`` improves.
 
-The KL is the core's k3 estimate of KL(pi_old || pi_theta) on the rollout's actions
-(:func:`rl_core.kl.kl_estimate`): with ``d = logprobs - old_logprobs`` it is
-``mean(exp(d) - 1 - d)``, whose gradient at theta_old is 0 and whose Hessian there is exactly the
-empirical Fisher ``mean_i grad log pi(a_i|s_i) grad log pi(a_i|s_i)^T``. So the Fisher-vector
-product is the Hessian-vector product of that KL (Pearlmutter 1994: two backward passes).
+The KL is the mean over the rollout's states of the exact KL(pi_old(.|s_i) || pi_theta(.|s_i)) between
+the action DISTRIBUTIONS (Schulman et al. 2015, sec. 5, "single path"; :func:`rl_core.kl.categorical_kl`,
+:func:`rl_core.kl.diag_gaussian_kl`), whenever the policy can give it. Its gradient at theta_old is 0 and
+its Hessian there is the Fisher matrix ``mean_i E_{a ~ pi(.|s_i)}[grad log pi(a|s_i) grad log pi(a|s_i)^T]``,
+the expectation over actions taken exactly. So the Fisher-vector product is the Hessian-vector product of
+that KL (Pearlmutter 1994: two backward passes). A policy that gives only log-probs of the sampled actions
+falls back to the k3 estimate (:func:`rl_core.kl.kl_estimate`) ``mean(exp(d) - 1 - d)``,
+``d = logprobs - old_logprobs``, whose Hessian at theta_old is the EMPIRICAL Fisher
+``mean_i grad log pi(a_i|s_i) grad log pi(a_i|s_i)^T``: one sampled action per state, so a noisier matrix.
 
 Parameters travel as one flat vector (``torch.nn.utils.parameters_to_vector``). The functions here
 are pure except :func:`trust_region_update`, which writes the accepted parameters (as an optimiser
@@ -115,7 +119,8 @@ def backtracking_line_search(evaluate: Callable[[torch.Tensor], tuple[float, flo
 
 
 def policy_kl(logprobs: torch.Tensor, old_logprobs: torch.Tensor) -> torch.Tensor:
-    """Mean k3 estimate of KL(pi_old || pi_theta) on actions sampled from pi_old (see module docstring)."""
+    """Mean k3 estimate of KL(pi_old || pi_theta) on actions sampled from pi_old: the fallback when the policy
+    gives no exact distribution KL (see module docstring)."""
     return kl_estimate(old_logprobs.detach(), logprobs, "k3").mean()
 
 
@@ -126,28 +131,36 @@ def surrogate_objective(logprobs: torch.Tensor, old_logprobs: torch.Tensor, adva
     return (torch.exp(logprobs - old_logprobs.detach()) * advantages.detach()).mean()
 
 
-def trust_region_update(logprobs_fn: Callable[[], torch.Tensor], old_logprobs: torch.Tensor,
-                        advantages: torch.Tensor, params: Sequence[torch.nn.Parameter], *, max_kl: float,
-                        kind: Literal["trpo", "npg"] = "trpo", cg_iters: int = 10, cg_damping: float = 0.1,
-                        line_search_shrink: float = 0.8, line_search_max_iter: int = 10) -> dict[str, float]:
+def trust_region_update(policy_fn: Callable[[], tuple[torch.Tensor, torch.Tensor | None]],
+                        old_logprobs: torch.Tensor, advantages: torch.Tensor, params: Sequence[torch.nn.Parameter], *,
+                        max_kl: float, kind: Literal["trpo", "npg"] = "trpo", cg_iters: int = 10,
+                        cg_damping: float = 0.1, line_search_shrink: float = 0.8, line_search_max_iter: int = 10
+                        ) -> dict[str, float]:
     """One TRPO (``kind="trpo"``) or natural-gradient (``kind="npg"``: the KL-scaled natural step,
     Kakade 2001, taken without line search) update of ``params``, written in place.
 
     Args:
-        logprobs_fn: ``() -> logprobs`` ``[N]`` of the rollout's actions under the current params.
+        policy_fn: ``() -> (logprobs, kl)`` under the current params, both ``[N]``: the log-probs of the
+            rollout's actions and the exact per-state KL(pi_old(.|s_i) || pi_theta(.|s_i)) of the action
+            distributions (the old ones detached), or ``kl=None`` to use the k3 estimate on the actions
+            (see module docstring). One call serves the surrogate, the Fisher and each line-search point.
         old_logprobs, advantages: ``[N]`` from the rollout (advantages already normalised if wanted).
         params: the policy's parameters (not the critic's).
-        max_kl: the trust-region radius delta on the k3 KL(pi_old || pi).
+        max_kl: the trust-region radius delta on the mean KL(pi_old || pi).
 
     Returns stats: ``policy_loss`` (minus the surrogate before the step), ``approx_kl`` (after),
     ``grad_norm`` (policy gradient), ``step_fraction``, ``backtracks``, ``accepted``, ``improvement``.
     """
     params = list(params)
-    logprobs = logprobs_fn()
+
+    def kl_of(logprobs: torch.Tensor, kl: torch.Tensor | None) -> torch.Tensor:
+        return policy_kl(logprobs, old_logprobs) if kl is None else kl.mean()
+
+    logprobs, kl = policy_fn()
     surrogate = surrogate_objective(logprobs, old_logprobs, advantages)
     grads = torch.autograd.grad(surrogate, params, retain_graph=True)
     g = torch.cat([x.reshape(-1) for x in grads]).detach()
-    fvp = fisher_vector_product(policy_kl(logprobs, old_logprobs), params, cg_damping)
+    fvp = fisher_vector_product(kl_of(logprobs, kl), params, cg_damping)
     direction = conjugate_gradient(fvp, g, iters=cg_iters)
     full_step = natural_step(direction, fvp(direction).detach(), max_kl).detach()
     x0 = parameters_to_vector(params).detach()
@@ -159,16 +172,16 @@ def trust_region_update(logprobs_fn: Callable[[], torch.Tensor], old_logprobs: t
     def evaluate(x: torch.Tensor) -> tuple[float, float]:
         vector_to_parameters(x, params)
         with torch.no_grad():
-            lp = logprobs_fn()
-            return float(surrogate_objective(lp, old_logprobs, advantages)), float(policy_kl(lp, old_logprobs))
+            lp, kl_x = policy_fn()
+            return float(surrogate_objective(lp, old_logprobs, advantages)), float(kl_of(lp, kl_x))
 
     if kind == "trpo":
         x, stats = backtracking_line_search(evaluate, x0, full_step, objective0, max_kl,
                                             line_search_shrink, line_search_max_iter)
         vector_to_parameters(x, params)
     elif kind == "npg":
-        objective, kl = evaluate(x0 + full_step)
-        stats = {"step_fraction": 1.0, "backtracks": 0.0, "accepted": 1.0, "approx_kl": kl,
+        objective, kl_new = evaluate(x0 + full_step)
+        stats = {"step_fraction": 1.0, "backtracks": 0.0, "accepted": 1.0, "approx_kl": kl_new,
                  "improvement": objective - objective0}
     else:
         raise ValueError(f"kind must be 'trpo' or 'npg', got {kind!r}")

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from rl_core.infra.config import UserError
+from rl_core.kl import categorical_kl, diag_gaussian_kl
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -122,6 +123,22 @@ class ActorCritic(nn.Module):
             logprobs = self._gaussian_logprob(out, actions)
             entropy = (0.5 + _HALF_LOG_2PI + self.log_std).sum().expand(out.shape[0])
         return logprobs, entropy, self.value(obs)
+
+    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The policy's distribution parameters at ``obs``, detached: ``(logits, None)`` (Discrete) or
+        ``(mean, log_std)`` (Box); :meth:`logprobs_and_kl` measures the KL from them."""
+        with torch.no_grad():
+            return self.actor(obs), (self.log_std.detach().clone() if self.kind == "box" else None)
+
+    def logprobs_and_kl(self, obs: torch.Tensor, actions: torch.Tensor,
+                        old: tuple[torch.Tensor, torch.Tensor | None]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(logprobs, kl)``, both ``[N]``: log-probs of ``actions`` and the exact KL(old(.|s) || pi(.|s))
+        per state, ``old`` from :meth:`distribution` (one actor forward for both; TRPO's trust region)."""
+        out = self.actor(obs)
+        if self.kind == "discrete":
+            logprobs = torch.log_softmax(out, dim=-1).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+            return logprobs, categorical_kl(old[0], out)
+        return self._gaussian_logprob(out, actions), diag_gaussian_kl(old[0], old[1], out, self.log_std)
 
     def _gaussian_logprob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         z = (actions - mean) * torch.exp(-self.log_std)

@@ -212,8 +212,10 @@ def trust_region_step(cfg: ControlConfig, agent: ActorCritic, batch: dict[str, t
     adv = batch["advantages"]
     if cfg.normalize_advantages:
         adv = masked_whiten(adv)
-    stats = trust_region_update(lambda: agent.evaluate(batch["obs"], batch["actions"])[0], batch["old_logprobs"],
-                                adv, list(agent.actor.parameters()) + ([agent.log_std] if agent.kind == "box" else []),
+    old = agent.distribution(batch["obs"])  # the rollout's policy: these params produced old_logprobs
+    policy_params = list(agent.actor.parameters()) + ([agent.log_std] if agent.kind == "box" else [])
+    stats = trust_region_update(lambda: agent.logprobs_and_kl(batch["obs"], batch["actions"], old),
+                                batch["old_logprobs"], adv, policy_params,
                                 max_kl=cfg.max_kl, kind=cfg.algo, cg_iters=cfg.cg_iters, cg_damping=cfg.cg_damping,
                                 line_search_shrink=cfg.line_search_shrink,
                                 line_search_max_iter=cfg.line_search_max_iter)

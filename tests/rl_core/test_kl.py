@@ -10,10 +10,42 @@ import torch
 from rl_core.kl import (
     AdaptiveKLController,
     FixedKLController,
+    categorical_kl,
+    diag_gaussian_kl,
     kl_estimate,
     kl_shaped_rewards,
     ppo_penalty_coef_update,
 )
+
+
+def test_categorical_kl_matches_a_loop_over_actions():
+    rng = np.random.default_rng(1)
+    lp_, lq_ = rng.normal(size=(4, 5, 3)) * 2, rng.normal(size=(4, 5, 3)) * 2
+    got = categorical_kl(torch.tensor(lp_), torch.tensor(lq_))
+    assert got.shape == (4, 5)
+    for idx in np.ndindex(4, 5):
+        zp, zq = lp_[idx], lq_[idx]
+        p = [math.exp(x) / sum(math.exp(y) for y in zp) for x in zp]
+        q = [math.exp(x) / sum(math.exp(y) for y in zq) for x in zq]
+        want = sum(pa * math.log(pa / qa) for pa, qa in zip(p, q))
+        assert float(got[idx]) == pytest.approx(want, rel=1e-10, abs=1e-12)
+    # KL(p || p) = 0; adding a constant to the logits changes nothing
+    torch.testing.assert_close(categorical_kl(torch.tensor(lp_), torch.tensor(lp_) + 3.0),
+                               torch.zeros(4, 5, dtype=torch.float64), atol=1e-12, rtol=0)
+
+
+def test_diag_gaussian_kl_matches_the_per_dimension_formula_and_torch_distributions():
+    rng = np.random.default_rng(2)
+    mp, mq = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    sp, sq = rng.normal(size=3) * 0.5, rng.normal(size=(6, 3)) * 0.5  # broadcast a state-independent log-std
+    got = diag_gaussian_kl(torch.tensor(mp), torch.tensor(sp), torch.tensor(mq), torch.tensor(sq))
+    for i in range(6):
+        want = sum(sq[i, d] - sp[d] + (math.exp(2 * sp[d]) + (mp[i, d] - mq[i, d]) ** 2) / (2 * math.exp(2 * sq[i, d]))
+                   - 0.5 for d in range(3))
+        assert float(got[i]) == pytest.approx(want, rel=1e-10)
+    p = torch.distributions.Normal(torch.tensor(mp), torch.tensor(sp).exp().expand(6, 3))
+    q = torch.distributions.Normal(torch.tensor(mq), torch.tensor(sq).exp())
+    torch.testing.assert_close(got, torch.distributions.kl_divergence(p, q).sum(-1))
 
 
 def _naive_k(lp, ref, kind):

@@ -1,5 +1,7 @@
-"""Tier (a) tests of rl_core.trust_region: CG against a dense solve, the Fisher-vector product
-against an explicit Fisher built from per-sample score vectors, the natural step's KL and the line search."""
+"""Tier (a) tests of rl_core.trust_region: CG against a dense solve, the Fisher-vector product of the exact
+distribution KL against an explicit Fisher summed over every action (categorical) or in closed form
+(Gaussian), the k3 fallback against the empirical Fisher of per-sample score vectors, the natural step's KL
+and the line search."""
 
 import math
 
@@ -7,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from rl_core.kl import categorical_kl, diag_gaussian_kl
 from rl_core.trust_region import (
     backtracking_line_search,
     conjugate_gradient,
@@ -55,31 +58,68 @@ class TinyPolicy(nn.Module):
     def logprobs(self, obs, actions):
         return torch.log_softmax(self.lin(obs), -1).gather(-1, actions[:, None]).squeeze(-1)
 
+    def logprobs_and_kl(self, obs, actions, old_logits):
+        return self.logprobs(obs, actions), categorical_kl(old_logits, self.lin(obs))
+
 
 def _data(n=16, seed=0):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(n, 2, generator=g, dtype=torch.float64), torch.randint(0, 3, (n,), generator=g)
 
 
-def test_fisher_vector_product_equals_explicit_fisher():
+def _check_fvp(fvp, fisher, damping):
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        v = torch.randn(fisher.shape[0], generator=g, dtype=torch.float64)
+        torch.testing.assert_close(fvp(v), fisher @ v + damping * v, rtol=1e-9, atol=1e-12)
+
+
+def _score(logprob, params):
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(logprob, params)])
+
+
+@pytest.mark.parametrize("exact_kl", [True, False])
+def test_fisher_vector_product_equals_the_explicit_fisher(exact_kl):
+    # exact KL: F = mean_i sum_a pi(a|s_i) score(a, s_i) score(a, s_i)^T, the expectation over actions done
+    # exactly; the k3 fallback: the empirical Fisher mean_i score(a_i, s_i) score(a_i, s_i)^T of the samples
     torch.manual_seed(0)
     pi = TinyPolicy()
     obs, actions = _data()
     params = list(pi.parameters())
-    # explicit empirical Fisher: mean over samples of the outer product of per-sample score vectors
     n_params = sum(p.numel() for p in params)
     fisher = torch.zeros(n_params, n_params, dtype=torch.float64)
     for i in range(len(obs)):
-        lp = pi.logprobs(obs[i:i + 1], actions[i:i + 1]).sum()
-        score = torch.cat([g.reshape(-1) for g in torch.autograd.grad(lp, params)])
-        fisher += torch.outer(score, score) / len(obs)
-    old = pi.logprobs(obs, actions).detach()
+        for a in (range(3) if exact_kl else [int(actions[i])]):
+            lp = pi.logprobs(obs[i:i + 1], torch.tensor([a])).sum()
+            score = _score(lp, params)
+            weight = math.exp(float(lp.detach())) if exact_kl else 1.0
+            fisher += weight * torch.outer(score, score) / len(obs)
     damping = 0.1
-    fvp = fisher_vector_product(policy_kl(pi.logprobs(obs, actions), old), params, damping)
-    g = torch.Generator().manual_seed(1)
-    for _ in range(3):
-        v = torch.randn(n_params, generator=g, dtype=torch.float64)
-        torch.testing.assert_close(fvp(v), fisher @ v + damping * v, rtol=1e-9, atol=1e-12)
+    if exact_kl:
+        kl = pi.logprobs_and_kl(obs, actions, pi.lin(obs).detach())[1].mean()
+    else:
+        kl = policy_kl(pi.logprobs(obs, actions), pi.logprobs(obs, actions).detach())
+    _check_fvp(fisher_vector_product(kl, params, damping), fisher, damping)
+
+
+def test_fisher_vector_product_of_the_gaussian_kl_equals_the_closed_form_fisher():
+    # diagonal Gaussian, mean = W s + b, state-independent log_std: the Fisher is
+    # mean_i J_i^T diag(sigma^-2) J_i in the mean's parameters, 2 I in log_std, and 0 across (a standard result)
+    torch.manual_seed(0)
+    lin = nn.Linear(2, 2).double()
+    log_std = nn.Parameter(torch.tensor([0.3, -0.5], dtype=torch.float64))
+    params = [*lin.parameters(), log_std]
+    obs, _ = _data()
+    n_mean = sum(p.numel() for p in lin.parameters())
+    fisher = torch.zeros(n_mean + 2, n_mean + 2, dtype=torch.float64)
+    for i in range(len(obs)):
+        for d in range(2):
+            jac = torch.cat([g.reshape(-1) for g in torch.autograd.grad(lin(obs[i])[d], list(lin.parameters()))])
+            fisher[:n_mean, :n_mean] += torch.outer(jac, jac) * math.exp(-2 * float(log_std[d].detach())) / len(obs)
+    fisher[n_mean:, n_mean:] = 2 * torch.eye(2, dtype=torch.float64)
+    old_mean, old_log_std = lin(obs).detach(), log_std.detach().clone()
+    kl = diag_gaussian_kl(old_mean, old_log_std, lin(obs), log_std).mean()
+    _check_fvp(fisher_vector_product(kl, params, 0.05), fisher, 0.05)
 
 
 def test_natural_step_lands_on_the_kl_radius_to_second_order():
@@ -87,8 +127,8 @@ def test_natural_step_lands_on_the_kl_radius_to_second_order():
     pi = TinyPolicy()
     obs, actions = _data(64)
     params = list(pi.parameters())
-    old = pi.logprobs(obs, actions).detach()
-    fvp = fisher_vector_product(policy_kl(pi.logprobs(obs, actions), old), params, 0.0)
+    old_logits = pi.lin(obs).detach()
+    fvp = fisher_vector_product(pi.logprobs_and_kl(obs, actions, old_logits)[1].mean(), params, 0.0)
     direction = torch.randn(sum(p.numel() for p in params), dtype=torch.float64)
     max_kl = 1e-5
     step = natural_step(direction, fvp(direction).detach(), max_kl)
@@ -96,7 +136,7 @@ def test_natural_step_lands_on_the_kl_radius_to_second_order():
     x0 = torch.nn.utils.parameters_to_vector(params).detach()
     torch.nn.utils.vector_to_parameters(x0 + step, params)
     with torch.no_grad():
-        kl = float(policy_kl(pi.logprobs(obs, actions), old))
+        kl = float(pi.logprobs_and_kl(obs, actions, old_logits)[1].mean())
     assert kl == pytest.approx(max_kl, rel=0.05)  # the quadratic model is accurate for a small radius
 
 
@@ -114,16 +154,21 @@ def test_backtracking_line_search_naive():
     assert float(x[0]) == 0.0 and stats["accepted"] == 0.0
 
 
+@pytest.mark.parametrize("exact_kl", [True, False])
 @pytest.mark.parametrize("kind", ["trpo", "npg"])
-def test_trust_region_update_improves_surrogate_within_kl(kind):
+def test_trust_region_update_improves_surrogate_within_kl(kind, exact_kl):
     torch.manual_seed(0)
     pi = TinyPolicy()
     obs, actions = _data(128, seed=2)
     old = pi.logprobs(obs, actions).detach()
+    old_logits = pi.lin(obs).detach()
     adv = torch.randn(128, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     before = [p.detach().clone() for p in pi.parameters()]
-    stats = trust_region_update(lambda: pi.logprobs(obs, actions), old, adv, list(pi.parameters()),
-                                max_kl=0.01, kind=kind)
+
+    def policy_fn():
+        return pi.logprobs_and_kl(obs, actions, old_logits) if exact_kl else (pi.logprobs(obs, actions), None)
+
+    stats = trust_region_update(policy_fn, old, adv, list(pi.parameters()), max_kl=0.01, kind=kind)
     assert stats["accepted"] == 1.0 and stats["improvement"] > 0
     if kind == "trpo":
         assert stats["approx_kl"] <= 0.01
@@ -131,4 +176,6 @@ def test_trust_region_update_improves_surrogate_within_kl(kind):
         assert stats["approx_kl"] == pytest.approx(0.01, rel=0.5)
     assert any(not torch.equal(b, p) for b, p in zip(before, pi.parameters()))
     with torch.no_grad():
-        assert float(policy_kl(pi.logprobs(obs, actions), old)) == pytest.approx(stats["approx_kl"])
+        lp, kl = policy_fn()
+        measured = float(kl.mean()) if exact_kl else float(policy_kl(lp, old))
+    assert measured == pytest.approx(stats["approx_kl"])
