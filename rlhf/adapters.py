@@ -151,6 +151,25 @@ def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing:
     return wrap(model, cfg, task_type) if cfg.enabled else model
 
 
+@contextlib.contextmanager
+def checkpointing_mode(model: Any, enabled: bool) -> Iterator[None]:
+    """Train mode inside the block when ``enabled``, for a model that otherwise runs in eval mode (PPO: rollout,
+    old and new log-probs from one function). transformers checkpoints a layer only when ``module.training``, so
+    an eval-mode update would store every activation; the caller has set every dropout to p = 0
+    (:func:`rlhf.models.disable_dropout`, as TRL's ``disable_dropout_in_model`` before its PPO ``model.train()``),
+    so train mode computes the same function. The model's modes are restored afterwards."""
+    if not enabled:
+        yield
+        return
+    modes = [(m, m.training) for m in model.modules()]
+    model.train()
+    try:
+        yield
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
 def starting_model(model: Any, name: str, cfg: PeftConfig, save_dir: str | Path, tokenizer: Any, *,
                    write: bool = True) -> Any:
     """Record where a LoRA stage's base lives, so its adapter directory names a base that reloads anywhere.

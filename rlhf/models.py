@@ -241,12 +241,17 @@ def build_tiny_lm(tokenizer: Any, arch: Literal["llama", "gpt2"] = "llama", *, h
 
 def disable_dropout(model: Any) -> None:
     """Set every dropout probability of ``model`` to 0 (as TRL does for preference training), so a policy and its
-    reference copy give the same log-probs at step 0."""
+    reference copy give the same log-probs at step 0, and train mode computes what eval mode does."""
     import torch  # heavy import, as everywhere in this module: only when a model is at hand
 
     for m in model.modules():
         if isinstance(m, torch.nn.Dropout):
             m.p = 0.0
+        # attention dropout applied functionally in train mode (Llama, Qwen2, Mistral, Phi, Gemma, GPT-NeoX keep
+        # config.attention_dropout as a float on the attention module): no nn.Dropout to find, so zero the float
+        for name, value in vars(m).items():
+            if "dropout" in name and isinstance(value, float) and value > 0:
+                setattr(m, name, 0.0)
 
 
 def count_parameters(model: Any) -> int:

@@ -100,10 +100,11 @@ from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_reward
 from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
-from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
+from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, checkpointing_mode, prepare_for_training, starting_model
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
-from rlhf.models import count_parameters, load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic
+from rlhf.models import (count_parameters, disable_dropout, load_causal_lm, load_reward_model, load_tokenizer,
+                         save_model_atomic)
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
@@ -345,6 +346,8 @@ def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write:
         object.__setattr__(critic, "saved", saved)  # what critic/ is saved from: the adapter, or the model
     model = PolicyAndCritic(policy, critic, value_head=cfg.algo == "ppo" and cfg.critic == "value_head")
     model.eval()
+    if cfg.gradient_checkpointing:  # the update runs in train mode (checkpointing_mode): dropout must be 0 there
+        disable_dropout(model)
     return tokenizer, model, ref
 
 
@@ -486,17 +489,19 @@ def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, to
         entropy = token_entropy(logits if cfg.ent_coef else logits.detach())  # in the loss only via ent_coef
         return logprobs, entropy, None if values is None else values[:, P - 1:-1]
 
-    return ppo_update(
-        evaluate, batch, optimizer, [p for p in model.parameters() if p.requires_grad],
-        n_epochs=cfg.ppo_epochs, minibatch_size=cfg.minibatch_size, micro_batch_size=cfg.micro_batch_size,
-        clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
-        max_grad_norm=cfg.max_grad_norm or None, target_kl=cfg.target_kl,
-        value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
-        loss_kind=cfg.loss_kind, ref_kl_coef=kl_coef if cfg.ref_kl_in_loss else 0.0,
-        loss_aggregation=cfg.loss_aggregation, clip_eps_high=cfg.clip_eps_high,
-        max_completion_length=cfg.max_new_tokens,
-        generator=generator, backward=run.accelerator.backward,
-        clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes, reduce_count=run.mean_over_processes)
+    # gradient checkpointing acts only in train mode (transformers checks module.training); dropout is 0 then
+    with checkpointing_mode(model, cfg.gradient_checkpointing):
+        return ppo_update(
+            evaluate, batch, optimizer, [p for p in model.parameters() if p.requires_grad],
+            n_epochs=cfg.ppo_epochs, minibatch_size=cfg.minibatch_size, micro_batch_size=cfg.micro_batch_size,
+            clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
+            max_grad_norm=cfg.max_grad_norm or None, target_kl=cfg.target_kl,
+            value_clip_eps=cfg.value_clip_eps if trained.has_values else None,
+            loss_kind=cfg.loss_kind, ref_kl_coef=kl_coef if cfg.ref_kl_in_loss else 0.0,
+            loss_aggregation=cfg.loss_aggregation, clip_eps_high=cfg.clip_eps_high,
+            max_completion_length=cfg.max_new_tokens,
+            generator=generator, backward=run.accelerator.backward,
+            clip_grad_norm=clip_grad_norm, reduce_stat=run.mean_over_processes, reduce_count=run.mean_over_processes)
 
 
 def step_metrics(scores: torch.Tensor, shaped: dict[str, float], rollout: Rollout, batch: dict[str, torch.Tensor],
