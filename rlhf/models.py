@@ -127,6 +127,21 @@ def quiet_loading(local_only: bool) -> Iterator[None]:
             hf_logging.enable_progress_bar()
 
 
+# ----------------------------------------------------------------------------- frozen models' dtype
+FrozenDtype = Literal["fp32", "bf16", "fp16"]
+FROZEN_DTYPE_HELP = ("dtype the frozen models are loaded in (the reference; ppo's reward model): bf16/fp16 halve "
+                     "their weights' memory, but their log-probs are less exact (bf16 keeps ~3 significant digits, "
+                     "so KL and DPO margins carry that noise); with LoRA the reference is the policy's base, "
+                     "adapter off, and this does not apply to it")
+
+
+def frozen_dtype(name: FrozenDtype) -> Any:
+    """The torch dtype of a ``ref_dtype`` setting (``fp32``, ``bf16``, ``fp16``)."""
+    import torch
+
+    return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
 # ----------------------------------------------------------------------------- causal LMs
 def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None) -> Any:
     """AutoModelForCausalLM from a local directory or hub id, matched to ``tokenizer``.

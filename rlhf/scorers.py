@@ -52,15 +52,16 @@ def load_function(ref: str, what: str = "function") -> Callable[..., Any]:
     return fn
 
 
-def load_scorer(spec: str, *, device: Any = None, batch_size: int = 32, what: str = "scorer") -> Scorer:
+def load_scorer(spec: str, *, device: Any = None, batch_size: int = 32, what: str = "scorer",
+                dtype: str | None = None) -> Scorer:
     """A scorer from a reward-model directory or a ``"module:function"`` reference (see the module docstring);
-    ``what`` names the config field in error messages."""
+    ``what`` names the config field in error messages; ``dtype`` is the reward model's (None: float32)."""
     if is_function_ref(spec):
         return load_function(spec, what)
     path = Path(spec).expanduser()
     if not path.is_dir():
         raise UserError(f"{what} {spec!r}: not a reward-model directory and not a 'module:function' reference")
-    model = RewardModel.from_pretrained(str(path), device=device)
+    model = RewardModel.from_pretrained(str(path), device=device, dtype=dtype)
 
     def score(prompts: Sequence[str], responses: Sequence[str]) -> list[float]:
         return model.score(list(prompts), list(responses), batch_size=batch_size)
@@ -90,7 +91,7 @@ def scorer_name(spec: str) -> str:
 
 
 def load_scorers(specs: Sequence[str], *, device: Any = None, batch_size: int = 32,
-                 what: Sequence[str] | None = None) -> list[tuple[str, Scorer]]:
+                 what: Sequence[str] | None = None, dtype: str | None = None) -> list[tuple[str, Scorer]]:
     """``[(name, scorer)]`` of several reward specs (:func:`load_scorer` each); names are made unique by
     appending ``_<index>`` to a repeated one. ``what`` names each spec's config field in errors."""
     out: list[tuple[str, Scorer]] = []
@@ -100,7 +101,7 @@ def load_scorers(specs: Sequence[str], *, device: Any = None, batch_size: int = 
         name = f"{name}_{i}" if name in seen else name
         seen.add(name)
         out.append((name, load_scorer(spec, device=device, batch_size=batch_size,
-                                      what=what[i] if what else f"reward {i}")))
+                                      what=what[i] if what else f"reward {i}", dtype=dtype)))
     return out
 
 

@@ -56,7 +56,8 @@ from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
 from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
-from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
+                         load_causal_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
 from rlhf.reward_model import fit_max_length
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
@@ -95,6 +96,7 @@ class DPOConfig(TrainConfig):
     precompute_ref: bool = option(True, "compute the reference log-probs once before training and free the reference "
                                   "model (false: keep it in memory and run it on every batch)")
     ref_batch_size: int = option(64, "pairs per forward in the reference precompute pass")
+    ref_dtype: FrozenDtype = option("fp32", FROZEN_DTYPE_HELP)
     group_by_length: bool = option(True, "batch pairs of similar length together (transformers' group_by_length: "
                                    "megabatches of 50 batches sorted by length), so batches carry little padding")
     eval_batch_size: int = option(64, "pairs per evaluation batch per process")
@@ -241,7 +243,7 @@ def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torc
     policy = load_causal_lm(cfg.model, tokenizer)
     reference = None
     if cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled:  # LoRA: the reference is the adapter off
-        reference = load_causal_lm(cfg.model, tokenizer)
+        reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
         reference.requires_grad_(False).eval().to(device)
     if cfg.disable_dropout:
         disable_dropout(policy)

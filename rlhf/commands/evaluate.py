@@ -45,7 +45,7 @@ from typing import Any
 from rl_core.infra.config import UserError, check, check_positive, option
 from rl_core.infra.runs import atomic_write_text, write_json
 from rlhf.evaluation import COLUMNS, EVAL_FILE, distinct_n, mean_stderr, metrics_table, read_eval, win_rate  # noqa: F401
-from rlhf.models import load_causal_lm, load_tokenizer
+from rlhf.models import FrozenDtype, frozen_dtype, load_causal_lm, load_tokenizer
 from rlhf.sampling import SamplingConfig, Samples, load_prompts, sample_responses, sequence_kl
 from rlhf.scorers import call_scorer, load_function, load_scorer
 
@@ -61,6 +61,9 @@ class EvaluateConfig(SamplingConfig):
     models: list[str] = option([], "model directories to evaluate")
     names: list[str] = option([], "a display name per model (default: each directory's name)")
     reference: str = option("", "reference model directory for KL and win rates (default: the first model)")
+    ref_dtype: FrozenDtype = option("fp32", "dtype of the reference (it is also sampled, as itself) and the reward "
+                                    "model: bf16/fp16 halve their memory; KL and scores are less exact (bf16 keeps "
+                                    "~3 significant digits)")
     prompts: str = option("", "prompt file (jsonl/json/csv/parquet/save_to_disk) with a 'prompt' field")
     max_prompts: int = option(200, "evaluate on the first N prompts (0 = all)")
     samples_per_prompt: int = option(1, "responses sampled per prompt (more = tighter KL and score estimates)")
@@ -85,7 +88,7 @@ class EvaluateConfig(SamplingConfig):
     def settings(self) -> dict[str, Any]:
         """Everything a model's result depends on besides the model itself (resume compares these)."""
         keys = ("prompts", "max_prompts", "samples_per_prompt", "max_new_tokens", "max_prompt_length", "temperature",
-                "top_k", "top_p", "seed", "gold_judge", "reward_model", "grammar", "num_shown")
+                "top_k", "top_p", "seed", "gold_judge", "reward_model", "grammar", "num_shown", "ref_dtype")
         return {k: getattr(self, k) for k in keys} | {"reference": self.reference_dir}
 
     @property
@@ -143,7 +146,7 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
     if cfg.gold_judge:
         scorers["gold"] = load_scorer(cfg.gold_judge, batch_size=cfg.batch_size)
     if cfg.reward_model:
-        scorers["reward"] = load_scorer(cfg.reward_model, batch_size=cfg.batch_size)
+        scorers["reward"] = load_scorer(cfg.reward_model, batch_size=cfg.batch_size, dtype=cfg.ref_dtype)
     grammar = load_function(cfg.grammar, "grammar") if cfg.grammar else None
     # say which judges score the responses: none is a task default, so a user's data gets only what it names
     print("evaluate: judges: " + judges_line(cfg), file=sys.stderr, flush=True)
@@ -155,7 +158,7 @@ def evaluate_models(models: Sequence[str], names: Sequence[str], reference: str,
 
     # 1. the reference: its samples are the opponents of every win rate
     tokenizer = load_tokenizer(reference, padding_side="left")
-    ref_model = load_causal_lm(reference, tokenizer)
+    ref_model = load_causal_lm(reference, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
     ref_model.eval()
     ref_samples = sample_responses(ref_model, tokenizer, prompt_list, **sampling)
     ref_scores = score_all(ref_samples)

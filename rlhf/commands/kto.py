@@ -31,7 +31,8 @@ from rl_core.infra.config import ConfigError, check, check_positive, option, pai
 from rl_core.preference import KTO_KINDS, kto_loss
 from rlhf.data import DataError, Truncation, load_rows, pad_sequences, read_records
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
-from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
+                         load_causal_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import encode_prompt_response, fit_to_length, load_preference_rows
 from rlhf.reward_model import fit_max_length
 from rlhf.sequence import summed_logprobs
@@ -58,6 +59,7 @@ class KTOConfig(TrainConfig):
     truncation: Truncation = option("truncate", "over-long examples: error, drop, or truncate (prompt from the "
                                     "left, then the completion's tail)")
     beta: float = option(0.1, "KTO's beta: scale of the implicit reward; higher stays closer to the reference")
+    ref_dtype: FrozenDtype = option("fp32", FROZEN_DTYPE_HELP)
     loss_type: LossType = option("kto", "kto (Ethayarajh et al. 2024, eq. 7, reference point z0) or "
                                  "apo_zero_unpaired (D'Oosterlinck et al. 2024; no z0)")
     desirable_weight: float = option(1.0, "weight of the desirable examples' losses (lambda_D)")
@@ -193,7 +195,8 @@ def train_kto(cfg: KTOConfig, resume: bool = False) -> dict[str, Any]:
     # 2. tokenizer, policy and the same starting model frozen as the reference; dropout off in both (as TRL)
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
-    reference = load_causal_lm(cfg.model, tokenizer).requires_grad_(False).eval().to(run.accelerator.device)
+    reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
+    reference = reference.requires_grad_(False).eval().to(run.accelerator.device)
     disable_dropout(policy)
     disable_dropout(reference)
     run.print(f"kto: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")

@@ -29,7 +29,8 @@ import torch
 from rl_core.infra.config import ConfigError, check, check_positive, option
 from rl_core.preference import dpo_loss
 from rlhf.engine import TOKENS_KEY, TrainConfig, start_run
-from rlhf.models import count_parameters, disable_dropout, load_causal_lm, load_tokenizer, save_model_atomic
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
+                         load_causal_lm, load_tokenizer, save_model_atomic)
 from rlhf.rollout import decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sampling_option
 from rlhf.scorers import call_scorer, load_scorer
@@ -53,6 +54,7 @@ class OnlineDPOConfig(SamplingConfig, TrainConfig):
     max_prompt_length: int = option(64, "prompts longer than this many tokens keep their last tokens")
     max_new_tokens: int = sampling_option("max_new_tokens", 24)
     beta: float = option(0.1, "DPO inverse temperature; higher stays closer to the reference")
+    ref_dtype: FrozenDtype = option("fp32", FROZEN_DTYPE_HELP)
     loss_type: LossType = option("sigmoid", "sigmoid (DPO), ipo, cdpo (with label_smoothing), hinge")
     label_smoothing: float = option(0.0, "cdpo: probability that a label is flipped, in [0, 0.5)")
     missing_eos_penalty: float | None = option(None, "subtract this from the score of a response without EOS "
@@ -134,10 +136,12 @@ def train_online_dpo(cfg: OnlineDPOConfig, resume: bool = False) -> dict[str, An
     tokenizer = load_tokenizer(cfg.model, padding_side="left")
     policy = load_causal_lm(cfg.model, tokenizer)
     device = run.accelerator.device
-    reference = load_causal_lm(cfg.model, tokenizer).requires_grad_(False).eval().to(device)
+    reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
+    reference = reference.requires_grad_(False).eval().to(device)
     disable_dropout(policy)
     disable_dropout(reference)
-    scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model")
+    scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model",
+                         dtype=cfg.ref_dtype)
     run.print(f"online_dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}, "
               f"labels from {cfg.reward_model}")
 

@@ -103,8 +103,8 @@ from rl_core.ppo import ppo_update
 from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, checkpointing_mode, prepare_for_training, starting_model
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
-from rlhf.models import (count_parameters, disable_dropout, load_causal_lm, load_reward_model, load_tokenizer,
-                         save_model_atomic)
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
+                         load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic)
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
@@ -133,6 +133,7 @@ class PPOConfig(SamplingConfig, TrainConfig):
     # models
     model: str = option("runs/sentiment/sft", "policy initialisation (the SFT model): a local directory or hub id")
     ref_model: str | None = option(None, "frozen reference model of the KL penalty (null = model)")
+    ref_dtype: FrozenDtype = option("fp32", FROZEN_DTYPE_HELP)
     reward_model: str = option("runs/sentiment/reward", "reward: a reward-model directory, or 'module:function' "
                                "called on (prompts, responses) -> scores")
     critic: Critic = option("reward_model", "ppo critic: reward_model (a value model initialised from "
@@ -334,7 +335,8 @@ def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write:
     if cfg.peft.enabled and not cfg.ref_model:
         ref = AdapterDisabled(policy)
     else:
-        ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer).requires_grad_(False).eval().to(device)
+        ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
+        ref = ref.requires_grad_(False).eval().to(device)
     critic = None
     if cfg.algo == "ppo" and cfg.critic == "reward_model":
         critic_init = cfg.critic_model or cfg.reward_model
@@ -545,7 +547,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     run.require_full_weights("sampling rollouts (each process generates for its own prompts)", gathered=True)
     device = run.accelerator.device
     scorers = load_scorers([cfg.reward_model, *cfg.extra_rewards], device=device, batch_size=cfg.reward_batch_size,
-                           what=["reward_model"] + ["extra_rewards"] * len(cfg.extra_rewards))
+                           what=["reward_model"] + ["extra_rewards"] * len(cfg.extra_rewards), dtype=cfg.ref_dtype)
     scorer = scorers[0][1]  # held-out evaluation reports the reward model's score (eval/score)
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None

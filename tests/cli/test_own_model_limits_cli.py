@@ -106,3 +106,38 @@ def test_bf16_autocast_on_cpu(world, tmp_path, cmd):
     common = [k for k in after if k in before and after[k].shape == before[k].shape]
     assert common and any(not torch.equal(before[k], after[k]) for k in common)
     assert all(after[k].dtype == torch.float32 for k in common)  # autocast: the saved weights stay fp32
+
+
+def test_ref_dtype_bf16_frozen_models(world, tmp_path):
+    """--ref_dtype bf16: the DPO/PPO reference and PPO's reward model are loaded in bf16 (half the memory), their
+    log-probs close to fp32's but not equal; dpo, ppo and evaluate run with it."""
+    import torch
+
+    from rlhf.commands.dpo import DPOConfig, load_models
+    from rlhf.sequence import sequence_logprobs
+
+    cfg = DPOConfig(model=str(world["model"]), ref_dtype="bf16")
+    _, policy, reference = load_models(cfg, "cpu")
+    assert {p.dtype for p in reference.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in policy.parameters()} == {torch.float32}
+    ids = torch.randint(5, 500, (2, 20))
+    mask = torch.ones_like(ids)
+    with torch.no_grad():
+        lp32, lp16 = (sequence_logprobs(m, ids, mask, mask)[0] for m in (policy, reference))
+    assert lp16.dtype == torch.float32 and 0 < (lp32 - lp16).abs().max() < 0.2  # upcast; less exact, close
+
+    reward = tmp_path / "reward"
+    assert main(["reward", "--model", str(world["model"]), "--output_dir", str(reward), "--train_data",
+                 str(world["prefs"]), "--max_length", "32", *STEPS]) == 0
+    assert main(["dpo", "--model", str(world["model"]), "--output_dir", str(tmp_path / "dpo"), "--train_data",
+                 str(world["prefs"]), "--max_length", "32", "--ref_dtype", "bf16", "--precompute_ref", "false",
+                 *STEPS]) == 0
+    assert main(["ppo", "--model", str(world["model"]), "--reward_model", str(reward), "--output_dir",
+                 str(tmp_path / "ppo"), "--train_prompts", str(world["prompts"]), "--ref_dtype", "bf16",
+                 "--critic", "value_head", "--minibatch_size", "4", "--ppo_epochs", "1", "--max_new_tokens", "6",
+                 *STEPS]) == 0
+    rows = [json.loads(x) for x in (tmp_path / "ppo" / "metrics.jsonl").read_text().splitlines()]
+    assert all(torch.isfinite(torch.tensor(r["objective/kl"])) for r in rows if "objective/kl" in r)
+    assert main(["evaluate", "--models", str(world["model"]), "--prompts", str(world["prompts"]), "--max_prompts", "4",
+                 "--max_new_tokens", "4", "--reward_model", str(reward), "--ref_dtype", "bf16", "--output_dir",
+                 str(tmp_path / "eval")]) == 0
