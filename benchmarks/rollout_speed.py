@@ -82,6 +82,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
+    from rlhf.fast_forward import set_fast_forward
     from rlhf.rollout import encode_prompts, sample
     from rlhf.sequence import response_mask_after_eos
 
@@ -95,9 +96,13 @@ def main() -> None:
         ids, attn, _ = encode_prompts(tok, prompts_for(bs, args.prompts))
         P = ids.shape[1]
 
-        def ours(compact: bool = True):
+        def ours(compact: bool = True, fast_forward: str = "auto"):
             torch.manual_seed(0)
-            r = sample(model, ids, attn, eos_token_id=eos, pad_token_id=pad, compact=compact, **kw)
+            set_fast_forward(fast_forward)
+            try:
+                r = sample(model, ids, attn, eos_token_id=eos, pad_token_id=pad, compact=compact, **kw)
+            finally:
+                set_fast_forward("auto")
             return int(r.token_mask.sum())
 
         def hf(**extra):
@@ -109,6 +114,7 @@ def main() -> None:
 
         t_ours, n_ours = timed(ours, args.repeats)
         t_nocompact, n_nocompact = timed(lambda: ours(False), args.repeats)
+        t_hfwd, n_hfwd = timed(lambda: ours(fast_forward="off"), args.repeats)  # our loop on HF's forward
         t_hf, n_hf = timed(hf, args.repeats)
         t_static, n_static = timed(lambda: hf(cache_implementation="static"), args.repeats)
         # Greedy agreement on this batch (the same tokens, not just the same speed).
@@ -119,6 +125,7 @@ def main() -> None:
                                pad_token_id=pad, max_new_tokens=args.max_new_tokens)
         agree = bool(torch.equal(r.input_ids, g[:, : r.input_ids.shape[1]]))
         row = {"batch_size": bs, "ours_tok_s": n_ours / t_ours, "ours_no_compaction_tok_s": n_nocompact / t_nocompact,
+               "ours_hf_forward_tok_s": n_hfwd / t_hfwd,
                "generate_tok_s": n_hf / t_hf, "generate_static_tok_s": n_static / t_static,
                "speedup": (n_ours / t_ours) / (n_hf / t_hf),
                "speedup_vs_fastest": (n_ours / t_ours) / max(n_hf / t_hf, n_static / t_static),
@@ -126,7 +133,7 @@ def main() -> None:
                "greedy_identical": agree}
         results.append(row)
         print(f"batch {bs:4d}: ours {row['ours_tok_s']:9.0f} tok/s ({t_ours * 1000:7.1f} ms) | no compaction "
-              f"{row['ours_no_compaction_tok_s']:9.0f} tok/s | generate {row['generate_tok_s']:9.0f} tok/s "
+              f"{row['ours_no_compaction_tok_s']:9.0f} tok/s | HF forward {row['ours_hf_forward_tok_s']:9.0f} tok/s | generate {row['generate_tok_s']:9.0f} tok/s "
               f"({t_hf * 1000:7.1f} ms) | static cache {row['generate_static_tok_s']:9.0f} tok/s | speedup "
               f"x{row['speedup']:.2f} (vs the faster generate x{row['speedup_vs_fastest']:.2f}) | greedy identical: "
               f"{agree} | load {os.getloadavg()[0]:.1f}")

@@ -84,6 +84,7 @@ from rl_core.infra.config import UserError, check, check_positive, check_range, 
 from rl_core.infra.guard import MAX_CONSECUTIVE_NONFINITE, NonFiniteError, NonFiniteGuard, check_finite_parameters
 from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, write_json
 from rlhf.adapters import PeftConfig, parameter_report
+from rlhf.fast_forward import set_fast_forward
 from rlhf import models
 
 LengthOrder = Literal["transformers", "shuffled_batches"]  # EpochSampler's length-grouped orders
@@ -128,6 +129,9 @@ class TrainConfig:
                               "(--peft.enabled true --peft.r 16); the reference is the model with it disabled")
     gradient_checkpointing: bool = option(False, "recompute activations in the backward pass instead of storing "
                                           "them (less memory, more compute)")
+    fast_forward: Literal["auto", "off"] = option("auto", "auto: Llama/Mistral/Qwen2 models run a lean forward of "
+                                                  "their own weights (same numbers, less overhead); off: always "
+                                                  "the Hugging Face forward")
 
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
@@ -1039,6 +1043,7 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     # would otherwise pin the first stage's precision. The process group (PartialState) is kept.
     AcceleratorState._reset_state(reset_partial_state=False)
     GradientState._reset_state()
+    set_fast_forward(cfg.fast_forward)
     out = Path(cfg.output_dir)
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
     # cpu=True on machines without an accelerator, so that `accelerate launch --multi_gpu --num_processes 2`

@@ -42,8 +42,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 
 from rlhf.data import encode_text, pad_sequences
+from rlhf.fast_forward import StaticCache, lean_hidden, lean_plan, lean_usable
 from rlhf.sequence import is_stop_token, position_ids_from_mask, response_mask_after_eos
 
 __all__ = ["Rollout", "encode_prompts", "filter_logits", "draw_tokens", "sample", "decode_responses"]
@@ -215,13 +217,24 @@ def sample(
     tokens = torch.full((B, max_new_tokens), pad_token_id, dtype=torch.long, device=device)
     token_logprobs = torch.zeros((B, max_new_tokens), dtype=torch.float32, device=device)
 
-    # Prefill: the whole prompt once, keeping only the last position's logits.
-    cache = DynamicCache(config=model.config)
-    extra = {"logits_to_keep": 1} if _accepts_logits_to_keep(model) else {}
+    # Prefill: the whole prompt once, keeping only the last position's logits. Llama-family models run the lean
+    # forward with a pre-allocated cache (rlhf.fast_forward: the same numbers without transformers' per-call
+    # mask, cache and dispatch work); any other model its own forward with a DynamicCache.
+    plan = lean_plan(model)
+    if plan is not None and not lean_usable(plan, P + max_new_tokens):
+        plan = None
     position_ids = position_ids_from_mask(attention_mask)
-    out = model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
-                cache=cache, use_cache=True, **extra)
-    logits = out.logits[:, -1].float()
+    if plan is not None:
+        cache = StaticCache(plan, P + max_new_tokens)
+        head = model.lm_head
+        h = lean_hidden(plan, input_ids, position_ids, attention_mask, cache)
+        logits = F.linear(h[:, -1], head.weight, head.bias).float()
+    else:
+        cache = DynamicCache(config=model.config)
+        extra = {"logits_to_keep": 1} if _accepts_logits_to_keep(model) else {}
+        out = model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
+                    cache=cache, use_cache=True, **extra)
+        logits = out.logits[:, -1].float()
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
@@ -253,16 +266,20 @@ def sample(
         # until a sixteenth of the batch has finished; finished rows kept meanwhile just decode padding.
         if compact and int(done.sum()) >= max(1, done.shape[0] // 16):
             keep = (~done).nonzero().squeeze(-1)
-            cache.batch_select_indices(keep)
+            cache.select_rows(keep) if plan is not None else cache.batch_select_indices(keep)
             rows, attn, next_position, next_tokens = rows[keep], attn[keep], next_position[keep], next_tokens[keep]
             done = done[keep]
         # Decode step: one new token per row; the cache holds every earlier key/value.
         step_mask = attn[:, : P + t + 1]
-        out = model(input_ids=next_tokens.unsqueeze(-1), attention_mask=step_mask.bool()[:, None, None] if mask_4d
-                    else step_mask,
-                    position_ids=next_position.unsqueeze(-1), cache=cache, use_cache=True)
+        if plan is not None:
+            h = lean_hidden(plan, next_tokens.unsqueeze(-1), next_position.unsqueeze(-1), step_mask, cache)
+            logits = F.linear(h[:, -1], head.weight, head.bias).float()
+        else:
+            out = model(input_ids=next_tokens.unsqueeze(-1),
+                        attention_mask=step_mask.bool()[:, None, None] if mask_4d else step_mask,
+                        position_ids=next_position.unsqueeze(-1), cache=cache, use_cache=True)
+            logits = out.logits[:, -1].float()
         next_position = next_position + 1
-        logits = out.logits[:, -1].float()
 
     response_ids = tokens[:, :steps]
     response_mask = response_mask_after_eos(response_ids, eos_token_id)  # ends at the first EOS

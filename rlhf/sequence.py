@@ -19,6 +19,9 @@ Two ways of doing less work, each with the same numbers as the plain computation
   attention mask under which neither response sees the other: the prompt is computed once per pair instead of
   twice, and the row is ``P + C + R`` wide instead of two rows of ``P + max(C, R)`` (prefix sharing: Wang and
   Hegde 2024, "Accelerating Direct Preference Optimization with Prefix Sharing").
+
+Every forward here goes through :func:`rlhf.fast_forward.causal_lm_logits`: Llama-family models run a lean
+functional forward of their own weights (same numbers, less per-call overhead), any other model its HF forward.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+
+from rlhf.fast_forward import causal_lm_logits
 
 IGNORE_INDEX = -100
 
@@ -39,9 +44,7 @@ def position_ids_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
 
 def forward_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
     """Logits ``[B, T, V]`` with explicit position ids (padding-side independent)."""
-    out = model(input_ids=input_ids, attention_mask=attention_mask,
-                position_ids=position_ids_from_mask(attention_mask), use_cache=False)
-    return out.logits
+    return causal_lm_logits(model, input_ids, attention_mask, position_ids_from_mask(attention_mask))
 
 
 def gather_token_logprobs(logits: torch.Tensor, input_ids: torch.Tensor) -> torch.Tensor:
@@ -107,8 +110,7 @@ def sequence_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention
     target = mask.bool()
     keep = torch.zeros_like(input_ids, dtype=torch.bool)
     keep[:, :-1] = target  # the logits at t score token t + 1
-    logits = model(input_ids=input_ids, attention_mask=attention_mask,
-                   position_ids=position_ids_from_mask(attention_mask), use_cache=False, logits_to_keep=keep).logits
+    logits = causal_lm_logits(model, input_ids, attention_mask, position_ids_from_mask(attention_mask), keep)
     picked = label_logprobs(logits, input_ids[:, 1:][target])  # [N], row-major like the kept positions
     return torch.zeros(target.shape, dtype=picked.dtype, device=picked.device).masked_scatter(target, picked), mask
 
@@ -185,8 +187,7 @@ def shared_prompt_logprobs(model: torch.nn.Module, layout: dict[str, torch.Tenso
     target = seg > 0
     # position P-1 predicts both first response tokens: kept once, read twice
     keep = torch.zeros((B, W), dtype=torch.int32, device=ids.device).scatter_add_(1, src, target.int()) > 0
-    logits = model(input_ids=ids, attention_mask=layout["attention_mask"], position_ids=layout["position_ids"],
-                   use_cache=False, logits_to_keep=keep).logits  # [N, V], kept positions in row-major order
+    logits = causal_lm_logits(model, ids, layout["attention_mask"], layout["position_ids"], keep)  # [N, V], row-major
     row = (keep.flatten().cumsum(0) - 1).view(B, W).gather(1, src)[target]
     per_token = torch.zeros((B, W), dtype=torch.float32, device=ids.device).masked_scatter(
         target, label_logprobs(logits[row], ids[target]))

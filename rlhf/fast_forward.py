@@ -1,0 +1,265 @@
+"""A lean forward for the Llama family, reading the Hugging Face module's own parameters.
+
+Why: on the small models this project trains on a CPU, a transformers 5 ``LlamaForCausalLM`` forward spends
+most of its time outside arithmetic -- building the attention mask, dispatching the attention interface, the
+rotary-embedding module, the cache object's bookkeeping, output dataclasses and kwargs plumbing. The same math
+written as a plain function of the module's weights does only the tensor work: RMSNorm, rotary embeddings
+(Su et al. 2021, "RoFormer"), grouped-query attention through ``scaled_dot_product_attention``, the SiLU-gated
+MLP (Shazeer 2020, "GLU Variants Improve Transformer") and the LM head at the positions asked for.
+
+It reads the parameters of the very module it is given (``layer.self_attn.q_proj.weight``, ...), so autograd,
+optimisers, checkpoints and saving see an ordinary HF model; only the Python around the arithmetic differs.
+:func:`lean_plan` decides once per model whether the lean path gives the HF forward's numbers: Llama, Mistral
+(no sliding window narrower than the row) and Qwen2 (q/k/v bias, every layer full attention) causal LMs with
+the default RoPE, SDPA or eager attention, no attention dropout while training, no gradient checkpointing,
+plain ``nn.Linear`` / ``nn.Embedding`` submodules (so a peft-wrapped model, whose linears are LoRA layers, falls
+back) and not inside a DDP / FSDP wrapper (whose forward hooks the gradient sync). Anything else runs the HF
+forward. ``set_fast_forward("off")`` (or ``RLHF_FAST_FORWARD=off``) turns the lean path off everywhere.
+``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, gradients and sampled tokens against HF's.
+
+Masks: ``None`` (plain causal), a ``[B, T]`` 0/1 padding mask (keys that are padding are hidden; every query
+sees itself, so a padding query's row is never empty -- its output is unused), or a 4-D bool ``[B, 1, Tq, Tk]``
+mask used as given (the shared-prompt pair layout of :mod:`rlhf.sequence`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import weakref
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "lean_hidden", "lean_usable"]
+
+_SUPPORTED = {"LlamaForCausalLM", "MistralForCausalLM", "Qwen2ForCausalLM"}
+_mode = os.environ.get("RLHF_FAST_FORWARD", "auto")
+_plans: "weakref.WeakKeyDictionary[torch.nn.Module, LeanPlan | None]" = weakref.WeakKeyDictionary()
+_reported: set[str] = set()
+
+
+def set_fast_forward(mode: str) -> None:
+    """``"auto"``: the lean forward wherever :func:`lean_plan` supports the model; ``"off"``: the HF forward."""
+    global _mode
+    if mode not in ("auto", "off"):
+        raise ValueError(f"fast_forward must be 'auto' or 'off', got {mode!r}")
+    _mode = mode
+
+
+@dataclass
+class LeanPlan:
+    """What the lean forward needs of one model: its modules (read at call time) and its shape constants."""
+
+    model: torch.nn.Module
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    eps: float
+    sliding_window: int | None
+
+    @property
+    def base(self) -> torch.nn.Module:
+        return self.model.model
+
+
+def _unsupported_reason(model: torch.nn.Module) -> str | None:
+    name = type(model).__name__
+    if name not in _SUPPORTED:
+        return f"{name} is not a Llama-family causal LM"
+    cfg = model.config
+    if getattr(cfg, "_attn_implementation", None) not in ("sdpa", "eager"):
+        return f"attention implementation {cfg._attn_implementation!r}"
+    rope = getattr(cfg, "rope_parameters", None) or {}
+    if rope.get("rope_type", "default") != "default" or getattr(model.model.rotary_emb, "rope_type", "") != "default":
+        return f"rope_type {rope.get('rope_type')!r}"
+    if any(t != "full_attention" for t in (getattr(cfg, "layer_types", None) or [])):
+        return "sliding-window layers"
+    if getattr(cfg, "hidden_act", "silu") != "silu":
+        return f"hidden_act {cfg.hidden_act!r}"
+    if _checkpointing(model):
+        return "gradient checkpointing"
+    if type(model.model.embed_tokens) is not torch.nn.Embedding or type(model.lm_head) is not torch.nn.Linear:
+        return "wrapped embedding or LM head (an adapter?)"
+    for layer in model.model.layers:
+        a, m = layer.self_attn, layer.mlp
+        if any(type(x) is not torch.nn.Linear for x in (a.q_proj, a.k_proj, a.v_proj, a.o_proj,
+                                                         m.gate_proj, m.up_proj, m.down_proj)):
+            return "wrapped linear layers (an adapter?)"
+    if hasattr(model, "_hf_hook") or any(mod._forward_hooks or mod._forward_pre_hooks for mod in model.modules()):
+        return "forward hooks (offloading, a wrapper?)"
+    return None
+
+
+def _checkpointing(model: torch.nn.Module) -> bool:
+    flag = getattr(model, "is_activation_checkpointing", None)  # transformers 5's name; 4's is deprecated in 5
+    return bool(getattr(model, "is_gradient_checkpointing", False) if flag is None else flag)
+
+
+def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
+    """The lean forward's plan for ``model``, or None when the HF forward must run (decided once per model,
+    reported once per reason on stderr). A DDP/FSDP wrapper or a peft model is never unwrapped: their forwards
+    do work (gradient sync, adapters) that a call on the inner weights would skip."""
+    if _mode == "off":
+        return None
+    try:
+        return _plans[model]
+    except (KeyError, TypeError):
+        pass
+    reason = _unsupported_reason(model)
+    plan = None
+    if reason is None:
+        cfg = model.config
+        heads = cfg.num_attention_heads
+        plan = LeanPlan(model=model, num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
+                        head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads, eps=cfg.rms_norm_eps,
+                        sliding_window=getattr(cfg, "sliding_window", None) if type(model).__name__ ==
+                        "MistralForCausalLM" else None)
+    note = f"fast forward: {'lean Llama-family forward' if plan else 'Hugging Face forward'} for " \
+           f"{type(model).__name__}" + (f" ({reason})" if reason else "")
+    if note not in _reported:
+        _reported.add(note)
+        print(note, file=sys.stderr, flush=True)
+    try:
+        _plans[model] = plan
+    except TypeError:
+        pass
+    return plan
+
+
+def lean_usable(plan: LeanPlan, width: int) -> bool:
+    """Per call: training-mode attention dropout, gradient checkpointing and a Mistral window narrower than the
+    row need HF's forward."""
+    m = plan.model
+    if (m.training and getattr(m.config, "attention_dropout", 0.0)) or _checkpointing(m):
+        return False  # (checkpointing may be switched on after the plan was made)
+    return plan.sliding_window is None or width <= plan.sliding_window
+
+
+def _rms_norm(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
+    # HF's LlamaRMSNorm: normalise in float32, cast back, then scale
+    if x.dtype == torch.float32 and weight.dtype == torch.float32:
+        return F.rms_norm(x, (x.shape[-1],), weight, eps)
+    h = x.float()
+    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
+    return weight * h.to(x.dtype)
+
+
+def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat((-x2, x1), dim=-1)
+
+
+def _linear(x: torch.Tensor, layer: torch.nn.Linear) -> torch.Tensor:
+    return F.linear(x, layer.weight, layer.bias)
+
+
+class StaticCache:
+    """Pre-allocated keys and values ``[B, kv_heads, capacity, head_dim]`` per layer; ``length`` slots filled.
+    Decoding writes one slot per step instead of concatenating (no reallocation, no cache-object bookkeeping)."""
+
+    def __init__(self, plan: LeanPlan, capacity: int):
+        self.capacity = capacity
+        n = len(plan.base.layers)
+        # allocated at the first write, with the keys' own dtype (bf16 under autocast) and batch size
+        self.keys: list[torch.Tensor | None] = [None] * n
+        self.values: list[torch.Tensor | None] = [None] * n
+        self.length = 0
+
+    def write(self, i: int, k: torch.Tensor, v: torch.Tensor, start: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Store layer ``i``'s new keys/values at slots ``start..``; return every filled slot's."""
+        if self.keys[i] is None:
+            B, KV, _, D = k.shape
+            self.keys[i] = k.new_empty((B, KV, self.capacity, D))
+            self.values[i] = v.new_empty((B, KV, self.capacity, D))
+        end = start + k.shape[2]
+        self.keys[i][:, :, start:end] = k
+        self.values[i][:, :, start:end] = v
+        return self.keys[i][:, :, :end], self.values[i][:, :, :end]
+
+    def select_rows(self, rows: torch.Tensor) -> None:
+        """Keep only ``rows`` of the batch (finished rows dropped): one copy of the filled slots."""
+        L = self.length
+        for store in (self.keys, self.values):
+            for i, t in enumerate(store):
+                if t is None:
+                    continue
+                new = t.new_empty((rows.numel(), *t.shape[1:]))
+                new[:, :, :L] = t[rows, :, :L]
+                store[i] = new
+
+
+def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Tensor,
+                attention_mask: torch.Tensor | None = None, cache: StaticCache | None = None) -> torch.Tensor:
+    """Final-norm hidden states ``[B, T, H]`` of the decoder. With ``cache``, the new keys/values are written at
+    slots ``cache.length ..`` and attention runs over every filled slot; ``attention_mask`` is then the ``[B,
+    cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1)."""
+    base = plan.base
+    B, T = input_ids.shape
+    x = F.embedding(input_ids, base.embed_tokens.weight, base.embed_tokens.padding_idx)
+    rot = base.rotary_emb
+    freqs = position_ids[..., None].float() * rot.inv_freq.to(device=x.device, dtype=torch.float)
+    emb = torch.cat((freqs, freqs), dim=-1)
+    scale = rot.attention_scaling
+    cos = (emb.cos() * scale if scale != 1.0 else emb.cos()).to(x.dtype)[:, None]  # [B, 1, T, D]
+    sin = (emb.sin() * scale if scale != 1.0 else emb.sin()).to(x.dtype)[:, None]
+    start = cache.length if cache is not None else 0
+    S = start + T  # keys attended to
+    is_causal, mask = False, None
+    if attention_mask is not None and attention_mask.dim() == 2 and cache is None and T > 1 \
+            and bool(attention_mask[:, 0].all()) and bool((attention_mask[:, 1:] <= attention_mask[:, :-1]).all()):
+        # right padding only: plain causal attention gives every real position the same keys (padding keys
+        # come after every real query), and SDPA's causal kernel needs no [B, T, T] mask
+        attention_mask = None
+    if attention_mask is None:
+        is_causal = T > 1
+    elif attention_mask.dim() == 4:
+        mask = attention_mask.bool()
+    else:
+        keys = attention_mask[:, :S].bool()[:, None, None, :]  # [B, 1, 1, S]
+        if T == 1:
+            mask = keys
+        else:
+            q = torch.arange(start, S, device=x.device)[:, None]
+            k = torch.arange(S, device=x.device)[None, :]
+            mask = ((k <= q) & keys) | (k == q)  # [B, 1, T, S]: a padding query sees itself only
+    H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
+    gqa = H != KV
+    for i, layer in enumerate(base.layers):
+        a = layer.self_attn
+        h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
+        q = _linear(h, a.q_proj).view(B, T, H, D).transpose(1, 2)
+        k = _linear(h, a.k_proj).view(B, T, KV, D).transpose(1, 2)
+        v = _linear(h, a.v_proj).view(B, T, KV, D).transpose(1, 2)
+        q = q * cos + _rotate_half(q) * sin
+        k = k * cos + _rotate_half(k) * sin
+        if cache is not None:
+            k, v = cache.write(i, k, v, start)
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, scale=a.scaling,
+                                           enable_gqa=gqa)
+        x = x + _linear(o.transpose(1, 2).reshape(B, T, H * D), a.o_proj)
+        m = layer.mlp
+        h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
+        x = x + _linear(F.silu(_linear(h, m.gate_proj)) * _linear(h, m.up_proj), m.down_proj)
+    if cache is not None:
+        cache.length = S
+    return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
+
+
+def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor | None,
+                     position_ids: torch.Tensor, logits_to_keep: torch.Tensor | int | None = None) -> torch.Tensor:
+    """A causal LM's logits without a cache: ``[B, T, V]``; with a ``[B, T]`` bool ``logits_to_keep``, the kept
+    positions only, ``[N, V]`` in row-major order; with an int ``n``, the last ``n`` positions ``[B, n, V]``
+    (transformers' ``logits_to_keep`` contract). The lean forward where :func:`lean_plan` allows, else HF's."""
+    plan = lean_plan(model)
+    if plan is None or not lean_usable(plan, input_ids.shape[1]):
+        extra = {} if logits_to_keep is None else {"logits_to_keep": logits_to_keep}
+        return model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
+                     use_cache=False, **extra).logits
+    h = lean_hidden(plan, input_ids, position_ids, attention_mask)
+    if isinstance(logits_to_keep, torch.Tensor):
+        h = h[logits_to_keep]
+    elif logits_to_keep:
+        h = h[:, -logits_to_keep:]
+    return _linear(h, model.lm_head)

@@ -1,0 +1,171 @@
+"""The lean Llama-family forward (rlhf.fast_forward) computes what the Hugging Face forward computes.
+
+Each check runs the same inputs through the model's own HF forward (``set_fast_forward("off")``) and through the
+lean path, on tiny random Llama (grouped-query attention, tied head), Qwen2 (q/k/v bias, untied) and Mistral (no
+window) models: logits at the real positions, token log-probs, gradients of every parameter, with right and
+left padding and the shared-prompt 4-D mask; the sampler's tokens and log-probs with its pre-allocated cache.
+Other architectures, peft models, gradient checkpointing and ``off`` must fall back to HF's forward.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from rlhf import fast_forward as ff
+from rlhf.rollout import sample
+from rlhf.sequence import position_ids_from_mask, sequence_logprobs, shared_prompt_layout, shared_prompt_logprobs
+
+TOL = dict(rtol=1e-4, atol=1e-5)
+V = 97
+
+
+def _model(arch: str, **over):
+    import transformers
+
+    common = dict(vocab_size=V, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+                  num_key_value_heads=2, max_position_embeddings=64, pad_token_id=0, eos_token_id=1)
+    cls = {"llama": transformers.LlamaConfig, "qwen2": transformers.Qwen2Config,
+           "mistral": transformers.MistralConfig}[arch]
+    extra = {"llama": dict(tie_word_embeddings=True), "qwen2": dict(tie_word_embeddings=False),
+             "mistral": dict(sliding_window=None, tie_word_embeddings=False)}[arch]
+    attn = over.pop("attn", "sdpa")
+    torch.manual_seed(0)
+    return transformers.AutoModelForCausalLM.from_config(cls(**(common | extra | over)), dtype=torch.float32,
+                                                         attn_implementation=attn)
+
+
+@pytest.fixture(autouse=True)
+def _auto_mode():
+    ff.set_fast_forward("auto")
+    yield
+    ff.set_fast_forward("auto")
+
+
+def _batch(side: str, B: int = 4, T: int = 12):
+    g = torch.Generator().manual_seed(1)
+    ids = torch.randint(2, V, (B, T), generator=g)
+    lengths = torch.tensor([T, T - 3, 5, T - 1])[:B]
+    real = torch.arange(T)[None] < lengths[:, None]
+    if side == "left":
+        real = real.flip(-1)
+    mask = real.long()
+    ids = torch.where(real, ids, torch.zeros_like(ids))
+    response = mask * (mask.cumsum(-1) > 2)  # every response has a real prompt of 2 tokens before it
+    return ids, mask, response
+
+
+def _both(model, fn):
+    """``fn()`` and the gradients of every parameter, on HF's forward and on the lean one."""
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        model.zero_grad(set_to_none=True)
+        value = fn()
+        value.sum().backward()
+        out.append((value.detach(), [p.grad.clone() for p in model.parameters()]))
+    return out
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2", "mistral"])
+def test_plan_chosen_for_llama_family(arch):
+    assert ff.lean_plan(_model(arch)) is not None
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2", "mistral"])
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_logits_logprobs_and_gradients_equal_hf(arch, side):
+    model = _model(arch).train()
+    ids, mask, response = _batch(side)
+    pos = position_ids_from_mask(mask)
+    (hf_logits, _), (lean_logits, _) = _both(model, lambda: ff.causal_lm_logits(model, ids, mask, pos))
+    real = mask.bool()
+    torch.testing.assert_close(lean_logits[real], hf_logits[real], **TOL)
+    (hf_lp, hf_g), (lean_lp, lean_g) = _both(model, lambda: sequence_logprobs(model, ids, mask, response)[0])
+    torch.testing.assert_close(lean_lp, hf_lp, **TOL)
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, **TOL)
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2"])
+def test_shared_prompt_mask_equal_hf(arch):
+    model = _model(arch).train()
+    g = torch.Generator().manual_seed(2)
+    B, P, C, R = 3, 4, 5, 3
+    prompt = torch.randint(2, V, (B, P), generator=g)
+    chosen, rejected = torch.randint(2, V, (B, C), generator=g), torch.randint(2, V, (B, R), generator=g)
+    c_ids, r_ids = torch.cat([prompt, chosen], 1), torch.cat([prompt, rejected, torch.zeros(B, C - R).long()], 1)
+    r_mask = torch.cat([torch.ones(B, P + R), torch.zeros(B, C - R)], 1).long()
+    batch = {"chosen_input_ids": c_ids, "rejected_input_ids": r_ids,
+             "chosen_attention_mask": torch.ones_like(c_ids), "rejected_attention_mask": r_mask,
+             "chosen_response_mask": torch.cat([torch.zeros(B, P), torch.ones(B, C)], 1).long(),
+             "rejected_response_mask": torch.cat([torch.zeros(B, P), torch.ones(B, R), torch.zeros(B, C - R)], 1).long()}
+    layout = shared_prompt_layout(batch)
+    assert layout is not None
+    (hf, hf_g), (lean, lean_g) = _both(model, lambda: torch.stack(shared_prompt_logprobs(model, layout)))
+    torch.testing.assert_close(lean, hf, **TOL)
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, **TOL)
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2", "mistral"])
+@pytest.mark.parametrize("do_sample", [False, True])
+def test_sampler_cache_gives_hf_tokens(arch, do_sample):
+    model = _model(arch).eval()
+    ids, mask, _ = _batch("left", B=4, T=7)
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        r = sample(model, ids, mask, max_new_tokens=10, eos_token_id=1, pad_token_id=0, do_sample=do_sample,
+                   generator=torch.Generator().manual_seed(3))
+        out.append(r)
+    hf, lean = out
+    assert torch.equal(lean.input_ids, hf.input_ids)
+    torch.testing.assert_close(lean.logprobs, hf.logprobs, **TOL)
+
+
+def test_static_cache_select_rows_keeps_the_rows():
+    model = _model("llama").eval()
+    plan = ff.lean_plan(model)
+    ids, mask, _ = _batch("left", B=4, T=6)
+    cache = ff.StaticCache(plan, 8)
+    with torch.no_grad():
+        ff.lean_hidden(plan, ids, position_ids_from_mask(mask), mask, cache)
+    before = cache.keys[0][:, :, :6].clone()
+    cache.select_rows(torch.tensor([1, 3]))
+    torch.testing.assert_close(cache.keys[0][:, :, :6], before[[1, 3]])
+
+
+def test_fallbacks():
+    import transformers
+
+    tiny = dict(vocab_size=V, n_embd=16, n_layer=1, n_head=2)
+    gpt2 = transformers.GPT2LMHeadModel(transformers.GPT2Config(**tiny))
+    assert ff.lean_plan(gpt2) is None
+    for cfg in (transformers.GPTNeoXConfig(vocab_size=V, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
+                                           intermediate_size=32),
+                transformers.PhiConfig(vocab_size=V, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
+                                       intermediate_size=32),
+                transformers.GemmaConfig(vocab_size=V, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
+                                         num_key_value_heads=1, head_dim=8, intermediate_size=32)):
+        assert ff.lean_plan(transformers.AutoModelForCausalLM.from_config(cfg)) is None
+    # rope scaling, eager-vs-flash attention, gradient checkpointing, peft, a DDP-like wrapper, off
+    scaled = _model("llama", rope_parameters={"rope_type": "linear", "factor": 2.0, "rope_theta": 10000.0})
+    assert ff.lean_plan(scaled) is None
+    ckpt = _model("llama")
+    ckpt.activation_checkpointing_enable()
+    assert ff.lean_plan(ckpt) is None
+    from peft import LoraConfig, get_peft_model
+
+    lora = get_peft_model(_model("llama"), LoraConfig(r=2, target_modules=["q_proj", "v_proj"]))
+    assert ff.lean_plan(lora) is None and ff.lean_plan(lora.get_base_model()) is None
+    wrapper = torch.nn.Module()
+    wrapper.module = _model("llama")
+    assert ff.lean_plan(wrapper) is None
+    windowed = _model("mistral", sliding_window=8)
+    plan = ff.lean_plan(windowed)
+    assert plan is not None and not ff.lean_usable(plan, 9) and ff.lean_usable(plan, 8)
+    ff.set_fast_forward("off")
+    assert ff.lean_plan(_model("llama")) is None
+    with pytest.raises(ValueError):
+        ff.set_fast_forward("fast")
