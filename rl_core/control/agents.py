@@ -87,11 +87,12 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor | None:
         return None if self.critic is None else self.critic(obs).squeeze(-1)
 
-    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
+            with_value: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Sample (or, deterministic, take the argmax / mean) actions: ``(actions, logprobs, values)``.
 
         Box actions are returned UNCLIPPED; the rollout clips a copy to the env bounds for stepping.
+        ``with_value=False`` skips the critic (values None): the rollout values its states in one batch.
         """
         out = self.actor(obs)
         if self.kind == "discrete":
@@ -109,7 +110,7 @@ class ActorCritic(nn.Module):
             std = self.log_std.exp()
             actions = out if deterministic else out + std * torch.randn(out.shape, generator=generator)
             logprobs = self._gaussian_logprob(out, actions)
-        return actions, logprobs, self.value(obs)
+        return actions, logprobs, self.value(obs) if with_value else None
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

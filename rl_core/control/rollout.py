@@ -219,14 +219,15 @@ class RolloutCollector:
         Without a critic (``agent.value`` returns None) values and next_values are zeros.
         """
         N, T = self.num_envs, n_steps
-        obs_buf, act_buf, logp_buf, val_buf, rew_buf = [], [], [], [], []
+        obs_buf, act_buf, logp_buf, rew_buf = [], [], [], []
         term_buf, trunc_buf, mask_buf, final_values = [], [], [], {}
         episode_returns: list[float] = []
         episode_lengths: list[int] = []
         for t in range(T):
             obs_t = _tensor(self.normalizer.obs(self.obs))
             with torch.inference_mode():
-                actions, logprobs, values = agent.act(obs_t, generator)
+                # the critic is fixed during the rollout: its values come in one batch after the loop
+                actions, logprobs, _ = agent.act(obs_t, generator, with_value=False)
             next_obs, rewards, terminated, truncated, infos = self.envs.step(self._env_actions(actions))
             terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
             self._check_finite(next_obs, rewards)
@@ -255,7 +256,6 @@ class RolloutCollector:
             obs_buf.append(obs_t)
             act_buf.append(actions)
             logp_buf.append(logprobs)
-            val_buf.append(values if values is not None else torch.zeros(N))
             rew_buf.append(torch.from_numpy(self.normalizer.reward(rewards, done, mask)))
             term_buf.append(torch.from_numpy(terminated & mask))
             trunc_buf.append(torch.from_numpy(truncated & mask))
@@ -265,9 +265,12 @@ class RolloutCollector:
             self.normalizer.update_obs(self.obs)
             self.autoreset = done if self.mode == "next_step" else np.zeros(N, bool)
 
+        obs_all = torch.stack(obs_buf, dim=1)
         with torch.inference_mode():
             last = agent.value(_tensor(self.normalizer.obs(self.obs)))
-        values = torch.stack(val_buf, dim=1).clone()  # [N, T]; clone leaves inference mode
+            values = agent.value(obs_all.flatten(0, 1))
+        # [N, T]; clone leaves inference mode
+        values = torch.zeros(N, T) if values is None else values.reshape(N, T).clone()
         last = torch.zeros(N) if last is None else last.clone()
         # next_values[:, t] = V(obs of slot t+1): in NEXT_STEP that is the true final obs after an
         # ending step (the following slot is the masked reset step); in SAME_STEP it is replaced
@@ -279,7 +282,7 @@ class RolloutCollector:
         truncated = torch.stack(trunc_buf, dim=1)
         mask = torch.stack(mask_buf, dim=1)
         return {
-            "obs": torch.stack(obs_buf, dim=1),
+            "obs": obs_all,
             "actions": torch.stack(act_buf, dim=1).clone(),
             "logprobs": torch.stack(logp_buf, dim=1).clone(),
             "values": values,

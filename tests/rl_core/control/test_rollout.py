@@ -32,9 +32,9 @@ class ProbeAgent:
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return obs[:, 0] * 100 + obs[:, 1]
 
-    def act(self, obs, generator=None, deterministic=False):
+    def act(self, obs, generator=None, deterministic=False, with_value=True):
         n = obs.shape[0]
-        return torch.zeros(n, dtype=torch.long), torch.zeros(n), self.value(obs)
+        return torch.zeros(n, dtype=torch.long), torch.zeros(n), self.value(obs) if with_value else None
 
 
 def count_envs(mode: str, n: int = 2):
