@@ -3,10 +3,13 @@
 # line search; the critic takes 20 Adam passes of 512-row minibatches per rollout (rl-zoo's sb3-contrib settings:
 # 2 envs x 512 steps, GAE 0.98, damping 1e-3, batch_size 512 = 40 critic steps per rollout).
 # Target: deterministic eval mean >= 475 within 100k env steps. Measured 2026-12-15 (eval every 5000, 1 thread,
-# load ~2.5): reached at the first evaluation, 5984 / 5996 / 5973 env steps on seeds 1 / 2 / 3 (the 6th rollout:
-# reset steps of the native vector env are not counted, so 5 rollouts hold < 5000 transitions). Before, with
-# 1024-row critic minibatches: 15103 / 15154 / 15130 on the k3 estimate's empirical Fisher, 25321 / 15135 / 30439
-# on the exact KL; 512-row minibatches on the k3 estimate: 15111 / 5987 / 5990.
+# load ~3): reached at 10052 / 5995 / 5975 env steps on seeds 1 / 2 / 3, and 30383 / 20254 / 30406 on seeds
+# 4 / 5 / 6 (the first evaluation comes after the 6th rollout: the native vector env's reset steps are not
+# counted, so 5 rollouts hold < 5000 transitions). Whether the first evaluation passes is close to a coin flip
+# here, as for sb3-contrib (5120 / 5120 / 25600 on seeds 1-3). Before the batched critic values (same algorithm,
+# other float rounding): 5984 / 5996 / 5973 on seeds 1-3. Ablations on seeds 1-3 before that change: 1024-row
+# critic minibatches on the k3 estimate's empirical Fisher 15103 / 15154 / 15130, on the exact KL
+# 25321 / 15135 / 30439; 512-row minibatches on the k3 estimate 15111 / 5987 / 5990.
 env_id: CartPole-v1
 algo: trpo
 total_env_steps: 100000
