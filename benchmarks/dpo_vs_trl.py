@@ -13,6 +13,7 @@ Contenders:
 
 * ``rlhf`` -- :func:`rlhf.commands.dpo.train_dpo`, defaults: reference log-probs precomputed once, reference freed;
 * ``rlhf (live ref)`` -- ``precompute_ref: false`` (the reference model runs on every batch);
+* ``rlhf (HF forward)`` -- ``fast_forward: off``: our loop on transformers' own forward (not run by default);
 * ``trl`` -- ``trl.DPOTrainer`` with its defaults (``precompute_ref_log_probs=False``: the reference runs on
   every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no saving,
   no reporting; same lr / schedule / warm-up / grad clipping / seed;
@@ -68,7 +69,7 @@ from _pairs import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length + precompute)", "trl (padding_free)"]
-CONTENDERS = ["rlhf", "rlhf (live ref)", *TRL]
+CONTENDERS = ["rlhf", "rlhf (live ref)", "rlhf (HF forward)", *TRL]
 DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
@@ -101,8 +102,9 @@ def _worker(args: argparse.Namespace) -> dict:
         cfg = DPOConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
                         batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length,
                         beta=args.beta, lr_scheduler="linear", log_every=args.steps, save_every=0,
-                        save_models=False, tensorboard=False, precompute_ref=args.worker == "rlhf",
-                        ref_batch_size=args.batch_size, **common)
+                        save_models=False, tensorboard=False, precompute_ref=args.worker != "rlhf (live ref)",
+                        ref_batch_size=args.batch_size,
+                        fast_forward="off" if args.worker == "rlhf (HF forward)" else "auto", **common)
         t0 = time.perf_counter()
         summary = train_dpo(cfg)
         wall = time.perf_counter() - t0

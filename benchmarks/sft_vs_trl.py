@@ -14,6 +14,7 @@ sequences are then identical, which the worker checks before timing.
 Contenders (each in a FRESH subprocess, interleaved, ``--repeats`` times; the table shows medians):
 
 * ``rlhf`` -- :func:`rlhf.commands.sft.train_sft` at its defaults (length-grouped batches);
+* ``rlhf (HF forward)`` -- the same with ``fast_forward: off`` (transformers' own forward, not the lean one);
 * ``trl`` -- ``SFTTrainer`` at its defaults (random batches, padded);
 * ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"``;
 * ``trl (packing)`` -- ``packing=True`` (best-fit-decreasing packing into ``max_length`` rows, padding-free);
@@ -56,7 +57,7 @@ from _pairs import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)"]
-CONTENDERS = ["rlhf", *TRL]
+CONTENDERS = ["rlhf", "rlhf (HF forward)", *TRL]  # the second: our loop on transformers' forward
 
 
 def _sft_rows(work: Path, n_rows: int) -> str:
@@ -78,13 +79,14 @@ def _worker(args: argparse.Namespace) -> dict:
     name = args.worker
     rows = [json.loads(line) for line in Path(args.data_file).read_text().splitlines()]
     work = tempfile.mkdtemp(prefix="sft_bench_")
-    if name == "rlhf":
+    if name.startswith("rlhf"):
         from rlhf.commands.sft import SFTConfig, train_sft
 
         cfg = SFTConfig(output_dir=str(Path(work) / "rlhf"), model=args.model_dir, train_data=args.data_file,
                         eval_data=None, batch_size=args.batch_size, max_length=args.max_length, max_steps=args.steps,
                         lr=1e-3, lr_scheduler="constant", warmup_ratio=0.0, max_grad_norm=1.0, weight_decay=0.0,
-                        log_every=args.log_every, save_every=0, tensorboard=False, seed=0)
+                        log_every=args.log_every, save_every=0, tensorboard=False, seed=0,
+                        fast_forward="off" if name == "rlhf (HF forward)" else "auto")
         s = train_sft(cfg)
         return {"tokens": s["train_tokens"], "seconds": s["loop_time_s"], "loss": s["train_loss"],
                 "tokens_per_s": s["train_tokens"] / s["loop_time_s"]}

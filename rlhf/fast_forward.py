@@ -1,11 +1,13 @@
 """A lean forward for the Llama family, reading the Hugging Face module's own parameters.
 
-Why: on the small models this project trains on a CPU, a transformers 5 ``LlamaForCausalLM`` forward spends
-most of its time outside arithmetic -- building the attention mask, dispatching the attention interface, the
-rotary-embedding module, the cache object's bookkeeping, output dataclasses and kwargs plumbing. The same math
-written as a plain function of the module's weights does only the tensor work: RMSNorm, rotary embeddings
-(Su et al. 2021, "RoFormer"), grouped-query attention through ``scaled_dot_product_attention``, the SiLU-gated
-MLP (Shazeer 2020, "GLU Variants Improve Transformer") and the LM head at the positions asked for.
+Why: a transformers 5 ``LlamaForCausalLM`` forward does per-call work besides the arithmetic -- building the
+attention mask, dispatching the attention interface, the rotary-embedding module, the cache object's bookkeeping,
+output dataclasses and kwargs plumbing -- which small models on a CPU cannot amortise. The same math written as a
+plain function of the module's weights does only the tensor work: RMSNorm, rotary embeddings (Su et al. 2021,
+"RoFormer"), grouped-query attention through ``scaled_dot_product_attention``, the SiLU-gated MLP (Shazeer 2020,
+"GLU Variants Improve Transformer") and the LM head at the positions asked for. Where it pays (measured on the
+demo's 1.1M-parameter Llama, one thread, a shared machine): a batch-64 decode step with its pre-allocated cache
+(about 1.3x); a training forward/backward of 32 x 64 tokens is matrix-product bound and gains little.
 
 It reads the parameters of the very module it is given (``layer.self_attn.q_proj.weight``, ...), so autograd,
 optimisers, checkpoints and saving see an ordinary HF model; only the Python around the arithmetic differs.
@@ -13,8 +15,10 @@ optimisers, checkpoints and saving see an ordinary HF model; only the Python aro
 (no sliding window narrower than the row) and Qwen2 (q/k/v bias, every layer full attention) causal LMs with
 the default RoPE, SDPA or eager attention, no attention dropout while training, no gradient checkpointing,
 plain ``nn.Linear`` / ``nn.Embedding`` submodules (so a peft-wrapped model, whose linears are LoRA layers, falls
-back) and not inside a DDP / FSDP wrapper (whose forward hooks the gradient sync). Anything else runs the HF
-forward. ``set_fast_forward("off")`` (or ``RLHF_FAST_FORWARD=off``) turns the lean path off everywhere.
+back), no hooks or patched ``forward`` (accelerate's mixed-precision wrapper, offloading) and not inside a DDP /
+FSDP wrapper (whose forward hooks the gradient sync). Anything else runs the HF forward.
+``set_fast_forward("off")`` (``fast_forward: off`` in a training config, or ``RLHF_FAST_FORWARD=off``) turns the
+lean path off everywhere.
 ``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, gradients and sampled tokens against HF's.
 
 Masks: ``None`` (plain causal), a ``[B, T]`` 0/1 padding mask (keys that are padding are hidden; every query
@@ -89,6 +93,8 @@ def _unsupported_reason(model: torch.nn.Module) -> str | None:
             return "wrapped linear layers (an adapter?)"
     if hasattr(model, "_hf_hook") or any(mod._forward_hooks or mod._forward_pre_hooks for mod in model.modules()):
         return "forward hooks (offloading, a wrapper?)"
+    if "forward" in vars(model):  # accelerate's mixed-precision prepare patches forward (autocast + fp32 outputs)
+        return "a patched forward (mixed precision?)"
     return None
 
 

@@ -162,6 +162,9 @@ def test_fallbacks():
     wrapper = torch.nn.Module()
     wrapper.module = _model("llama")
     assert ff.lean_plan(wrapper) is None
+    patched = _model("llama")
+    patched.forward = patched.forward  # what accelerate's mixed-precision prepare does (autocast around it)
+    assert ff.lean_plan(patched) is None
     windowed = _model("mistral", sliding_window=8)
     plan = ff.lean_plan(windowed)
     assert plan is not None and not ff.lean_usable(plan, 9) and ff.lean_usable(plan, 8)
