@@ -3,6 +3,8 @@
 # linearly (constant lr with minibatches of 64 solved early, then collapsed its entropy and regressed).
 # Target: deterministic eval mean >= -200. Measured 2026-12-15 (eval every 10000 steps, stop on solve): seeds 1
 # and 2 first reach it at 73728 env steps (-165, -188), seed 3 at 253952 (-184; -203 at 70k, then regressed).
+# (Measured with per-step critic values in the rollout; since commit 020d9b1 they come in one batch, which
+# rounds differently, so a rerun's figures can differ. Not re-measured.)
 env_id: Pendulum-v1
 algo: ppo
 total_env_steps: 300000
