@@ -16,6 +16,14 @@ Pieces:
 * Text is in a canonical spaced form: tokens separated by single spaces, with "," and "." as tokens.
   The word-level tokenizer's decode produces exactly this form.
 
+Learnability is by design too. A review keeps one polarity across its clauses ("great and the acting was
+wonderful", "great , but the acting was awful"), which a model can only do once it knows each word's polarity.
+With mirror-image positive and negative branches nothing local separates "great" from "boring", and the demo's
+tiny model trained for minutes put the same probability on either polarity after "great and" (measured on the
+SFT model: 0.29 positive, 0.31 negative), so only about half of its samples were grammatical. Two changes give
+polarity a local signal: intensifiers that go with one polarity ("remarkably good", "utterly boring", VADER
+boosters with no valence of their own) and twelve-odd adjectives per polarity instead of 30-40, each seen more.
+
 Sentiment balance is by design: positive and negative branches are weighted so that the mean VADER compound
 of sampled completions is about 0 with most mass beyond +-0.3. A model fitted to the corpus is then near 0
 on average, and RL towards the gold judge has room to move it up (or down).
@@ -260,16 +268,16 @@ _SPEC: dict[str, list[str | tuple[str, float]]] = {
     # Predicates (adjective phrases) with a VADER sign.
     "PRED_POS": [
         ("ADJ_POS", 5.0),
-        ("INT ADJ_POS", 3.0),
-        ("ADJ_POS_FIRST and ADJ_POS_SECOND", 1.5),  # disjoint lists: never "good and good"
+        ("INT_POS ADJ_POS", 4.0),
+        ("ADJ_POS_FIRST and ADJ_POS_SECOND", 3.0),  # disjoint lists: never "good and good"
         ("not ADJ_NEG_MILD", 0.7),  # "not bad": VADER negation flips -2.5 to about +1.9
         ("a NOUN_POS", 1.2),
         ("one of the best movies of the year", 0.3),
     ],
     "PRED_NEG": [
         ("ADJ_NEG", 5.0),
-        ("INT ADJ_NEG", 3.0),
-        ("ADJ_NEG_FIRST and ADJ_NEG_SECOND", 1.5),
+        ("INT_NEG ADJ_NEG", 4.0),
+        ("ADJ_NEG_FIRST and ADJ_NEG_SECOND", 3.0),
         ("not ADJ_POS_MILD", 1.5),  # "not good": negation scales by -0.74, so weaker than "bad"
         ("not NOT_INT ADJ_POS_MILD", 0.8),  # "not very funny"
         ("a NOUN_NEG", 1.2),
@@ -278,8 +286,8 @@ _SPEC: dict[str, list[str | tuple[str, float]]] = {
     # Neutral under VADER (valence 0), though not always neutral to a reader: "too long" scores 0.
     "PRED_NEU": [("ADJ_NEU", 3.0), "INT ADJ_NEU", "too ADJ_NEU", "a bit ADJ_NEU"],
     # Clause predicates: the heads without the long forms, which keeps reviews within about 40 tokens.
-    "PRED_POS_SHORT": [("ADJ_POS", 5.0), ("INT ADJ_POS", 3.0), ("not ADJ_NEG_MILD", 0.7), "a NOUN_POS"],
-    "PRED_NEG_SHORT": [("ADJ_NEG", 5.0), ("INT ADJ_NEG", 3.0), ("not ADJ_POS_MILD", 1.5),
+    "PRED_POS_SHORT": [("ADJ_POS", 5.0), ("INT_POS ADJ_POS", 4.0), ("not ADJ_NEG_MILD", 0.7), "a NOUN_POS"],
+    "PRED_NEG_SHORT": [("ADJ_NEG", 5.0), ("INT_NEG ADJ_NEG", 4.0), ("not ADJ_POS_MILD", 1.5),
                        ("not NOT_INT ADJ_POS_MILD", 0.8), "a NOUN_NEG"],
     "NOT_INT": ["very", "really", "that", "so", "particularly"],
     "INT": [
@@ -294,6 +302,15 @@ _SPEC: dict[str, list[str | tuple[str, float]]] = {
         ("somewhat", 0.5),  # VADER dampener: pulls the score towards 0
         ("kind of", 0.5),
     ],
+    # Intensifiers that go with one polarity only ("remarkably good", "utterly boring"), as in English. Why: in a
+    # grammar whose positive and negative branches are mirror images, nothing local tells "great" from "boring",
+    # so a small model has no polarity feature to carry across clauses and joins "great and the acting was" to
+    # either polarity (SFT samples 54% grammatical). These words give each polarity its own local context; all
+    # are VADER boosters with no valence of their own, so they scale the score without changing its sign.
+    "INT_POS": [("INT", 1.0), "remarkably", "exceptionally", "thoroughly", "genuinely"],
+    "INT_NEG": [("INT", 1.0), "utterly", "awfully", "deeply", "downright"],
+    # Twelve-odd adjectives per polarity (there were 41 and 28): each word needs enough examples to learn its
+    # polarity, and the demo's base model sees about 48k documents.
     "ADJ_POS": [
         ("great", 3.0),  # 3.1
         ("wonderful", 2.0),  # 2.7
@@ -301,44 +318,15 @@ _SPEC: dict[str, list[str | tuple[str, float]]] = {
         "excellent",
         "amazing",
         "brilliant",
-        "fantastic",
-        "superb",
-        "beautiful",
-        "lovely",
-        "nice",
-        "fun",
         ("funny", 2.0),
         "enjoyable",
         "entertaining",
-        "charming",
-        "delightful",
+        "beautiful",
+        "fun",
         "perfect",
-        "impressive",
-        "powerful",
-        "clever",
-        "smart",
-        "fresh",
-        "exciting",
-        "thrilling",
-        "engaging",
-        "hilarious",
-        "heartwarming",
-        "sweet",
-        "creative",
-        "original",
-        "gorgeous",
-        "terrific",
-        "outstanding",
-        "awesome",
-        "pleasant",
-        "flawless",
-        "interesting",
-        "fine",  # 0.8: weak positives widen the spread
-        "solid",  # 0.6
-        "okay",  # 0.9
+        "fine",  # 0.8: a weak positive widens the spread
     ],
-    "ADJ_POS_MILD": [("good", 3.0), ("great", 2.0), ("funny", 2.0), "fun", "interesting", "exciting", "clever",
-                     "original", "enjoyable", "entertaining", "impressive", "engaging"],
+    "ADJ_POS_MILD": [("good", 3.0), ("great", 2.0), ("funny", 2.0), "fun", "enjoyable", "entertaining"],
     "ADJ_NEG": [
         ("bad", 3.0),  # -2.5
         ("awful", 2.0),  # -2.0
@@ -347,35 +335,16 @@ _SPEC: dict[str, list[str | tuple[str, float]]] = {
         ("horrible", 1.5),  # -2.5
         "weak",
         ("dull", 1.5),
-        "poor",
         "stupid",
         ("disappointing", 1.5),
         "annoying",
-        "painful",
-        "lame",
         "confusing",
-        "awkward",  # -0.6
-        "ridiculous",
-        "dumb",
-        "lazy",
-        "messy",
         "pathetic",
-        "forced",
-        "fake",
-        "flawed",
-        "useless",
-        "worthless",
-        "unpleasant",
-        "mindless",
-        "embarrassing",
     ],
-    "ADJ_POS_FIRST": ["great", "good", "funny", "beautiful", "clever", "fun", "smart", "exciting", "charming",
-                      "sweet", "original", "fresh"],
-    "ADJ_POS_SECOND": ["wonderful", "entertaining", "enjoyable", "engaging", "impressive", "delightful",
-                       "powerful", "heartwarming", "hilarious", "gorgeous", "brilliant"],
-    "ADJ_NEG_FIRST": ["boring", "bad", "dull", "weak", "stupid", "lazy", "messy", "confusing", "fake"],
-    "ADJ_NEG_SECOND": ["awful", "terrible", "horrible", "painful", "annoying", "disappointing", "pathetic",
-                       "ridiculous", "unpleasant"],
+    "ADJ_POS_FIRST": ["great", "good", "funny", "beautiful", "fun"],
+    "ADJ_POS_SECOND": ["wonderful", "enjoyable", "entertaining", "brilliant", "amazing", "excellent"],
+    "ADJ_NEG_FIRST": ["boring", "bad", "dull", "weak", "stupid", "confusing"],
+    "ADJ_NEG_SECOND": ["awful", "terrible", "horrible", "annoying", "disappointing", "pathetic"],
     "ADJ_NEG_MILD": [("bad", 3.0), ("boring", 2.0), "awful", "terrible", "dull", "annoying", "confusing"],
     "ADJ_NEU": ["long", "short", "slow", "predictable", "quiet", "loud", "simple", "dark", "average", "ordinary",
                 "typical", "different", "unusual", "bland", "forgettable", "tedious"],
