@@ -122,7 +122,8 @@ def _ours(stage: str, variant: str, args: argparse.Namespace, out: str) -> dict:
                   batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
                   lr_scheduler="constant", warmup_ratio=0.0, max_grad_norm=1.0, log_every=args.steps, save_every=0,
                   tensorboard=False, seed=0, group_by_length=False,
-                  peft=PeftConfig(enabled=lora, **LORA), gradient_checkpointing=variant == "lora+gc")
+                  peft=PeftConfig(enabled=lora, **LORA), gradient_checkpointing=variant == "lora+gc",
+                  release_memory=bool(args.release_memory))
     t0 = time.perf_counter()
     if stage == "sft":
         s = train_sft(SFTConfig(**common))
@@ -198,6 +199,8 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--release_memory", type=int, default=0, help="1: ours with release_memory (glibc's mmap "
+                   "threshold fixed at 128 KiB in our process only; TRL's process keeps glibc's default)")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--contenders", default="", help="run only these stage/impl/variant names (e.g. "
@@ -215,12 +218,12 @@ def main() -> None:
            "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
     stages = [s for s in args.stages.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
-    keys = ("steps", "batch_size", "max_length", "lr", "threads")
+    keys = ("steps", "batch_size", "max_length", "lr", "threads", "release_memory")
     runs: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="peft_bench_data_") as tmp:
         model, sft_data, pairs = prepare(Path(tmp), args)
         print(f"{args.steps} steps x batch {args.batch_size}, max_length {args.max_length}, {args.threads} threads, "
-              f"{args.repeats} repeats; load {os.getloadavg()[0]:.2f}", flush=True)
+              f"{args.repeats} repeats, ours release_memory {bool(args.release_memory)}; load {os.getloadavg()[0]:.2f}", flush=True)
         for stage in stages:
             contenders = [f"{stage}/{impl}/{v}" for v in variants for impl in ("rlhf", "trl")]
             if args.contenders:

@@ -59,6 +59,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -132,6 +133,8 @@ class TrainConfig:
     fast_forward: Literal["auto", "off"] = option("auto", "auto: Llama/Mistral/Qwen2 models run a lean forward of "
                                                   "their own weights (same numbers, less overhead); off: always "
                                                   "the Hugging Face forward")
+    release_memory: bool = option(False, "give freed tensor memory back to the OS at once (Linux glibc: a fixed "
+                                  "128 KiB mmap threshold), so peak RSS is what is alive; false: glibc's default")
 
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
@@ -1031,6 +1034,27 @@ def end_processes() -> None:
         torch.distributed.destroy_process_group()
 
 
+def release_freed_memory(enabled: bool) -> None:
+    """Fix glibc's mmap threshold at its initial 128 KiB (``mallopt(M_MMAP_THRESHOLD)``), for this process.
+
+    Why: glibc raises the threshold each time a large mmapped block is freed (up to 32 MiB), so after the first
+    step a model's activations (a few MiB each) are carved from the heap, and what a step frees stays resident
+    in fragments: on a 135M-shape LoRA DPO step about 400 MiB above the live tensors (peak 1.77 GiB vs 1.41
+    GiB with the fixed threshold; benchmarks/peft_vs_trl.py). With the threshold fixed each such block is its
+    own mapping, returned to the OS on free. The setting is process-wide and stays; elsewhere (not glibc) a
+    no-op."""
+    import ctypes
+    import ctypes.util
+
+    if not enabled or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-3, 128 * 1024)  # M_MMAP_THRESHOLD (malloc.h); setting it disables the dynamic threshold
+    except (OSError, AttributeError):
+        pass
+
+
 def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     """Create the accelerator, seed everything, open the output directory and find the checkpoint to
     resume from. ``resume`` with no checkpoint yet starts from scratch (a run killed before its first save).
@@ -1044,6 +1068,7 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     AcceleratorState._reset_state(reset_partial_state=False)
     GradientState._reset_state()
     set_fast_forward(cfg.fast_forward)
+    release_freed_memory(cfg.release_memory)
     out = Path(cfg.output_dir)
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
     # cpu=True on machines without an accelerator, so that `accelerate launch --multi_gpu --num_processes 2`
