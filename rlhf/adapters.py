@@ -146,7 +146,11 @@ def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing:
         inner = model.get_base_model() if is_peft_model(model) else model
         if not getattr(inner, "supports_gradient_checkpointing", False):
             raise UserError(f"gradient_checkpointing: {type(inner).__name__} does not support it")
-        inner.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        enable = getattr(inner, "activation_checkpointing_enable", None)  # transformers 5's name (4's is deprecated)
+        if enable is not None:
+            enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            inner.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         inner.config.use_cache = False
     return wrap(model, cfg, task_type) if cfg.enabled else model
 
