@@ -1,4 +1,7 @@
 # Natural policy gradient on CartPole-v1 (Kakade 2001): the TRPO step without the line search.
+# Measured 2026-12-15 (exact-KL Fisher, eval every 5000, stop at the first eval >= 475, 1 thread, load ~4.5):
+# 35326 / 6008 / 10047 env steps on seeds 1 / 2 / 3; with 512-row critic minibatches (TRPO's choice)
+# 11011 / 15092 / 10043, no clear difference, so this keeps 1024.
 env_id: CartPole-v1
 algo: npg
 total_env_steps: 100000
