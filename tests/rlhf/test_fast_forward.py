@@ -172,3 +172,18 @@ def test_fallbacks():
     assert ff.lean_plan(_model("llama")) is None
     with pytest.raises(ValueError):
         ff.set_fast_forward("fast")
+
+
+@pytest.mark.parametrize("variant", ["eager", "bf16"])
+def test_eager_attention_and_bf16_weights_equal_hf(variant):
+    """An eager-attention model (the lean path uses SDPA: the same math) and bf16 weights (the frozen references
+    of ``--ref_dtype bf16``: RMSNorm in float32 then cast back, as HF's) give HF's numbers."""
+    model = _model("llama", attn="eager") if variant == "eager" else _model("qwen2").to(torch.bfloat16)
+    assert ff.lean_plan(model) is not None
+    ids, mask, response = _batch("left")
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        with torch.no_grad():
+            out.append(sequence_logprobs(model, ids, mask, response)[0])
+    torch.testing.assert_close(out[1], out[0], **TOL)
