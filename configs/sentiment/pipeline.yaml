@@ -1,11 +1,20 @@
-# `make demo`: the whole story on the embedded sentiment task in one run directory, in about 10 minutes on
-# 2 CPU cores: task -> base model -> SFT -> preference pairs -> reward model -> PPO and DPO -> evaluation -> report.
+# `make demo`: the whole story on the embedded sentiment task in one run directory, in about 5 minutes of CPU on
+# 2 cores (see the measured figures below): task -> base model -> SFT -> preference pairs -> reward model -> PPO and DPO -> evaluation -> report.
 #   .venv/bin/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
 # Each section is that stage's own config (configs/sentiment/<stage>.yaml, `rlhf <stage> --help`); the paths
 # between stages are derived from output_dir. The schedules are shorter than the stage configs' (fewer
 # pretraining steps, a quarter of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the
 # whole demo fits its time budget. A second `make demo` skips every finished stage; changing a section re-runs
 # that stage and what depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Measured on 2026-12-15 with this file (a fresh run, then --resume after ppo.max_steps 30 -> 20; machine under
+# load 4-6): CPU s base 108, sft 25, prefs 9, reward 49, ppo 62, dpo 27, eval 23, all stages 303 (wall 486).
+# Evaluation at temperature 1 (report.md): SFT 72% grammatical (was 54%); PPO gold +0.69 over SFT at KL 1.6,
+# 59% grammatical (was +0.50 at KL 2.9); DPO +0.64 at KL 2.5, 53% grammatical (was +0.31 at KL 0.75); reward
+# model held-out accuracy 0.840 against a Bayes ceiling of 0.890 (was 0.770 / 0.894), Pearson with gold 0.955.
+# What moved them: 1500 pretraining + 300 SFT steps (was 1000 + 200) on the task's polarity-marked lexicon
+# (rlhf/tasks/sentiment.py), and all 6 pairs of each prompt's 4 completions (pairing: all: 6k pairs from the
+# same samples, one epoch). Not yet reached: 90% grammatical for SFT, PPO and DPO (PPO and DPO trade fluency for
+# gold from KL ~1, see the report's fluency panel), the reward model within 2 points of the ceiling.
 output_dir: runs/demo
 run_ppo: true
 run_dpo: true
@@ -17,7 +26,7 @@ task:
 pretrain:
   max_length: 64
   batch_size: 32
-  max_steps: 1000
+  max_steps: 1500
   lr: 2.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.03
@@ -27,7 +36,7 @@ pretrain:
 sft:
   max_length: 64
   batch_size: 32
-  max_steps: 200
+  max_steps: 300
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.05
@@ -38,18 +47,19 @@ preferences:
   max_test_prompts: 200
   max_gold_eval_prompts: 200
   completions_per_prompt: 4
+  pairing: all  # all 6 pairs of the 4 completions: 3x the comparisons for the same sampling cost
   max_new_tokens: 32
 reward:
   max_length: 96
   center_coef: 0.01
   batch_size: 32
-  num_epochs: 2
+  num_epochs: 1
   lr: 1.0e-3
   warmup_ratio: 0.05
   eval_every: 25
   log_every: 5
 ppo:
-  max_steps: 30
+  max_steps: 20  # was 30: gold is +0.77 by step 20 (runs/h16/full), and the demo needs the 30 s
   batch_size: 64
   lr: 5.0e-5
   max_new_tokens: 24
@@ -62,7 +72,7 @@ dpo:
   max_length: 96
   beta: 0.1
   batch_size: 32
-  num_epochs: 1
+  max_steps: 64  # 2k of the 6k pairs, as many steps as before pairing: all
   lr: 3.0e-4
   warmup_ratio: 0.1
   eval_every: 10
