@@ -260,11 +260,12 @@ def sample(
         token_logprobs[rows[live], t] = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1)[live]
         steps = t + 1
         done = done | is_stop_token(next_tokens, eos_token_id)
-        if bool(done.all()) or t == max_new_tokens - 1:
+        n_done = int(done.sum())  # the step's one host sync (on an accelerator it waits for the step's kernels)
+        if n_done == done.shape[0] or t == max_new_tokens - 1:
             break
         # Dropping rows copies the KV cache once (about what one decode step's cache append costs), so wait
         # until a sixteenth of the batch has finished; finished rows kept meanwhile just decode padding.
-        if compact and int(done.sum()) >= max(1, done.shape[0] // 16):
+        if compact and n_done >= max(1, done.shape[0] // 16):
             keep = (~done).nonzero().squeeze(-1)
             cache.select_rows(keep) if plan is not None else cache.batch_select_indices(keep)
             rows, attn, next_position, next_tokens = rows[keep], attn[keep], next_position[keep], next_tokens[keep]
