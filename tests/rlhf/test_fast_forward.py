@@ -113,13 +113,18 @@ def test_shared_prompt_mask_equal_hf(arch):
 def test_sampler_cache_gives_hf_tokens(arch, do_sample):
     model = _model(arch).eval()
     ids, mask, _ = _batch("left", B=4, T=7)
+    ids, mask = ids.repeat(4, 1), mask.repeat(4, 1)
+    # a quarter of the vocabulary stops a row, so rows end at different steps and the cache drops rows
+    stop = list(range(1, V // 4)) if do_sample else [1]
     out = []
     for mode in ("off", "auto"):
         ff.set_fast_forward(mode)
-        r = sample(model, ids, mask, max_new_tokens=10, eos_token_id=1, pad_token_id=0, do_sample=do_sample,
+        r = sample(model, ids, mask, max_new_tokens=10, eos_token_id=stop, pad_token_id=0, do_sample=do_sample,
                    generator=torch.Generator().manual_seed(3))
         out.append(r)
     hf, lean = out
+    if do_sample:
+        assert len(set(hf.lengths.tolist())) > 2
     assert torch.equal(lean.input_ids, hf.input_ids)
     torch.testing.assert_close(lean.logprobs, hf.logprobs, **TOL)
 
