@@ -18,7 +18,14 @@ Contenders (each in a FRESH subprocess, interleaved, ``--repeats`` times; the ta
 * ``trl`` -- ``SFTTrainer`` at its defaults (random batches, padded);
 * ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"``;
 * ``trl (packing)`` -- ``packing=True`` (best-fit-decreasing packing into ``max_length`` rows, padding-free);
-* ``trl (padding_free)`` -- ``padding_free=True`` (each batch flattened into one row with position ids).
+* ``trl (padding_free)`` -- ``padding_free=True`` (each batch flattened into one row with position ids);
+* ``trl (packing at our tokens per step)`` -- ``packing=True`` with as many packed rows per step as hold the tokens of
+  ``--batch_size`` examples (``round(batch_size x mean example length / max_length)``).
+
+Packing at the same ``--batch_size`` counts ROWS, and a ``max_length`` row holds several examples, so each step
+trains on several times the tokens (3.9x on the demo's data): a larger batch, not the same work. The
+same-tokens-per-step variant is the one that does our work; the headline ratio ``ratio_vs_peer_fastest`` is
+taken over the contenders that do the same work, and ``ratio_vs_peer_fastest_any`` over all of them.
 
 ``tokens/s`` counts non-padding tokens through the training loop over the loop's wall time as each library
 measures it: TRL's ``train_runtime`` (data loading, forward/backward/step, logging, callbacks) and our summary's
@@ -56,7 +63,8 @@ from _pairs import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)"]
+TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)", "trl (packing at our tokens per step)"]
+BIGGER_BATCH = {"trl (packing)"}  # more tokens per optimizer step than ours: not the same work
 CONTENDERS = ["rlhf", "rlhf (HF forward)", *TRL]  # the second: our loop on transformers' forward
 
 
@@ -102,8 +110,14 @@ def _worker(args: argparse.Namespace) -> dict:
     model = AutoModelForCausalLM.from_pretrained(args.model_dir)
     ds = datasets.Dataset.from_list([{"prompt": r["prompt"], "completion": " " + r["completion"]} for r in rows])
     variant = {"trl": {}, "trl (group_by_length)": {"train_sampling_strategy": "group_by_length"},
-               "trl (packing)": {"packing": True}, "trl (padding_free)": {"padding_free": True}}[name]
-    cfg = SFTConfig(output_dir=str(Path(work) / "trl"), per_device_train_batch_size=args.batch_size,
+               "trl (packing)": {"packing": True}, "trl (padding_free)": {"padding_free": True},
+               "trl (packing at our tokens per step)": {"packing": True}}[name]
+    rows_per_step = args.batch_size
+    if name == "trl (packing at our tokens per step)":
+        ours, _ = build_lm_dataset(args.data_file, tok, max_length=args.max_length)
+        mean_len = sum(len(ex["input_ids"]) for ex in ours) / len(ours)
+        rows_per_step = max(1, round(args.batch_size * mean_len / args.max_length))
+    cfg = SFTConfig(output_dir=str(Path(work) / "trl"), per_device_train_batch_size=rows_per_step,
                     max_steps=args.steps, learning_rate=1e-3, lr_scheduler_type="constant", max_grad_norm=1.0,
                     weight_decay=0.0, warmup_steps=0, logging_steps=args.log_every, save_strategy="no",
                     report_to="none", max_length=args.max_length, completion_only_loss=True, use_cpu=True,
@@ -123,7 +137,7 @@ def _worker(args: argparse.Namespace) -> dict:
     tokens = float(trainer.state.num_input_tokens_seen)
     seconds = result.metrics["train_runtime"]
     return {"tokens": tokens, "seconds": seconds, "loss": losses[-1] if losses else None,
-            "tokens_per_s": tokens / seconds}
+            "tokens_per_s": tokens / seconds, "rows_per_step": rows_per_step}
 
 
 def main() -> None:
@@ -161,14 +175,18 @@ def main() -> None:
     med = medians(runs, ("tokens", "seconds", "tokens_per_s", "loss"))
     for m in med.values():
         m["mfu"] = 6.0 * params * m["tokens_per_s"] / peak
-    heads = headline(med, "tokens_per_s", "rlhf", "trl", TRL)
+    heads = headline(med, "tokens_per_s", "rlhf", "trl", [c for c in TRL if c not in BIGGER_BATCH])
+    any_heads = headline(med, "tokens_per_s", "rlhf", "trl", TRL)
+    heads.update(ratio_vs_peer_fastest_any=any_heads["ratio_vs_peer_fastest"], peer_fastest_any=any_heads["peer_fastest"])
     print(f"\n| contender | tokens | loop s | tokens/s | vs rlhf | MFU | last logged loss |\n|---|---:|---:|---:|---:|---:|---:|")
     for c, m in med.items():
         print(f"| {c} | {m['tokens']:,.0f} | {m['seconds']:.2f} | {m['tokens_per_s']:,.0f} | "
               f"{med['rlhf']['tokens_per_s'] / m['tokens_per_s']:.2f}x | {m['mfu']:.1%} | "
               f"{'-' if m.get('loss') is None else format(m['loss'], '.3f')} |")
     print(f"\nratio rlhf / trl (defaults): {heads['ratio_vs_peer_default']:.2f}x; rlhf / {heads['peer_fastest']} "
-          f"(TRL's fastest here): {heads['ratio_vs_peer_fastest']:.2f}x; load {os.getloadavg()[0]:.1f}")
+          f"(TRL's fastest on the same work): {heads['ratio_vs_peer_fastest']:.2f}x; rlhf / {heads['peer_fastest_any']} "
+          f"(fastest of all, larger batches included): {heads['ratio_vs_peer_fastest_any']:.2f}x; "
+          f"load {os.getloadavg()[0]:.1f}")
     write_record(out, {**heads, "stage": "sft", "model": model, "shape": args.shape, "parameters": params,
                        "peak_flops": peak, "settings": {k: v for k, v in vars(args).items()
                                                          if k not in ("worker", "model_dir", "data_file")},
