@@ -173,7 +173,12 @@ def main() -> None:
     parser.add_argument("--algos", nargs="+", choices=list(ALGOS), default=list(ALGOS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/control_vs_sb3.json")
+    parser.add_argument("--config", action="append", default=[], metavar="ALGO=PATH",
+                        help="our config for ALGO instead of configs/control/<env>_<algo>.yaml (repeatable)")
     args = parser.parse_args()
+    overrides = dict(item.split("=", 1) for item in args.config if "=" in item)
+    if len(overrides) != len(args.config) or not set(overrides) <= set(ALGOS):
+        parser.error(f"--config takes ALGO=PATH with ALGO one of {', '.join(ALGOS)}")
 
     import torch
 
@@ -184,7 +189,8 @@ def main() -> None:
     print(f"{'algo':<5} {'side':<5} {'seed':>4} {'solved':>6} {'env steps':>9} {'seconds':>8}  evals", flush=True)
     for algo in args.algos:
         env_id = ALGOS[algo]
-        config = ROOT / "configs/control" / f"{env_id.split('-')[0].lower()}_{algo}.yaml"
+        config = Path(overrides[algo]).resolve() if algo in overrides else \
+            ROOT / "configs/control" / f"{env_id.split('-')[0].lower()}_{algo}.yaml"
         vectorization = load_yaml(config).get("vectorization", "sync")
         runs: dict[str, list[dict]] = {"ours": [], "sb3": []}
         for seed in args.seeds:
@@ -202,7 +208,8 @@ def main() -> None:
         if None not in (med["ours"]["seconds"], med["sb3"]["seconds"]):
             ratio = {"env_steps": med["ours"]["steps"] / med["sb3"]["steps"],
                      "wall_clock": med["ours"]["seconds"] / med["sb3"]["seconds"]}
-        report["algos"][algo] = {"env_id": env_id, "config": str(config.relative_to(ROOT)), "runs": runs,
+        shown = config.relative_to(ROOT) if config.is_relative_to(ROOT) else config
+        report["algos"][algo] = {"env_id": env_id, "config": str(shown), "runs": runs,
                                  "median": med, "ratio": ratio}
         for side in ("ours", "sb3"):
             m = med[side]

@@ -146,6 +146,22 @@ def test_native_cartpole_vector_env_masks_the_reset_step():
     assert all(r == length for r, length in zip(ro["episode_returns"], ro["episode_lengths"]))
 
 
+def test_sync_cartpole_vector_env_makes_every_step_a_transition():
+    """``sync`` (SyncVectorEnv in SAME_STEP): no reset slots, so N x T slots are N x T env steps, as in SB3's
+    VecEnv; an ending slot bootstraps from V(final_obs), not from the next slot's reset observation."""
+    envs = make_vec_env("CartPole-v1", 4, "sync")
+    collector = collector_for(envs, obs_dim=4)
+    assert collector.mode == "same_step"
+    agent = ActorCritic(4, {"kind": "discrete", "n": 2}, [8])
+    ro = collector.collect(agent, 200, torch.Generator().manual_seed(0))
+    done = ro["done"].numpy()
+    assert done.sum() > 10 and ro["mask"].all() and ro["env_steps"] == 800
+    assert (ro["truncated"] | ro["terminated"]).sum() == int(done.sum()) == len(ro["episode_returns"])
+    for i, t in np.argwhere(done[:, :-1]):
+        assert ro["next_values"][i, t] != ro["values"][i, t + 1]
+    assert sum(ro["episode_lengths"]) <= 800
+
+
 def test_box_actions_are_stored_unclipped_and_stepped_clipped():
     envs = make_vec_env("RlhfTest/Box-v0", 2)
     spec = action_spec(envs.single_action_space)
