@@ -134,7 +134,8 @@ class TrainConfig:
                                                   "their own weights (same numbers, less overhead); off: always "
                                                   "the Hugging Face forward")
     release_memory: bool = option(False, "give freed tensor memory back to the OS at once (Linux glibc: a fixed "
-                                  "128 KiB mmap threshold), so peak RSS is what is alive; false: glibc's default")
+                                  "128 KiB mmap threshold): lower peak RSS (135M-shape LoRA DPO: -0.4 GiB) but "
+                                  "slower steps (page faults; ~1.6x with 2 threads); false: glibc's default")
 
     def __post_init__(self) -> None:
         check(bool(str(self.output_dir).strip()), "output_dir must not be empty")
@@ -1039,10 +1040,11 @@ def release_freed_memory(enabled: bool) -> None:
 
     Why: glibc raises the threshold each time a large mmapped block is freed (up to 32 MiB), so after the first
     step a model's activations (a few MiB each) are carved from the heap, and what a step frees stays resident
-    in fragments: on a 135M-shape LoRA DPO step about 400 MiB above the live tensors (peak 1.77 GiB vs 1.41
-    GiB with the fixed threshold; benchmarks/peft_vs_trl.py). With the threshold fixed each such block is its
-    own mapping, returned to the OS on free. The setting is process-wide and stays; elsewhere (not glibc) a
-    no-op."""
+    in fragments: on a 135M-shape LoRA DPO step about 400 MiB above the live tensors (peak RSS 1.77-1.79 GiB,
+    1.41 GiB with the fixed threshold). With the threshold fixed each such block is its own mapping, returned to
+    the OS on free -- and faulted in afresh on every allocation, which is why it is off by default: a LoRA
+    forward + backward took 44 s vs 27 s per iteration with 2 threads (paired, in one process, under load 3-4).
+    The setting is process-wide and stays; elsewhere (not glibc) a no-op."""
     import ctypes
     import ctypes.util
 
