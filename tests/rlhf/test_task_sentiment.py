@@ -128,6 +128,19 @@ def test_rejects_non_grammatical(prompt: str, completion: str) -> None:
     assert not is_grammatical(prompt, completion)
 
 
+def test_polarity_intensifiers_go_with_one_polarity() -> None:
+    # The polarity-specific intensifiers are the task's local polarity signal (see the module docstring), so
+    # each must pair with its own polarity only; the shared ones ("very") pair with both.
+    for prompt, completion in [("the movie was", "remarkably good ."), ("the movie was", "utterly boring ."),
+                               ("the movie was", "very good ."), ("the movie was", "very boring ."),
+                               ("the movie was", "great and the acting was thoroughly funny .")]:
+        assert is_grammatical(prompt, completion), completion
+    for completion in ["utterly good .", "remarkably boring .", "great and the acting was deeply dull ."]:
+        assert not is_grammatical("the movie was", completion), completion
+    scores = gold_score(["remarkably good .", "good .", "utterly boring .", "boring ."])
+    assert scores[0] > scores[1] > 0 > scores[3] > scores[2]  # boosters scale the score, never flip it
+
+
 def test_accepts_handwritten_reviews() -> None:
     cases = [
         ("the movie was", "great , but the ending was not good ."),
