@@ -16,9 +16,9 @@
 # same samples, one epoch). Not yet reached: 90% grammatical for SFT, PPO and DPO (PPO and DPO trade fluency for
 # gold from KL ~1, see the report's fluency panel), the reward model within 2 points of the ceiling.
 # SFT fluency, 400 samples at T=1 x 3 sampling seeds from one trained model each, 1500 + 300 steps: the old
-# task 0.56, this task 0.72; tried and not kept: sft lr 2e-3 0.67 and 3e-3 0.63 (vs 1e-3 0.72), 10% everyday
+# task 0.56, this task 0.72; tried and not kept: sft lr 2e-3 0.67 and 3e-3 0.62 (vs 1e-3 0.72), 10% everyday
 # text in the corpus 0.74 (within noise of 30%); on the old task, pretraining lr 5e-3 or the small lexicon alone
-# did not move it (0.55-0.57 at 1000 + 200 steps: no polarity dependence at all).
+# did not move it (one sampling seed: 0.55-0.57 at 1000 + 200 steps, and no polarity dependence at all).
 output_dir: runs/demo
 run_ppo: true
 run_dpo: true
