@@ -16,6 +16,12 @@ Protocol (identical for both sides):
   ``train()``; ours after the update of that iteration), plus once at the end. The eval env and its
   per-evaluation seeds are the SAME for both sides: ``make_vec_env(env_id, 10, <our config's vectorization>)``
   reset with ``seed + 1_000_003 + 10 * k`` for the k-th evaluation.
+* Env steps: SB3 counts every call of its VecEnv's step times n_envs (``num_timesteps``); its VecEnv resets
+  within the step that ends an episode, so each is a transition. Ours counts real transitions (``env_steps``,
+  which drives our evaluation cadence and schedules): on a NEXT_STEP vector env (CartPole's native
+  ``vector_entry_point``) the step after an episode's end only resets that sub-env, is masked out and not
+  counted; on ``sync`` (SAME_STEP) every step is a transition. Column ``env calls`` counts ours SB3's way
+  (vector-env step calls x num_envs); for SB3 it equals ``env steps``.
 * Time: seconds of training only -- evaluation time is EXCLUDED on both sides, as is setup (imports, env and
   model construction).
 * Both sides: ``torch.set_num_threads(1)``, CPU; each stops at its first evaluation >= threshold (or at its
@@ -97,7 +103,11 @@ def run_ours(algo: str, config: Path, seed: int) -> dict:
                 "plot": False, "checkpoint_every": 0}
         cfg = build_config(ControlConfig, data)
         summary = train_control(cfg)
+    # env_calls: SB3's way of counting (vector-env step calls x num_envs); with a NEXT_STEP env it exceeds steps
+    # (real transitions) by the reset-only steps. With stop_on_solve the run ends at the solving evaluation.
+    calls = summary["vector_steps"] * cfg.num_envs
     return {"solved": summary["solved"], "steps": summary["steps_to_threshold"],
+            "env_calls": calls if summary["solved"] else None,
             "seconds": summary["train_s_to_threshold"], "final_steps": summary["env_steps"],
             "train_s": summary["train_s"], "evals": [round(e["mean_return"], 1) for e in summary["evals"]]}
 
@@ -159,6 +169,7 @@ def run_sb3(algo: str, seed: int, vectorization: str) -> dict:
     model.get_env().close()
     solved = callback.solved
     return {"solved": solved is not None, "steps": None if solved is None else solved[0],
+            "env_calls": None if solved is None else solved[0],  # every SB3 VecEnv step is a transition
             "seconds": None if solved is None else solved[1], "final_steps": model.num_timesteps,
             "train_s": train_s, "evals": [round(m, 1) for _, m in callback.evals]}
 
@@ -186,7 +197,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     report: dict = {"load_average_start": os.getloadavg(), "seeds": args.seeds, "algos": {}}
-    print(f"{'algo':<5} {'side':<5} {'seed':>4} {'solved':>6} {'env steps':>9} {'seconds':>8}  evals", flush=True)
+    print(f"{'algo':<5} {'side':<5} {'seed':>4} {'solved':>6} {'env steps':>9} {'env calls':>9} {'seconds':>8}  evals",
+          flush=True)
     for algo in args.algos:
         env_id = ALGOS[algo]
         config = Path(overrides[algo]).resolve() if algo in overrides else \
@@ -199,11 +211,13 @@ def main() -> None:
                 r["seed"] = seed
                 runs[side].append(r)
                 steps = "-" if r["steps"] is None else str(r["steps"])
+                calls = "-" if r["env_calls"] is None else str(r["env_calls"])
                 secs = "-" if r["seconds"] is None else f"{r['seconds']:.2f}"
-                print(f"{algo:<5} {side:<5} {seed:>4} {str(r['solved']):>6} {steps:>9} {secs:>8}  {r['evals']}",
-                      flush=True)
-        med = {side: {"steps": _median([r["steps"] for r in rs]), "seconds": _median([r["seconds"] for r in rs]),
-                      "solved": sum(r["solved"] for r in rs)} for side, rs in runs.items()}
+                print(f"{algo:<5} {side:<5} {seed:>4} {str(r['solved']):>6} {steps:>9} {calls:>9} {secs:>8}  "
+                      f"{r['evals']}", flush=True)
+        med = {side: {"steps": _median([r["steps"] for r in rs]), "env_calls": _median([r["env_calls"] for r in rs]),
+                      "seconds": _median([r["seconds"] for r in rs]), "solved": sum(r["solved"] for r in rs)}
+               for side, rs in runs.items()}
         ratio = None
         if None not in (med["ours"]["seconds"], med["sb3"]["seconds"]):
             ratio = {"env_steps": med["ours"]["steps"] / med["sb3"]["steps"],
@@ -214,8 +228,8 @@ def main() -> None:
         for side in ("ours", "sb3"):
             m = med[side]
             secs = None if m["seconds"] is None else round(m["seconds"], 2)
-            print(f"  median {algo} {side:<4}: {m['steps']} env steps, {secs} s ({m['solved']}/{len(args.seeds)} "
-                  "solved)")
+            print(f"  median {algo} {side:<4}: {m['steps']} env steps ({m['env_calls']} env calls), {secs} s "
+                  f"({m['solved']}/{len(args.seeds)} solved)")
         if ratio is not None:
             print(f"  ratio {algo} ours/SB3: env steps {ratio['env_steps']:.2f}, wall-clock {ratio['wall_clock']:.2f}",
                   flush=True)

@@ -104,6 +104,10 @@ def make_summary(cfg: ControlConfig, state: dict[str, Any]) -> dict[str, Any]:
     return {
         "env_id": cfg.env_id, "algo": cfg.algo, "seed": cfg.seed,
         "env_steps": state["env_steps"], "iterations": state["iteration"],
+        # calls of the vector env's step (the off-policy loop counts them; a rollout is n_steps of them): with a
+        # NEXT_STEP env they include the reset-only steps that env_steps leaves out -- SB3's num_timesteps is this
+        # times num_envs (its VecEnv resets within the ending step, so each of its calls is a transition)
+        "vector_steps": state.get("vector_steps", state["iteration"] * cfg.n_steps),
         "final_eval_mean_return": evals[-1]["mean_return"], "final_eval_std_return": evals[-1]["std_return"],
         "best_eval_mean_return": best["mean_return"], "best_eval_env_steps": best["env_steps"],
         "solve_threshold": cfg.solve_threshold,

@@ -67,6 +67,8 @@ def test_dqn_double_q_and_hard_target_run(tmp_path):
     summary = train_control(tiny(tmp_path, env_id="CartPole-v1", algo="dqn", double_q=True, tau=1.0,
                                  target_update_interval=50, vectorization="vector_entry_point", num_envs=4))
     assert summary["env_steps"] >= 600
+    # NEXT_STEP: the reset-only steps are vector-env calls but not transitions
+    assert summary["vector_steps"] * 4 > summary["env_steps"]
 
 
 # one test per family: value-based (dqn, native NEXT_STEP CartPole with 2 envs), deterministic actor-critic

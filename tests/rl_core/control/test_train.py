@@ -52,6 +52,9 @@ def test_every_algorithm_runs_and_writes_its_outputs(tmp_path, algo):
     out = tmp_path / "run"
     assert (out / "checkpoint.pt").is_file() and list((out / "checkpoints").glob("step-*/state.pt"))
     assert json.loads((out / "summary.json").read_text())["env_steps"] == summary["env_steps"] >= cfg.total_env_steps
+    # vector-env step calls: n_steps per rollout, reset-only NEXT_STEP steps included (SB3's count / num_envs)
+    assert summary["vector_steps"] == summary["iterations"] * cfg.n_steps
+    assert summary["vector_steps"] * cfg.num_envs >= summary["env_steps"]
     if algo == "ppo":
         assert (out / "learning_curve.png").stat().st_size > 1000
     if algo == "a2c":
