@@ -168,9 +168,10 @@ def test_trl_parity_precomputed_reference(tiny, tmp_path):
     examples, _ = build_preference_dataset(str(data), tok, max_length=64)
     ours = reference_logps(reference, examples, DPOCollator(PreferenceCollator(tok.pad_token_id)), batch_size=3,
                            device="cpu")
+    # Sums of ~20 fp32 log-probs near -80 from differently padded batches: equal to fp32 rounding (relative 1e-6).
     for (rc, rr), trl_ex in zip(ours, trainer.train_dataset):
-        assert rc == pytest.approx(trl_ex["ref_chosen_logps"], abs=1e-5)
-        assert rr == pytest.approx(trl_ex["ref_rejected_logps"], abs=1e-5)
+        assert rc == pytest.approx(trl_ex["ref_chosen_logps"], rel=1e-6, abs=1e-5)
+        assert rr == pytest.approx(trl_ex["ref_rejected_logps"], rel=1e-6, abs=1e-5)
 
 
 # ----------------------------------------------------------------------------- log-probs

@@ -48,9 +48,9 @@ def _ids(tokenizer, n=2):
 @pytest.mark.parametrize("arch", ["llama", "gpt2"])
 @pytest.mark.parametrize("compact", [True, False])
 def test_greedy_equals_generate(tokenizer, arch, compact):
-    # Random tiny models have logits within ~0.1 of each other: a 0.3 EOS bias makes greedy rows stop at
+    # Random tiny models have logits within ~0.1 of each other: a 0.35 EOS bias makes greedy rows stop at
     # different steps.
-    model = _tiny(tokenizer, arch, eos_bias=0.3)
+    model = _tiny(tokenizer, arch, eos_bias=0.35)
     ids, attn, _ = _ids(tokenizer)
     r = sample(model, ids, attn, max_new_tokens=12, eos_token_id=tokenizer.eos_token_id,
                pad_token_id=tokenizer.pad_token_id, do_sample=False, compact=compact)
