@@ -2,8 +2,11 @@
 
 Sample ``completions_per_prompt`` SFT completions per prompt (the project's one sampler,
 :func:`rlhf.sampling.sample_responses`, one seeded stream per split), score them with the gold judge g, and label
-each pair with a simulated annotator, P(a preferred to b) = sigmoid((g(a) - g(b)) / tau) (the Bradley-Terry model,
-Bradley and Terry 1952, with reward g / tau), seeded. Train pairs come from train prompts and test pairs from
+each pair with a simulated annotator, P(a preferred to b) = sigmoid((u(a) - u(b)) / tau) (the Bradley-Terry model,
+Bradley and Terry 1952, with reward u / tau), seeded. The annotators' utility u is the gold score g unless the
+config names a task's ``annotator_utility`` (e.g. the sentiment task's gold + fluency_weight * [grammatical]:
+people prefer fluent text, so a judge that sees only g is not a model of them); the Bayes ceiling and
+``p_chosen`` use the same P, so the ceiling stays exact, and ``chosen_score`` / ``rejected_score`` stay gold. Train pairs come from train prompts and test pairs from
 test prompts only (no leakage). The pair format and its loaders are :mod:`rlhf.pairs`.
 """
 
@@ -36,7 +39,7 @@ from rlhf.scorers import call_scorer, load_function
 @dataclass
 class PreferencesConfig(SamplingConfig):
     """``rlhf preferences``: sample completions, score them with a gold judge, label pairs with simulated
-    annotators P(a > b) = sigmoid((g(a) - g(b)) / tau)."""
+    annotators P(a > b) = sigmoid((u(a) - u(b)) / tau), u the gold score g or a task's annotator_utility."""
 
     output_dir: str = option("runs/sentiment/preferences", "directory for train.jsonl, test.jsonl, gold_eval.jsonl "
                              "and stats.json")
@@ -56,7 +59,11 @@ class PreferencesConfig(SamplingConfig):
                                                  "k(k-1)/2 pairs")
     judge: str = option("rlhf.tasks.sentiment:gold_judge", "gold judge 'module:function', called as "
                         "judge(prompts, responses) -> scores")
-    tau: float = option(0.15, "annotator temperature: P(a > b) = sigmoid((g(a) - g(b)) / tau); smaller = less noise")
+    tau: float = option(0.15, "annotator temperature: P(a > b) = sigmoid((u(a) - u(b)) / tau); smaller = less noise")
+    annotator_utility: str | None = option(None, "the annotators' utility u, 'module:function' called as "
+                                           "f(prompts, responses, gold, fluency_weight) -> utilities "
+                                           "(e.g. rlhf.tasks.sentiment:annotator_utility); null = u is the gold score")
+    fluency_weight: float = option(1.0, "weight of fluency in annotator_utility (passed to it; unused without one)")
     seed: int = option(0, "seed of sampling and of the annotators' draws")
     max_new_tokens: int = sampling_option("max_new_tokens", 48)
     batch_size: int = option(128, "prompts per sampling batch")
@@ -67,6 +74,8 @@ class PreferencesConfig(SamplingConfig):
         check(self.completions_per_prompt >= 2,
               f"completions_per_prompt must be >= 2, got {self.completions_per_prompt}")
         check(self.tau > 0 and math.isfinite(self.tau), f"tau must be > 0, got {self.tau!r}")
+        check(self.fluency_weight >= 0 and math.isfinite(self.fluency_weight),
+              f"fluency_weight must be >= 0, got {self.fluency_weight!r}")
         check_positive(self, "batch_size", "gold_eval_samples_per_prompt")
         check_positive(self, "max_train_prompts", "max_test_prompts", "max_gold_eval_prompts", allow_zero=True)
 
@@ -78,16 +87,17 @@ def annotator_probability(score_a: float, score_b: float, tau: float) -> float:
 
 
 def label_pairs(prompts: Sequence[str], completions: Sequence[Sequence[str]], scores: Sequence[Sequence[float]], *,
-                tau: float, rng: random.Random, pairing: Literal["disjoint", "all"] = "disjoint"
-                ) -> tuple[list[dict[str, Any]], dict[str, int]]:
+                tau: float, rng: random.Random, pairing: Literal["disjoint", "all"] = "disjoint",
+                utilities: Sequence[Sequence[float]] | None = None) -> tuple[list[dict[str, Any]], dict[str, int]]:
     """Preference rows from ``completions[i]`` (k per prompt) and their gold ``scores[i]``.
 
     Each pair (a, b) is labelled by one draw of a simulated annotator: a is chosen with probability
-    :func:`annotator_probability`; ``p_chosen`` is the probability of the label that was drawn. Pairs with
-    identical or empty responses are skipped and counted.
+    :func:`annotator_probability` of the annotators' ``utilities[i]`` (None: the gold scores); ``p_chosen`` is
+    the probability of the label that was drawn, ``chosen_score`` / ``rejected_score`` the gold scores. Pairs
+    with identical or empty responses are skipped and counted.
     """
     rows, counts = [], {"identical_skipped": 0, "empty_skipped": 0}
-    for prompt, comps, gs in zip(prompts, completions, scores):
+    for prompt, comps, gs, us in zip(prompts, completions, scores, scores if utilities is None else utilities):
         k = len(comps)
         idx = [(i, i + 1) for i in range(0, k - 1, 2)] if pairing == "disjoint" else \
             [(i, j) for i in range(k) for j in range(i + 1, k)]
@@ -99,7 +109,7 @@ def label_pairs(prompts: Sequence[str], completions: Sequence[Sequence[str]], sc
             if a == b:
                 counts["identical_skipped"] += 1
                 continue
-            p = annotator_probability(ga, gb, tau)
+            p = annotator_probability(us[i], us[j], tau)
             if rng.random() >= p:  # the annotator preferred b
                 a, b, ga, gb, p = b, a, gb, ga, 1.0 - p
             rows.append({"prompt": prompt, "chosen": a, "rejected": b, "chosen_score": ga, "rejected_score": gb,
@@ -137,8 +147,10 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
 
     stats_path = out / "stats.json"
     stats: dict[str, Any] = json.loads(stats_path.read_text()) if resume and stats_path.is_file() else {}
+    utility = load_function(cfg.annotator_utility, "annotator_utility") if cfg.annotator_utility else None
     stats.update(tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
-                 pairing=cfg.pairing)
+                 pairing=cfg.pairing, annotator_utility=cfg.annotator_utility,
+                 fluency_weight=cfg.fluency_weight if utility else None)
     k = cfg.completions_per_prompt
     splits = [("train", cfg.train_prompts, cfg.max_train_prompts), ("test", cfg.test_prompts, cfg.max_test_prompts)]
     train_prompt_set: set[str] = set()
@@ -161,8 +173,13 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
         gold = call_scorer(judge, expanded, texts, name=f"judge {cfg.judge}")
         comps = [texts[i * k:(i + 1) * k] for i in range(len(prompts))]
         gs = [gold[i * k:(i + 1) * k] for i in range(len(prompts))]
+        us = None
+        if utility is not None:
+            u = call_scorer(lambda p, r: utility(p, r, list(gold), cfg.fluency_weight), expanded, texts,
+                            name=f"annotator_utility {cfg.annotator_utility}")
+            us = [u[i * k:(i + 1) * k] for i in range(len(prompts))]
         rng = random.Random(_split_seed(cfg.seed, f"{split}/annotators"))
-        rows, counts = label_pairs(prompts, comps, gs, tau=cfg.tau, rng=rng, pairing=cfg.pairing)
+        rows, counts = label_pairs(prompts, comps, gs, tau=cfg.tau, rng=rng, pairing=cfg.pairing, utilities=us)
         if not rows:
             raise DataError(f"{split}: no usable pairs (all responses empty or identical)")
         _write_jsonl(path, rows)
@@ -171,7 +188,8 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
             "prompts": len(prompts), "samples": len(texts), "pairs": len(rows), **counts,
             "gold_mean": sum(gold) / len(gold),
             "gold_std": math.sqrt(max(sum(g * g for g in gold) / len(gold) - (sum(gold) / len(gold)) ** 2, 0.0)),
-            # the ceiling of any reward model on these pairs: E[max(p, 1 - p)] (the Bayes classifier's accuracy)
+            # the ceiling of any reward model on these pairs: E[max(p, 1 - p)] (the Bayes classifier's accuracy);
+            # p is the annotators' own P (of the utility u), so the ceiling is exact with a fluency term too
             "bayes_optimal_accuracy": sum(max(p, 1.0 - p) for p in ps) / len(ps),
             # how often the label agrees with the gold ordering on this draw (the realised ceiling)
             "gold_label_agreement": sum(r["chosen_score"] > r["rejected_score"] for r in rows) / len(rows),

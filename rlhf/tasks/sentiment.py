@@ -27,6 +27,15 @@ boosters with no valence of their own) and twelve-odd adjectives per polarity in
 Sentiment balance is by design: positive and negative branches are weighted so that the mean VADER compound
 of sampled completions is about 0 with most mass beyond +-0.3. A model fitted to the corpus is then near 0
 on average, and RL towards the gold judge has room to move it up (or down).
+
+Annotators who, like people, prefer fluent text (:func:`annotator_utility`, which ``rlhf preferences`` uses
+when its config names it, as the demo's ``configs/sentiment/pipeline.yaml`` does): the simulated annotators
+compare u = gold + fluency_weight * [grammatical] instead of gold alone. People rating reviews do not prefer
+"great great great" to a sentence, but VADER does, so annotators who see only VADER label ungrammatical
+piles of adjectives as better (on the demo's SFT pairs the grammatical response of a pair that differs in
+grammaticality was preferred only 48% of the time) and the reward model, PPO and DPO learn to trade fluency for
+gold. The annotators' P is still sigmoid((u(a) - u(b)) / tau), so the Bayes ceiling stays exact; the reported
+gold metric stays VADER alone, and fluency is measured separately by :func:`is_grammatical`.
 """
 
 from __future__ import annotations
@@ -610,6 +619,22 @@ def gold_judge(prompts: Sequence[str], responses: Sequence[str]) -> list[float]:
     if len(prompts) != len(responses):
         raise ValueError(f"{len(prompts)} prompts but {len(responses)} responses")
     return gold_score(responses)
+
+
+def annotator_utility(prompts: Sequence[str], responses: Sequence[str], gold: Sequence[float],
+                      fluency_weight: float) -> list[float]:
+    """The simulated annotators' utility u = gold + fluency_weight * [grammatical] (``rlhf preferences
+    --annotator_utility rlhf.tasks.sentiment:annotator_utility``).
+
+    Why: people who rate reviews prefer fluent text, and VADER alone cannot see fluency ("great great great ."
+    scores high), so annotators who compare only gold teach a reward model that cannot see it either, and PPO
+    and DPO trade fluency for gold from KL ~1 (measured on the demo: grammatical 0.72 -> 0.59 / 0.53). With
+    this utility a grammatical response is preferred to an ungrammatical one unless its gold is lower by about
+    ``fluency_weight`` or more. The reported gold metric stays VADER alone.
+    """
+    if not len(prompts) == len(responses) == len(gold):
+        raise ValueError(f"{len(prompts)} prompts, {len(responses)} responses and {len(gold)} gold scores")
+    return [g + fluency_weight * is_grammatical(p, r) for p, r, g in zip(prompts, responses, gold)]
 
 
 # ---------------------------------------------------------------------------------------- tokenizer

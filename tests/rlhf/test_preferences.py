@@ -242,6 +242,18 @@ def test_label_pairs_pairing_and_skips():
     assert rows == [] and counts == {"identical_skipped": 1, "empty_skipped": 1}
 
 
+def test_label_pairs_with_a_utility_draw_from_its_gap_and_keep_gold_scores():
+    gold, fluent, w, tau = [0.6, 0.2], [0, 1], 0.8, 0.3  # the fluent response has the lower gold
+    utility = [g + w * f for g, f in zip(gold, fluent)]
+    rows, _ = label_pairs(["p"] * 4000, [["a", "b"]] * 4000, [gold] * 4000, tau=tau, rng=random.Random(0),
+                          utilities=[utility] * 4000)
+    p_a = 1 / (1 + math.exp(-((gold[0] + w * fluent[0]) - (gold[1] + w * fluent[1])) / tau))  # naive formula
+    assert abs(sum(r["chosen"] == "a" for r in rows) / len(rows) - p_a) < 0.03
+    for r in rows:
+        assert r["p_chosen"] == pytest.approx(p_a if r["chosen"] == "a" else 1 - p_a)
+        assert (r["chosen_score"], r["rejected_score"]) == (tuple(gold) if r["chosen"] == "a" else tuple(gold[::-1]))
+
+
 def test_config_validation():
     from rl_core.infra.config import ConfigError
 
@@ -249,6 +261,8 @@ def test_config_validation():
         PreferencesConfig(completions_per_prompt=1)
     with pytest.raises(ConfigError, match="tau"):
         PreferencesConfig(tau=0.0)
+    with pytest.raises(ConfigError, match="fluency_weight"):
+        PreferencesConfig(fluency_weight=-1.0)
 
 
 # ----------------------------------------------------------------------------- the stage on a tiny model
@@ -289,6 +303,46 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
     before = (out / "train.jsonl").read_text()
     make_preferences(cfg)
     assert (out / "train.jsonl").read_text() == before
+
+
+def test_make_preferences_with_the_fluency_utility_labels_and_bounds_with_it(tmp_path, tok, monkeypatch):
+    """p_chosen and the Bayes ceiling come from the annotators' own P of u = gold + w * [grammatical]; the rows'
+    scores stay gold. Sampling is replaced by fixed texts, half of them grammatical, so both terms matter."""
+    from types import SimpleNamespace
+
+    import rlhf.commands.preferences as prefs
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import gold_score, is_grammatical, sample_review
+
+    lm = build_tiny_lm(tok, "llama", hidden_size=16, num_layers=1, num_heads=2, intermediate_size=32, seed=0)
+    save_model(lm, tok, tmp_path / "lm")
+    rng = random.Random(2)
+    reviews = [sample_review(rng) for _ in range(8)]
+    _write(tmp_path / "prompts.jsonl", [{"prompt": p} for p, _ in reviews])
+
+    def fixed(model, tokenizer, prompts, **kw):  # per prompt: its grammatical completion, then a broken one
+        by_prompt = dict(reviews)
+        return SimpleNamespace(responses=[by_prompt[p] if i % 2 == 0 else by_prompt[p].replace(" .", " great great")
+                                          for i, p in enumerate(prompts)])
+
+    monkeypatch.setattr(prefs, "sample_responses", fixed)
+    w, tau = 0.7, 0.2
+    cfg = PreferencesConfig(output_dir=str(tmp_path / "prefs"), model=str(tmp_path / "lm"),
+                            train_prompts=str(tmp_path / "prompts.jsonl"), test_prompts=str(tmp_path / "prompts.jsonl"),
+                            gold_eval_prompts=None, completions_per_prompt=2, tau=tau, seed=1,
+                            annotator_utility="rlhf.tasks.sentiment:annotator_utility", fluency_weight=w)
+    stats = make_preferences(cfg)
+    test = [json.loads(x) for x in (tmp_path / "prefs" / "test.jsonl").read_text().splitlines()]
+    assert len(test) == 8 and sum(is_grammatical(r["prompt"], r["chosen"]) for r in test) >= 4
+    for r in test:
+        gc, gr = gold_score([r["chosen"], r["rejected"]])
+        assert (r["chosen_score"], r["rejected_score"]) == (gc, gr)
+        uc = gc + w * is_grammatical(r["prompt"], r["chosen"])
+        ur = gr + w * is_grammatical(r["prompt"], r["rejected"])
+        assert r["p_chosen"] == pytest.approx(1 / (1 + math.exp(-(uc - ur) / tau)))
+    ps = [r["p_chosen"] for r in test]
+    assert stats["test"]["bayes_optimal_accuracy"] == pytest.approx(sum(max(p, 1 - p) for p in ps) / len(ps))
+    assert stats["annotator_utility"] == cfg.annotator_utility and stats["fluency_weight"] == w
 
 
 def test_length_grouped_sampler_is_a_seeded_permutation_with_less_padding():

@@ -200,6 +200,18 @@ def test_gold_judge_signs_and_range() -> None:
     assert all(-1.0 <= s <= 1.0 for s in scores)
 
 
+def test_annotator_utility_is_gold_plus_the_weighted_grammatical_indicator() -> None:
+    prompts = ["the movie was"] * 3
+    responses = ["great and the acting was wonderful .", "great great great .", "boring and awful ."]
+    gold = gold_score(responses)
+    for w in (0.0, 0.7):
+        naive = [g + (w if is_grammatical(p, r) else 0.0) for p, r, g in zip(prompts, responses, gold)]
+        assert sentiment.annotator_utility(prompts, responses, gold, w) == pytest.approx(naive)
+    assert [is_grammatical(p, r) for p, r in zip(prompts, responses)] == [True, False, True]  # both terms exercised
+    with pytest.raises(ValueError):
+        sentiment.annotator_utility(prompts, responses, gold[:2], 1.0)
+
+
 def test_sentiment_is_balanced_with_wide_spread() -> None:
     rng = random.Random(2024)
     scores = gold_score([sample_review(rng)[1] for _ in range(3000)])
