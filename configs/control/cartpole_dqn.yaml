@@ -4,11 +4,22 @@
 # Target: deterministic eval mean >= 475 within 100k env steps. Measured 2026-12-15 (eval every 5000, 1 thread,
 # load ~3.5): reached at 25000 / 35000 / 35000 env steps on seeds 1 / 2 / 3 (40 / 74 / 85 s of training); with a
 # 64 x 64 network 30000 / 55000 / 80000. SB3's DQN on rl-zoo's settings, same protocol: seed 1 at 10240 (27.9 s).
+# Semantics checked line by line against SB3 2.9.2's DQN (target copied every 10 env steps during collection =
+# a copy before each burst, as our copy after every 128 gradient steps; epsilon over 8k env steps; first burst
+# after learning_starts; smooth L1; clip 10; bootstrap on truncation only; default nn.Linear init): the one
+# difference was Adam's eps (SB3's DQNPolicy passes none: torch's 1e-8), now set below. After it, with
+# benchmarks/control_vs_sb3.py --algos dqn --seeds 1 2 3 (2026-12-15 11:35-11:46 UTC, load 3.5 -> 2.7, under
+# load): ours 30000 / 25000 / 40000 env steps (184.5 / 119.2 / 97.1 s), SB3 10240 / 35072 / 30208
+# (44.0 / 116.9 / 75.7 s): medians 30000 vs 30208 env steps (0.99), 119.2 vs 75.7 s (1.57, noisy load).
+# Then `vectorization: sync` (the native env's NEXT_STEP reset-only steps took vector steps, so train_freq's
+# bursts came later in env steps than SB3's): same benchmark, 11:51-11:55 UTC, load 2.5 -> 2.2, under load:
+# ours 30000 / 20000 / 10000 env steps (59.1 / 28.8 / 14.7 s), SB3 10240 / 35072 / 30208 (16.6 / 71.3 / 53.6 s):
+# medians 0.66x env steps, 0.54x wall clock (benchmarks/results/control_vs_sb3_dqn_sync.json).
 env_id: CartPole-v1
 algo: dqn
 total_env_steps: 100000
 num_envs: 1
-vectorization: vector_entry_point
+vectorization: sync  # SAME_STEP: every step a transition, so train_freq and epsilon count env steps as in SB3
 hidden_sizes: [256, 256]
 activation: relu
 lr: 0.0023
@@ -24,6 +35,7 @@ exploration_initial_eps: 1.0
 exploration_final_eps: 0.04
 exploration_fraction: 0.08
 max_grad_norm: 10.0
+adam_eps: 1.0e-8  # SB3's DQNPolicy passes no eps to Adam (torch's 1e-8); our default 1e-5 is SB3's on-policy one
 eval_every: 5000
 eval_episodes: 10
 solve_threshold: 475

@@ -10,6 +10,13 @@
 # other float rounding): 5984 / 5996 / 5973 on seeds 1-3. Ablations on seeds 1-3 before that change: 1024-row
 # critic minibatches on the k3 estimate's empirical Fisher 15103 / 15154 / 15130, on the exact KL
 # 25321 / 15135 / 30439; 512-row minibatches on the k3 estimate 15111 / 5987 / 5990.
+# Autoreset: CartPole's native vector env is NEXT_STEP only (gymnasium 1.4: fixed in its metadata, no constructor
+# argument); SAME_STEP needs SyncVectorEnv (`vectorization: sync`), where every step is a transition as in SB3.
+# Same protocol, benchmarks/control_vs_sb3.py --algos trpo --seeds 1 2 3, 2026-12-15 11:46-11:48 UTC, under load
+# 2.5-3: this file (native) 10052 / 5995 / 5975 env steps (6144 env calls at the first evaluation), 2.66 / 1.54 /
+# 1.75 s vs sb3-contrib 25600 / 5120 / 5120, 13.66 / 3.78 / 2.32 s: medians 1.17x env steps, 0.46x wall clock;
+# with `sync`: 20480 / 20480 / 15360 env steps, 6.76 / 5.04 / 3.70 s (2.17x sb3's median 2.32 s in that run):
+# the same per-step cost (0.24-0.33 ms), but no seed passed the first evaluation, so native stays.
 env_id: CartPole-v1
 algo: trpo
 total_env_steps: 100000
