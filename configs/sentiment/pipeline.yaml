@@ -19,6 +19,16 @@
 # task 0.56, this task 0.72; tried and not kept: sft lr 2e-3 0.67 and 3e-3 0.62 (vs 1e-3 0.72), 10% everyday
 # text in the corpus 0.74 (within noise of 30%); on the old task, pretraining lr 5e-3 or the small lexicon alone
 # did not move it (one sampling seed: 0.55-0.57 at 1000 + 200 steps, and no polarity dependence at all).
+# Annotators who, like people, prefer fluent text (preferences.annotator_utility, rlhf/tasks/sentiment.py):
+# they compare u = VADER gold + fluency_weight * [grammatical], because VADER alone scores "great great great"
+# above a sentence, and annotators who see only it taught the reward model to trade fluency for gold (on the
+# SFT pairs above they preferred the grammatical side of a grammaticality-discordant pair 48% of the time;
+# u with weight 0.25 / 0.5 / 0.75 / 1.0: 60 / 69 / 77 / 84%, so 1.0). The reported gold stays VADER alone and
+# the Bayes ceiling stays exact (the same P). Measured (same SFT model, a fresh run, load 2-3): PPO +0.59 gold
+# at KL 1.4 with 85% grammatical (without: +0.69 at KL 1.6, 59%), DPO +0.60 at KL 2.6 with 70% (+0.64 at 2.5,
+# 53%); neither trades fluency for score any more (report's fluency panel); the cost is the reward model:
+# held-out accuracy 0.805 against a ceiling of 0.907 (was 0.840 / 0.890), Pearson with gold 0.876 (was 0.955;
+# with u 0.823): it learns grammaticality only in part from 6k pairs. CPU s all stages 317 (prefs 10.5).
 output_dir: runs/demo
 run_ppo: true
 run_dpo: true
@@ -52,6 +62,9 @@ preferences:
   max_gold_eval_prompts: 200
   completions_per_prompt: 4
   pairing: all  # all 6 pairs of the 4 completions: 3x the comparisons for the same sampling cost
+  # annotators who, like people, prefer fluent text: u = gold + 1.0 * [grammatical] (see the header)
+  annotator_utility: rlhf.tasks.sentiment:annotator_utility
+  fluency_weight: 1.0
   max_new_tokens: 32
 reward:
   max_length: 96
