@@ -13,8 +13,9 @@
 # model held-out accuracy 0.840 against a Bayes ceiling of 0.890 (was 0.770 / 0.894), Pearson with gold 0.955.
 # What moved them: 1500 pretraining + 300 SFT steps (was 1000 + 200) on the task's polarity-marked lexicon
 # (rlhf/tasks/sentiment.py), and all 6 pairs of each prompt's 4 completions (pairing: all: 6k pairs from the
-# same samples, one epoch). Not yet reached: 90% grammatical for SFT, PPO and DPO (PPO and DPO trade fluency for
-# gold from KL ~1, see the report's fluency panel), the reward model within 2 points of the ceiling.
+# same samples, one epoch). Not yet reached: 90% grammatical for SFT, PPO and DPO (with gold-only annotators
+# PPO and DPO trade fluency for gold from KL ~1; with the fluent-preferring ones below they reach 85% / 70%),
+# the reward model within 2 points of the ceiling.
 # SFT fluency, 400 samples at T=1 x 3 sampling seeds from one trained model each, 1500 + 300 steps: the old
 # task 0.56, this task 0.72; tried and not kept: sft lr 2e-3 0.67 and 3e-3 0.62 (vs 1e-3 0.72), 10% everyday
 # text in the corpus 0.74 (within noise of 30%); on the old task, pretraining lr 5e-3 or the small lexicon alone
