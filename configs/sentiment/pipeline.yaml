@@ -6,6 +6,10 @@
 # pretraining steps, a quarter of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the
 # whole demo fits its time budget. A second `make demo` skips every finished stage; changing a section re-runs
 # that stage and what depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Idle, fresh clone, this file as it is (2026-12-15, commit d6fddcb): install 80 s, pipeline 4 min 39 s, CPU s
+# base 98, sft 21, prefs 9, reward 46, ppo 55, dpo 29, eval 15 (273 in all); SFT 72% grammatical at T=1; PPO
+# +0.587 gold at KL 1.41, 85% grammatical; DPO +0.603 at KL 2.62, 70%; reward model 0.805 vs Bayes 0.907,
+# Pearson with gold 0.876. The figures below are the steps that led here (measured under load).
 # Measured on 2026-12-15 with this file (a fresh run, then --resume after ppo.max_steps 30 -> 20; machine under
 # load 4-6): CPU s base 108, sft 25, prefs 9, reward 49, ppo 62, dpo 27, eval 23, all stages 303 (wall 486).
 # Evaluation at temperature 1 (report.md): SFT 72% grammatical (was 54%); PPO gold +0.69 over SFT at KL 1.6,
