@@ -49,7 +49,8 @@ def set_fast_forward(mode: str) -> None:
     global _mode
     if mode not in ("auto", "off"):
         raise ValueError(f"fast_forward must be 'auto' or 'off', got {mode!r}")
-    _mode = mode
+    # RLHF_FAST_FORWARD=off wins over a config's default "auto", so the environment can switch it off for any run
+    _mode = "off" if os.environ.get("RLHF_FAST_FORWARD") == "off" else mode
 
 
 @dataclass

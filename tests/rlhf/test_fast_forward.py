@@ -192,3 +192,16 @@ def test_eager_attention_and_bf16_weights_equal_hf(variant):
         with torch.no_grad():
             out.append(sequence_logprobs(model, ids, mask, response)[0])
     torch.testing.assert_close(out[1], out[0], **TOL)
+
+
+def test_environment_off_wins_over_a_configs_auto(monkeypatch):
+    """``RLHF_FAST_FORWARD=off`` switches the lean forward off even where a training config applies its default
+    ``fast_forward: auto`` (start_run calls set_fast_forward(cfg.fast_forward))."""
+    monkeypatch.setenv("RLHF_FAST_FORWARD", "off")
+    ff.set_fast_forward("auto")
+    try:
+        assert ff.lean_plan(_model("llama")) is None
+    finally:
+        monkeypatch.delenv("RLHF_FAST_FORWARD")
+        ff.set_fast_forward("auto")
+    assert ff.lean_plan(_model("llama")) is not None
