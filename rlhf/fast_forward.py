@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "lean_hidden", "lean_usable"]
+__all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "lean_hidden", "lean_logits",
+           "lean_usable"]
 
 _SUPPORTED = {"LlamaForCausalLM", "MistralForCausalLM", "Qwen2ForCausalLM"}
 _mode = os.environ.get("RLHF_FAST_FORWARD", "auto")
@@ -61,7 +62,6 @@ class LeanPlan:
     num_heads: int
     num_kv_heads: int
     head_dim: int
-    eps: float
     sliding_window: int | None
 
     @property
@@ -120,7 +120,7 @@ def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
         cfg = model.config
         heads = cfg.num_attention_heads
         plan = LeanPlan(model=model, num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
-                        head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads, eps=cfg.rms_norm_eps,
+                        head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads,
                         sliding_window=getattr(cfg, "sliding_window", None) if type(model).__name__ ==
                         "MistralForCausalLM" else None)
     note = f"fast forward: {'lean Llama-family forward' if plan else 'Hugging Face forward'} for " \
@@ -269,4 +269,9 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
         h = h[logits_to_keep]
     elif logits_to_keep:
         h = h[:, -logits_to_keep:]
-    return _linear(h, model.lm_head)
+    return lean_logits(plan, h)
+
+
+def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:
+    """The LM head on final-norm hidden states from :func:`lean_hidden`: ``[..., H] -> [..., V]``."""
+    return _linear(hidden, plan.model.lm_head)

@@ -21,7 +21,9 @@ added as further ``load_*`` functions that reuse :func:`resolve_model_source` an
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -140,6 +142,36 @@ def frozen_dtype(name: FrozenDtype) -> Any:
     import torch
 
     return {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
+def load_frozen_lm(name: str, tokenizer: Any, dtype: FrozenDtype, device: Any) -> Any:
+    """A frozen causal LM (a reference): no gradients, eval mode, in ``dtype`` (a ``ref_dtype`` setting), on
+    ``device``."""
+    return load_causal_lm(name, tokenizer, dtype=frozen_dtype(dtype)).requires_grad_(False).eval().to(device)
+
+
+# ----------------------------------------------------------------------------- input length
+def model_max_length(model: Any, tokenizer: Any) -> int:
+    """The longest input the model takes: its position table, capped by the tokenizer's ``model_max_length``."""
+    cfg = model.config.get_text_config() if hasattr(model.config, "get_text_config") else model.config
+    limits = [getattr(cfg, k, None) for k in ("max_position_embeddings", "n_positions")]
+    tok_max = getattr(tokenizer, "model_max_length", None)
+    if isinstance(tok_max, int) and 0 < tok_max < 1_000_000:  # HF uses ~1e30 for "unset"
+        limits.append(tok_max)
+    found = [int(x) for x in limits if isinstance(x, int) and x > 0]
+    return min(found) if found else 2048
+
+
+def fit_max_length(cfg: Any, model: Any, tokenizer: Any) -> Any:
+    """``cfg`` with ``max_length`` lowered to the model's positions (:func:`model_max_length`) when it is longer,
+    with one warning: a training sequence beyond the position table is an IndexError deep inside the model, so the
+    data are cut to what the model takes (the data set's note then says how many examples were cut)."""
+    limit = model_max_length(model, tokenizer)
+    if cfg.max_length <= limit:
+        return cfg
+    print(f"warning: max_length {cfg.max_length} is longer than the model's {limit} positions: training sequences "
+          f"are cut to {limit} tokens (truncation: {cfg.truncation})", file=sys.stderr, flush=True)
+    return dataclasses.replace(cfg, max_length=limit)
 
 
 # ----------------------------------------------------------------------------- causal LMs

@@ -36,7 +36,8 @@ import torch
 
 from rl_core.infra.config import UserError
 from rlhf.data import pad_sequences
-from rlhf.models import adapter_task, is_adapter_dir, load_reward_model, load_tokenizer, resolve_model_source
+from rlhf.models import (adapter_task, fit_max_length, is_adapter_dir, load_reward_model, load_tokenizer,  # noqa: F401
+                         model_max_length, resolve_model_source)
 from rlhf.pairs import encode_prompt_response, fit_to_length
 from rlhf.sequence import position_ids_from_mask
 
@@ -69,32 +70,6 @@ def score_sequences(model: torch.nn.Module, seqs: Sequence[Sequence[int]], *, pa
         for i, s in zip(idx, reward_scores(model, ids, mask).tolist()):
             scores[i] = float(s)
     return scores
-
-
-def model_max_length(model: Any, tokenizer: Any) -> int:
-    """The longest input the model takes: its position table, capped by the tokenizer's ``model_max_length``."""
-    cfg = model.config.get_text_config() if hasattr(model.config, "get_text_config") else model.config
-    limits = [getattr(cfg, k, None) for k in ("max_position_embeddings", "n_positions")]
-    tok_max = getattr(tokenizer, "model_max_length", None)
-    if isinstance(tok_max, int) and 0 < tok_max < 1_000_000:  # HF uses ~1e30 for "unset"
-        limits.append(tok_max)
-    found = [int(x) for x in limits if isinstance(x, int) and x > 0]
-    return min(found) if found else 2048
-
-
-def fit_max_length(cfg: Any, model: Any, tokenizer: Any) -> Any:
-    """``cfg`` with ``max_length`` lowered to the model's positions (:func:`model_max_length`) when it is longer,
-    with one warning: a training sequence beyond the position table is an IndexError deep inside the model, so the
-    data are cut to what the model takes (the data set's note then says how many examples were cut)."""
-    import dataclasses
-    import sys
-
-    limit = model_max_length(model, tokenizer)
-    if cfg.max_length <= limit:
-        return cfg
-    print(f"warning: max_length {cfg.max_length} is longer than the model's {limit} positions: training sequences "
-          f"are cut to {limit} tokens (truncation: {cfg.truncation})", file=sys.stderr, flush=True)
-    return dataclasses.replace(cfg, max_length=limit)
 
 
 def _resolve_device(device: str | torch.device | None) -> torch.device:

@@ -42,10 +42,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import torch.nn.functional as F
 
 from rlhf.data import encode_text, pad_sequences
-from rlhf.fast_forward import StaticCache, lean_hidden, lean_plan, lean_usable
+from rlhf.fast_forward import StaticCache, lean_hidden, lean_logits, lean_plan, lean_usable
 from rlhf.sequence import is_stop_token, position_ids_from_mask, response_mask_after_eos
 
 __all__ = ["Rollout", "encode_prompts", "filter_logits", "draw_tokens", "sample", "decode_responses"]
@@ -223,18 +222,18 @@ def sample(
     plan = lean_plan(model)
     if plan is not None and not lean_usable(plan, P + max_new_tokens):
         plan = None
+    cache = StaticCache(plan, P + max_new_tokens) if plan is not None else DynamicCache(config=model.config)
+    extra = {"logits_to_keep": 1} if plan is None and _accepts_logits_to_keep(model) else {}
+
+    def last_logits(ids: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The float32 logits at the last position, the new keys/values appended to the cache."""
+        if plan is not None:
+            return lean_logits(plan, lean_hidden(plan, ids, positions, mask, cache)[:, -1]).float()
+        return model(input_ids=ids, attention_mask=mask, position_ids=positions, cache=cache, use_cache=True,
+                     **extra).logits[:, -1].float()
+
     position_ids = position_ids_from_mask(attention_mask)
-    if plan is not None:
-        cache = StaticCache(plan, P + max_new_tokens)
-        head = model.lm_head
-        h = lean_hidden(plan, input_ids, position_ids, attention_mask, cache)
-        logits = F.linear(h[:, -1], head.weight, head.bias).float()
-    else:
-        cache = DynamicCache(config=model.config)
-        extra = {"logits_to_keep": 1} if _accepts_logits_to_keep(model) else {}
-        out = model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
-                    cache=cache, use_cache=True, **extra)
-        logits = out.logits[:, -1].float()
+    logits = last_logits(input_ids, position_ids, attention_mask)
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
@@ -272,14 +271,9 @@ def sample(
             done = done[keep]
         # Decode step: one new token per row; the cache holds every earlier key/value.
         step_mask = attn[:, : P + t + 1]
-        if plan is not None:
-            h = lean_hidden(plan, next_tokens.unsqueeze(-1), next_position.unsqueeze(-1), step_mask, cache)
-            logits = F.linear(h[:, -1], head.weight, head.bias).float()
-        else:
-            out = model(input_ids=next_tokens.unsqueeze(-1),
-                        attention_mask=step_mask.bool()[:, None, None] if mask_4d else step_mask,
-                        position_ids=next_position.unsqueeze(-1), cache=cache, use_cache=True)
-            logits = out.logits[:, -1].float()
+        if plan is None and mask_4d:
+            step_mask = step_mask.bool()[:, None, None]
+        logits = last_logits(next_tokens.unsqueeze(-1), next_position.unsqueeze(-1), step_mask)
         next_position = next_position + 1
 
     response_ids = tokens[:, :steps]

@@ -29,7 +29,7 @@ import torch
 from rl_core.infra.config import UserError, check, option
 from rlhf.chat import stop_token_ids
 from rlhf.data import DataError, is_conversational_value, load_rows
-from rlhf.reward_model import model_max_length
+from rlhf.models import model_max_length
 from rlhf.rollout import Rollout, decode_responses, encode_prompts, sample
 from rlhf.sequence import forward_logits, gather_token_logprobs, shift_mask
 

@@ -56,10 +56,9 @@ from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
 from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
-from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
-                         load_causal_lm, load_tokenizer, save_model_atomic)
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
+                         load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
-from rlhf.reward_model import fit_max_length
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -243,8 +242,7 @@ def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torc
     policy = load_causal_lm(cfg.model, tokenizer)
     reference = None
     if cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled:  # LoRA: the reference is the adapter off
-        reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
-        reference.requires_grad_(False).eval().to(device)
+        reference = load_frozen_lm(cfg.model, tokenizer, cfg.ref_dtype, device)
     if cfg.disable_dropout:
         disable_dropout(policy)
         if reference is not None:

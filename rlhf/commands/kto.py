@@ -31,10 +31,9 @@ from rl_core.infra.config import ConfigError, check, check_positive, option, pai
 from rl_core.preference import KTO_KINDS, kto_loss
 from rlhf.data import DataError, Truncation, load_rows, pad_sequences, read_records
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
-from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
-                         load_causal_lm, load_tokenizer, save_model_atomic)
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
+                         load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import encode_prompt_response, fit_to_length, load_preference_rows
-from rlhf.reward_model import fit_max_length
 from rlhf.sequence import summed_logprobs
 
 LossType = Literal["kto", "apo_zero_unpaired"]
@@ -195,8 +194,7 @@ def train_kto(cfg: KTOConfig, resume: bool = False) -> dict[str, Any]:
     # 2. tokenizer, policy and the same starting model frozen as the reference; dropout off in both (as TRL)
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
-    reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
-    reference = reference.requires_grad_(False).eval().to(run.accelerator.device)
+    reference = load_frozen_lm(cfg.model, tokenizer, cfg.ref_dtype, run.accelerator.device)
     disable_dropout(policy)
     disable_dropout(reference)
     run.print(f"kto: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}")

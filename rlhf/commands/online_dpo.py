@@ -29,8 +29,8 @@ import torch
 from rl_core.infra.config import ConfigError, check, check_positive, option
 from rl_core.preference import dpo_loss
 from rlhf.engine import TOKENS_KEY, TrainConfig, start_run
-from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
-                         load_causal_lm, load_tokenizer, save_model_atomic)
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, load_causal_lm,
+                         load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.rollout import decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sampling_option
 from rlhf.scorers import call_scorer, load_scorer
@@ -136,8 +136,7 @@ def train_online_dpo(cfg: OnlineDPOConfig, resume: bool = False) -> dict[str, An
     tokenizer = load_tokenizer(cfg.model, padding_side="left")
     policy = load_causal_lm(cfg.model, tokenizer)
     device = run.accelerator.device
-    reference = load_causal_lm(cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
-    reference = reference.requires_grad_(False).eval().to(device)
+    reference = load_frozen_lm(cfg.model, tokenizer, cfg.ref_dtype, device)
     disable_dropout(policy)
     disable_dropout(reference)
     scorer = load_scorer(cfg.reward_model, device=device, batch_size=cfg.reward_batch_size, what="reward_model",

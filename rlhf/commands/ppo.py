@@ -103,8 +103,8 @@ from rl_core.ppo import ppo_update
 from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, checkpointing_mode, prepare_for_training, starting_model
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
-from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, frozen_dtype,
-                         load_causal_lm, load_reward_model, load_tokenizer, save_model_atomic)
+from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, load_causal_lm,
+                         load_frozen_lm, load_reward_model, load_tokenizer, save_model_atomic)
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
@@ -335,8 +335,7 @@ def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write:
     if cfg.peft.enabled and not cfg.ref_model:
         ref = AdapterDisabled(policy)
     else:
-        ref = load_causal_lm(cfg.ref_model or cfg.model, tokenizer, dtype=frozen_dtype(cfg.ref_dtype))
-        ref = ref.requires_grad_(False).eval().to(device)
+        ref = load_frozen_lm(cfg.ref_model or cfg.model, tokenizer, cfg.ref_dtype, device)
     critic = None
     if cfg.algo == "ppo" and cfg.critic == "reward_model":
         critic_init = cfg.critic_model or cfg.reward_model

@@ -34,7 +34,7 @@ from rl_core.preference import bradley_terry_loss
 from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
-from rlhf.models import count_parameters, load_reward_model, load_tokenizer
+from rlhf.models import count_parameters, fit_max_length, load_reward_model, load_tokenizer
 from rlhf.pairs import (
     PreferenceCollator,
     PreferenceStats,
@@ -45,7 +45,7 @@ from rlhf.pairs import (
     load_preference_rows,
     pair_length,
 )
-from rlhf.reward_model import fit_max_length, reward_scores, score_sequences
+from rlhf.reward_model import reward_scores, score_sequences
 from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
 
 

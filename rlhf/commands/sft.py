@@ -27,8 +27,7 @@ from rl_core.masked import masked_mean, masked_sum
 from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataStats, Format, LMCollator, Truncation, build_lm_dataset
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
-from rlhf.models import build_tiny_lm, count_parameters, load_causal_lm, load_tokenizer
-from rlhf.reward_model import fit_max_length
+from rlhf.models import build_tiny_lm, count_parameters, fit_max_length, load_causal_lm, load_tokenizer
 from rlhf.sequence import sequence_logprobs, shift_mask
 
 
