@@ -15,7 +15,8 @@ import math
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,30 @@ FINAL_CHECKPOINT = "checkpoint.pt"  # a copy of the last checkpoint's state file
 CURVE_FILE = "learning_curve.png"
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training envs
 FORMAT = "rlhf.control/1"
+
+
+@contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Treat subnormal floats (|x| < 1.2e-38 in float32) as zero on this thread's CPU while training,
+    then restore the previous mode.
+
+    Why: Adam's moment estimates of weights whose gradient is exactly zero (a dead ReLU unit's
+    weights) decay geometrically (``m *= beta1``, ``v *= beta2``) into the subnormal range, where
+    x86 arithmetic takes a microcode slow path: on DQN's 256 x 256 network a quarter of Adam's state
+    was subnormal after 10k env steps and the fused Adam step took 3.2 ms instead of 0.18 ms (18x).
+    The values affected are below 1.2e-38, so the weight updates they feed (``lr * m / (sqrt(v) + eps)``
+    with ``eps`` >= 1e-8) are below 1e-30, far under half an ulp of any weight above ~1e-23: adding
+    them rounds to the same weight. The tests check that a run's parameters are bit-identical with
+    and without this mode. (FTZ/DAZ is per thread: with ``torch_threads > 1`` intra-op worker
+    threads keep IEEE subnormals.)
+    """
+    # probe the current mode (no getter exists): a subnormal survives a multiply unless flushed
+    was_on = bool((torch.tensor([1e-40]) * 1.0).item() == 0.0)
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(was_on)
 
 
 def new_state(cfg: ControlConfig) -> dict[str, Any]:

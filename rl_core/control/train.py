@@ -51,6 +51,7 @@ from rl_core.control.run import (
     EVAL_SEED_OFFSET,
     Session,
     find_checkpoint,
+    flush_denormals,
     load_checkpoint,
     new_state,
     nonfinite_guard,
@@ -76,9 +77,10 @@ def train_control(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
     Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
     if cfg.eval_only:
         return evaluate_checkpoint(cfg)
-    if cfg.is_off_policy:
-        return train_offpolicy(cfg, resume)
-    return train_onpolicy(cfg, resume)
+    with flush_denormals():  # Adam's decayed moments must not take the subnormal slow path
+        if cfg.is_off_policy:
+            return train_offpolicy(cfg, resume)
+        return train_onpolicy(cfg, resume)
 
 
 def train_onpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:

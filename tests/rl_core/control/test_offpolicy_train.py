@@ -162,3 +162,42 @@ def test_user_environment_module_colon_id(tmp_path, monkeypatch):
     with pytest.raises(UserError, match="cannot make environment 'no_such_module_x:MyEnv-v0'") as e:
         train_control(tiny(tmp_path, "r2", env_id="no_such_module_x:MyEnv-v0"))
     assert "\n" not in str(e.value)
+
+
+def _subnormal_adam_run(flush: bool) -> tuple[list[torch.Tensor], float]:
+    """Fused Adam on a parameter whose second half gets zero gradients (a dead unit): its moments decay
+    geometrically into the subnormal range. Returns the final weights and the subnormal share of the state."""
+    from contextlib import nullcontext
+
+    from rl_core.control.run import flush_denormals
+
+    torch.manual_seed(0)
+    w = torch.nn.Parameter(torch.randn(256))
+    opt = torch.optim.Adam([w], lr=2.3e-3, eps=1e-8, fused=True)
+    live = torch.arange(256) < 128
+    with flush_denormals() if flush else nullcontext():
+        for step in range(1500):
+            w.grad = torch.where(live, torch.randn(256), 0.0) if step < 1000 else torch.zeros(256)
+            if step < 20:  # the dead half learned something first, so its moments start non-zero
+                w.grad = torch.randn(256)
+            opt.step()
+    state = opt.state[w]
+    tiny = torch.finfo(torch.float32).tiny
+    moments = torch.cat([state["exp_avg"], state["exp_avg_sq"]])
+    return [w.detach().clone(), state["exp_avg"].clone()], float(((moments != 0) & (moments.abs() < tiny)).float().mean())
+
+
+def test_flush_denormals_keeps_the_weights_and_restores_the_mode():
+    from rl_core.control.run import flush_denormals
+
+    (w_ieee, m_ieee), subnormal_ieee = _subnormal_adam_run(flush=False)
+    (w_flush, m_flush), subnormal_flush = _subnormal_adam_run(flush=True)
+    assert subnormal_ieee > 0.1  # the IEEE run does hit the slow path this context avoids
+    assert subnormal_flush == 0.0
+    assert torch.equal(w_ieee, w_flush)  # the updates the flushed values fed were below the weights' ulp
+    assert not torch.equal(m_ieee, m_flush)  # (the moments themselves did differ)
+    tiny = torch.tensor([1e-40])
+    assert (tiny * 1.0).item() != 0.0  # mode restored after the context
+    with flush_denormals():
+        assert (tiny * 1.0).item() == 0.0
+    assert (tiny * 1.0).item() != 0.0
