@@ -1,6 +1,6 @@
-# DPO on the sentiment task: the SFT policy (runs/sentiment/sft), its frozen copy as the reference, trained on
+# DPO on the sentiment task: the SFT policy (runs/sentiment/sft), its starting weights as the reference, trained on
 # the gold-labelled preference pairs of `rlhf preferences` (runs/sentiment/preferences). Reference log-probs are
-# precomputed once; the policy is saved every save_every steps in models/step-NNNNNNN for `rlhf evaluate`.
+# precomputed once, by the policy itself before its first update (no second model); the policy is saved every save_every steps in models/step-NNNNNNN for `rlhf evaluate`.
 #   .venv/bin/python -m cli.main dpo --config configs/sentiment/dpo.yaml --threads 1
 # Measured (200 held-out prompts x 2 samples at temperature 1, KL to SFT in nats) on the chain these configs
 # build: gold +0.023 (SFT) -> +0.146 at KL 0.06 after 200 steps, grammatical 0.54 (SFT 0.53). This SFT model is

@@ -15,6 +15,10 @@ Reference log-probs. By default (``precompute_ref: true``) they are computed ONC
 training over the held-out pairs and the training pairs the run will draw (all of them, or, when ``max_steps``
 ends the run inside the first epoch, the prefix of the epoch-0 order it consumes), batched by length, stored
 with the examples, and the reference model is freed, so a step costs one forward and backward of the policy.
+When the reference would be the very weights the policy starts from, in the policy's dtype (``ref_dtype: fp32``,
+no LoRA, no mixed precision), no reference model is loaded at all: the policy computes the reference log-probs
+itself before its first update (eval mode, no gradients), one model load and one model copy less
+(:func:`policy_is_reference`; a resumed run does the same, as its weights are restored only after this pass).
 ``precompute_ref: false`` keeps the reference model in memory and runs it on every batch instead (the same
 numbers, up to float noise). Either way chosen and rejected go through ONE concatenated ``[2B, T]`` forward per
 batch (:func:`rlhf.pairs.concat_pairs`).
@@ -202,6 +206,7 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
     Pairs are batched in order of length (the result does not depend on the batching: position ids come from
     the attention mask), so batches carry almost no padding; the results are put back in the original order.
     """
+    was_training = getattr(reference, "training", False)  # the policy as its own reference: back to train mode
     reference.eval()
     order = sorted(range(len(examples)), key=lambda i: pair_length(examples[i]))
     out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
@@ -212,6 +217,8 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
             lp = pair_logps(reference, batch)
         for i, rc, rr in zip(idx, lp["chosen_logps"].float().tolist(), lp["rejected_logps"].float().tolist()):
             out[i] = (rc, rr)
+    if was_training:
+        reference.train()
     return out
 
 
@@ -234,14 +241,30 @@ class DPOCollator:
 
 
 # ----------------------------------------------------------------------------- the phases of train_dpo
-def load_models(cfg: DPOConfig, device: Any) -> tuple[Any, torch.nn.Module, torch.nn.Module | None]:
+def policy_is_reference(cfg: DPOConfig, mixed_precision: str = "no") -> bool:
+    """True when the policy itself, before its first update, IS the reference: the reference log-probs are
+    precomputed (``precompute_ref``), the reference would be the same starting weights in the same dtype (fp32,
+    as the policy is loaded; ``ref_dtype: fp32``), not LoRA (whose reference is the adapter-disabled policy) and
+    not reference-free. Under mixed precision (``mixed_precision`` of the accelerator, e.g. ``bf16``) a separate
+    reference is kept: accelerate patches the policy's forward at ``prepare``, and a policy already run before
+    that would keep the forward chosen for it unpatched (:func:`rlhf.fast_forward.lean_plan` decides once per
+    model), a different code path from today's. Then no reference model is loaded: the policy computes the
+    reference log-probs in eval mode without gradients, with the same numbers (tests/rlhf/test_dpo.py)."""
+    return (cfg.precompute_ref and cfg.ref_dtype == "fp32" and not cfg.peft.enabled
+            and cfg.loss_type not in REFERENCE_FREE and mixed_precision == "no")
+
+
+def load_models(cfg: DPOConfig, device: Any, load_reference: bool = True
+                ) -> tuple[Any, torch.nn.Module, torch.nn.Module | None]:
     """``(tokenizer, policy, reference)``: the tokenizer (pad != EOS, right padding), the policy and the same
     starting model frozen as the reference (on ``device``; None for a reference-free ``loss_type``, which never
-    loads it); dropout off in both when ``disable_dropout``."""
+    loads it, and with ``load_reference`` false: :func:`policy_is_reference`); dropout off in both when
+    ``disable_dropout``."""
     tokenizer = load_tokenizer(cfg.model, padding_side="right")
     policy = load_causal_lm(cfg.model, tokenizer)
     reference = None
-    if cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled:  # LoRA: the reference is the adapter off
+    # LoRA: the reference is the adapter off
+    if load_reference and cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled:
         reference = load_frozen_lm(cfg.model, tokenizer, cfg.ref_dtype, device)
     if cfg.disable_dropout:
         disable_dropout(policy)
@@ -340,14 +363,20 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         run.require_full_weights("save_models (intermediate models written by the main process; set it false)",
                                  gathered=True)
 
-    # 2. tokenizer and the policy; the reference is the same starting model, frozen
-    tokenizer, policy, reference = load_models(cfg, run.accelerator.device)
+    # 2. tokenizer and the policy; the reference is the same starting model, frozen: a model of its own, the
+    #    LoRA policy with its adapter disabled, or, when its log-probs are precomputed in the policy's dtype, the
+    #    policy itself before its first update (no second model loaded)
+    self_reference = policy_is_reference(cfg, str(run.accelerator.mixed_precision))
+    tokenizer, policy, reference = load_models(cfg, run.accelerator.device, load_reference=not self_reference)
     policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
     policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
     if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
         reference = AdapterDisabled(policy)  # LoRA: the starting model is the policy with its adapter disabled
+    if self_reference:
+        reference = policy.to(run.accelerator.device)  # (prepare would move it there anyway)
     run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
-              + ("; reference-free: no reference model loaded" if reference is None else ""))
+              + ("; reference-free: no reference model loaded" if reference is None else "")
+              + ("; reference log-probs from the starting policy: no reference model loaded" if self_reference else ""))
 
     # 3. data: validate and tokenise the pairs (prompt ids + response ids + EOS), truncate explicitly (to the
     #    model's positions where max_length is longer)
@@ -356,7 +385,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     collate = DPOCollator(PreferenceCollator(tokenizer.pad_token_id, padding_side="right"))
 
     # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
-    #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed
+    #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed (a resumed
+    #    run too: the policy holds the starting weights until setup_training restores the checkpoint's)
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
     if cfg.precompute_ref and reference is not None:
         precompute_reference(run, cfg, reference, train_set, eval_set, train_dl, collate)
@@ -397,7 +427,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "loss_type": cfg.loss_type,
         "beta": cfg.beta,
         "precompute_ref": cfg.precompute_ref,
-        "reference_model_loaded": cfg.loss_type not in REFERENCE_FREE,
+        "reference_model_loaded": cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled and not self_reference,
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,

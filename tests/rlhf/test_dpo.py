@@ -308,3 +308,97 @@ def test_config_checks():
     with pytest.raises(ConfigError, match="beta"):
         DPOConfig(beta=0.0)
     DPOConfig(loss_type="cdpo", label_smoothing=0.1)
+
+
+# ----------------------------------------------------------------------------- the policy as its own reference
+def _record_reference(monkeypatch):
+    """Patch train_dpo's phases to record the stored reference log-probs and count reference-model loads."""
+    import rlhf.commands.dpo as dpo
+
+    seen: dict[str, list] = {"refs": [], "frozen_loads": []}
+    original, loader = dpo.precompute_reference, dpo.load_frozen_lm
+
+    def precompute(run, cfg, reference, train_set, eval_set, *rest):
+        original(run, cfg, reference, train_set, eval_set, *rest)
+        seen["refs"].append([(ex["ref_chosen_logps"], ex["ref_rejected_logps"])
+                             for ex in [*train_set, *(eval_set or [])] if "ref_chosen_logps" in ex])
+
+    def frozen(*args, **kwargs):
+        seen["frozen_loads"].append(args[0])
+        return loader(*args, **kwargs)
+
+    monkeypatch.setattr(dpo, "precompute_reference", precompute)
+    monkeypatch.setattr(dpo, "load_frozen_lm", frozen)
+    return seen
+
+
+def test_policy_is_its_own_reference(tiny, tmp_path, monkeypatch):
+    """precompute_ref with ref_dtype fp32: no reference model is loaded, the policy computes the reference
+    log-probs before its first update, and they (and the whole run) equal those of a loaded reference."""
+    import rlhf.commands.dpo as dpo
+
+    seen = _record_reference(monkeypatch)
+    own = train_dpo(_cfg(tiny, tmp_path / "own"))
+    assert seen["frozen_loads"] == [] and own["reference_model_loaded"] is False
+    monkeypatch.setattr(dpo, "policy_is_reference", lambda cfg, mixed_precision="no": False)
+    loaded = train_dpo(_cfg(tiny, tmp_path / "loaded"))
+    assert seen["frozen_loads"] == [tiny["model"]] and loaded["reference_model_loaded"] is True
+    (a, b) = seen["refs"]
+    assert len(a) == len(b) == 4 * 4 + 8  # the 16 training pairs the 4 steps draw, the 8 held-out ones
+    torch.testing.assert_close(torch.tensor(a), torch.tensor(b), rtol=0, atol=0)
+    ra, rb = read_metrics(tmp_path / "own"), read_metrics(tmp_path / "loaded")
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        for k in ("train/loss", "eval/loss", *TRL_METRICS):
+            if k in x:
+                assert x[k] == pytest.approx(y[k], abs=1e-6), k
+    wa, wb = _weights(tmp_path / "own"), _weights(tmp_path / "loaded")
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+
+
+def test_policy_as_reference_uses_eval_mode_and_restores_training(tiny):
+    """The reference pass on a policy in train mode with dropout: dropout off (eval mode) during the pass, the
+    same numbers as a frozen copy, and the policy back in train mode after it."""
+    from rlhf.commands.dpo import reference_logps
+    from rlhf.models import load_frozen_lm
+
+    policy, tok = _load(tiny["model"])
+    policy.config.attention_dropout = 0.5  # would change every log-prob if the pass ran in train mode
+    for layer in policy.model.layers:
+        layer.self_attn.attention_dropout = 0.5
+    policy.train()
+    frozen = load_frozen_lm(tiny["model"], tok, "fp32", "cpu")
+    examples, _ = build_preference_dataset(tiny["train"], tok, max_length=64)
+    collate = DPOCollator(PreferenceCollator(tok.pad_token_id))
+    own = reference_logps(policy, examples, collate, batch_size=5, device="cpu")
+    assert policy.training
+    assert own == reference_logps(frozen, examples, collate, batch_size=5, device="cpu")
+
+
+@pytest.mark.parametrize("ref_dtype,peft,mixed_precision,loss_type,expected", [
+    ("fp32", False, "no", "sigmoid", True), ("bf16", False, "no", "sigmoid", False),
+    ("fp32", True, "no", "sigmoid", False), ("fp32", False, "bf16", "sigmoid", False),
+    ("fp32", False, "no", "orpo", False)])
+def test_policy_is_reference_conditions(tiny, tmp_path, ref_dtype, peft, mixed_precision, loss_type, expected):
+    from rlhf.adapters import PeftConfig
+    from rlhf.commands.dpo import policy_is_reference
+
+    cfg = _cfg(tiny, tmp_path, ref_dtype=ref_dtype, loss_type=loss_type, peft=PeftConfig(enabled=peft))
+    assert policy_is_reference(cfg, mixed_precision) is expected
+    assert policy_is_reference(_cfg(tiny, tmp_path, precompute_ref=False), "no") is False
+
+
+def test_resume_recomputes_reference_from_the_starting_model(tiny, tmp_path, monkeypatch):
+    """A resumed run with the policy as its reference stores the reference log-probs of the STARTING model
+    (its weights are restored from the checkpoint only after the pass), the same as the uninterrupted run's."""
+    seen = _record_reference(monkeypatch)
+    full = tmp_path / "full"
+    train_dpo(_cfg(tiny, full))
+    cut = tmp_path / "cut"
+    shutil.copytree(full, cut)
+    shutil.rmtree(cut / "checkpoints" / "step-0000004")
+    summary = train_dpo(_cfg(tiny, cut), resume=True)
+    assert summary["resumed_from"].endswith("step-0000002") and seen["frozen_loads"] == []
+    (a, b) = seen["refs"]
+    assert a == b
