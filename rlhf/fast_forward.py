@@ -56,13 +56,21 @@ def set_fast_forward(mode: str) -> None:
 
 @dataclass
 class LeanPlan:
-    """What the lean forward needs of one model: its modules (read at call time) and its shape constants."""
+    """What the lean forward needs of one model: its modules (read at call time) and its shape constants.
 
-    model: torch.nn.Module
+    The model is held by a weak reference: the plan is the value of a weak-keyed cache whose key is the model,
+    and a strong reference from the value would keep every model ever planned alive (a 108M-parameter frozen
+    reference freed after its pre-pass stayed resident: +0.45 GiB peak RSS in full DPO on the 135M shape)."""
+
+    model_ref: weakref.ref
     num_heads: int
     num_kv_heads: int
     head_dim: int
     sliding_window: int | None
+
+    @property
+    def model(self) -> torch.nn.Module:
+        return self.model_ref()
 
     @property
     def base(self) -> torch.nn.Module:
@@ -119,7 +127,7 @@ def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
     if reason is None:
         cfg = model.config
         heads = cfg.num_attention_heads
-        plan = LeanPlan(model=model, num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
+        plan = LeanPlan(model_ref=weakref.ref(model), num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
                         head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads,
                         sliding_window=getattr(cfg, "sliding_window", None) if type(model).__name__ ==
                         "MistralForCausalLM" else None)

@@ -205,3 +205,17 @@ def test_environment_off_wins_over_a_configs_auto(monkeypatch):
         monkeypatch.delenv("RLHF_FAST_FORWARD")
         ff.set_fast_forward("auto")
     assert ff.lean_plan(_model("llama")) is not None
+
+
+def test_a_planned_model_can_be_freed():
+    """The plan cache must not keep a model alive: full DPO frees its frozen reference after the pre-pass, and a
+    plan holding the model strongly kept those weights resident (+0.45 GiB peak RSS on the 135M shape)."""
+    import gc
+    import weakref
+
+    model = _model("llama")
+    assert ff.lean_plan(model) is not None
+    alive = weakref.ref(model)
+    del model
+    gc.collect()
+    assert alive() is None
