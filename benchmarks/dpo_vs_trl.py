@@ -15,8 +15,10 @@ Contenders:
 * ``rlhf (live ref)`` -- ``precompute_ref: false`` (the reference model runs on every batch);
 * ``rlhf (HF forward)`` -- ``fast_forward: off``: our loop on transformers' own forward (not run by default);
 * ``trl`` -- ``trl.DPOTrainer`` with its defaults (``precompute_ref_log_probs=False``: the reference runs on
-  every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no saving,
-  no reporting; same lr / schedule / warm-up / grad clipping / seed;
+  every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no
+  reporting; same lr / schedule / warm-up / grad clipping / seed. It saves what ours saves: its default
+  ``save_strategy="steps"`` writes a resumable checkpoint (model, optimiser, scheduler, RNG) at the last step, as
+  our run's final checkpoint, and ``trainer.save_model`` writes the final model directory, as our run does;
 * ``trl (precompute)`` -- the same with ``precompute_ref_log_probs=True``;
 * ``trl (group_by_length)`` -- TRL's defaults plus ``train_sampling_strategy="group_by_length"`` (our default
   batching), fed a ``length`` column (pair width in tokens) and ``remove_unused_columns=False`` so the sampler
@@ -32,11 +34,12 @@ matmul peak (``benchmarks/matmul_peak.py``): the FLOPs of the plain policy work,
 (the reference pass is not counted).
 
 ``pairs/s`` is end to end: ``steps * batch_size`` over the wall time from the call that loads the model from
-its directory to the end of training (tokenisation, the reference pass, the training loop and our final save
-included; the libraries are imported before the clock starts on both sides). ``loop pairs/s`` is over the
+its directory to the end of training (tokenisation, the reference pass, the training loop, the final checkpoint
+and the final model directory included on both sides; the libraries are imported before the clock starts on
+both sides; no evaluation on either side: ``eval_data=None``, no TRL eval set). ``loop pairs/s`` is over the
 training loop alone as each library reports it (our summary's ``train_time_s``, which counts
-forward/backward/step only; TRL's ``train_runtime``, which also counts its data loading and callbacks), so it
-is indicative only.
+forward/backward/step only; TRL's ``train_runtime``, which also counts its data loading, callbacks, its
+precompute pass and its end-of-training checkpoint), so it is indicative only.
 """
 
 from __future__ import annotations
@@ -135,8 +138,10 @@ def _worker(args: argparse.Namespace) -> dict:
                           max_length=args.max_length, beta=args.beta, learning_rate=args.lr,
                           lr_scheduler_type="linear", warmup_steps=common["warmup_ratio"],
                           max_grad_norm=common["max_grad_norm"], seed=0, bf16=False,
-                          activation_checkpointing=False, use_cpu=True, report_to=[], save_strategy="no",
-                          logging_steps=args.steps, disable_tqdm=True, dataloader_num_workers=0,
+                          activation_checkpointing=False, use_cpu=True, report_to=[],
+                          # its default strategy: one checkpoint, at the last step (as our final checkpoint)
+                          save_strategy="steps", save_steps=max(args.steps, 500), logging_steps=args.steps,
+                          disable_tqdm=True, dataloader_num_workers=0,
                           precompute_ref_log_probs="precompute" in args.worker,
                           padding_free=args.worker == "trl (padding_free)",
                           precompute_ref_batch_size=args.batch_size,
@@ -144,6 +149,7 @@ def _worker(args: argparse.Namespace) -> dict:
                              if grouped else {}))
         trainer = DPOTrainer(model=args.model_dir, args=targs, train_dataset=dataset, processing_class=tok)
         result = trainer.train()
+        trainer.save_model(out)  # the final model directory, as our run writes its output_dir
         wall = time.perf_counter() - t0
         loop = result.metrics["train_runtime"]
         loss = result.training_loss
