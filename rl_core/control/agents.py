@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from rl_core.infra.config import UserError
 from rl_core.kl import categorical_kl, diag_gaussian_kl
@@ -49,6 +50,22 @@ def observation_dim(space: Any) -> int:
     if isinstance(space, spaces.Box) and len(space.shape) == 1:
         return int(space.shape[0])
     raise UserError(f"unsupported observation space {space}: rlhf control supports 1-D Box observations")
+
+
+def run_mlp(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` for an :func:`mlp` without ``nn.Module.__call__`` per layer: the same ``F.linear`` and
+    activation ops in the same order (so bit-identical results), minus the hook dispatch, which is a
+    measurable share of a 64-unit policy's forward on the one-row-per-env batch of every env step."""
+    for layer in net:
+        if type(layer) is nn.Linear:
+            x = F.linear(x, layer.weight, layer.bias)
+        elif type(layer) is nn.Tanh:
+            x = torch.tanh(x)
+        elif type(layer) is nn.ReLU:
+            x = torch.relu(x)
+        else:
+            x = layer(x)
+    return x
 
 
 def mlp(sizes: list[int], activation: str, ortho_init: bool, out_gain: float) -> nn.Sequential:
@@ -85,7 +102,7 @@ class ActorCritic(nn.Module):
             self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor | None:
-        return None if self.critic is None else self.critic(obs).squeeze(-1)
+        return None if self.critic is None else run_mlp(self.critic, obs).squeeze(-1)
 
     def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
             with_value: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -94,7 +111,7 @@ class ActorCritic(nn.Module):
         Box actions are returned UNCLIPPED; the rollout clips a copy to the env bounds for stepping.
         ``with_value=False`` skips the critic (values None): the rollout values its states in one batch.
         """
-        out = self.actor(obs)
+        out = run_mlp(self.actor, obs)
         if self.kind == "discrete":
             logp_all = torch.log_softmax(out, dim=-1)
             if deterministic:
@@ -187,11 +204,11 @@ class QNetwork(nn.Module):
         self.net = mlp([obs_dim, *hidden_sizes, n_actions], activation, ortho_init=False, out_gain=1.0)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
+        return run_mlp(self.net, obs)
 
     def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = True
             ) -> tuple[torch.Tensor, None, None]:
-        return self.net(obs).argmax(dim=-1), None, None
+        return run_mlp(self.net, obs).argmax(dim=-1), None, None
 
 
 class ContinuousActor(nn.Module):
@@ -221,13 +238,13 @@ class ContinuousActor(nn.Module):
         self.register_buffer("offset", (high + low) / 2.0)
 
     def _mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        mean, log_std = run_mlp(self.net, obs).chunk(2, dim=-1)
         return mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action in [-1, 1]^D (the mean's tanh for the squashed Gaussian)."""
         if self.kind == "deterministic":
-            return torch.tanh(self.net(obs))
+            return torch.tanh(run_mlp(self.net, obs))
         return torch.tanh(self._mean_log_std(obs)[0])
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None

@@ -35,7 +35,9 @@ class ReplayBuffer:
         n = len(rewards)
         if n == 0:
             return
-        idx = (self.pos + torch.arange(n)) % self.capacity
+        # a slice where the rows do not wrap (every step but one per lap): cheaper than an index tensor
+        idx = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else \
+            (self.pos + torch.arange(n)) % self.capacity
         self.obs[idx] = torch.as_tensor(np.asarray(obs, np.float32))
         self.next_obs[idx] = torch.as_tensor(np.asarray(next_obs, np.float32))
         self.actions[idx] = torch.as_tensor(actions).to(self.actions.dtype)

@@ -219,12 +219,19 @@ class RolloutCollector:
         Without a critic (``agent.value`` returns None) values and next_values are zeros.
         """
         N, T = self.num_envs, n_steps
-        obs_buf, act_buf, logp_buf, rew_buf = [], [], [], []
-        term_buf, trunc_buf, mask_buf, final_values = [], [], [], {}
+        # per-step results go into preallocated [T, N] numpy arrays (one tensor each at the end): the
+        # per-step cost of a 64-unit policy is mostly Python/numpy/torch dispatch, not arithmetic
+        obs_np = np.empty((T, N, self.obs.shape[-1]), np.float32)  # normalised, C-ordered (see _tensor)
+        rew_np = np.empty((T, N), np.float32)
+        term_np, trunc_np, mask_np = (np.empty((T, N), bool) for _ in range(3))
+        act_buf, logp_buf, final_values = [], [], {}
         episode_returns: list[float] = []
         episode_lengths: list[int] = []
+        all_real = np.ones(N, bool)
+        next_step = self.mode == "next_step"
         for t in range(T):
-            obs_t = _tensor(self.normalizer.obs(self.obs))
+            obs_np[t] = self.normalizer.obs(self.obs)
+            obs_t = torch.from_numpy(obs_np[t])  # a view of a row that is never written again
             with torch.inference_mode():
                 # the critic is fixed during the rollout: its values come in one batch after the loop
                 actions, logprobs, _ = agent.act(obs_t, generator, with_value=False)
@@ -232,11 +239,12 @@ class RolloutCollector:
             terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
             self._check_finite(next_obs, rewards)
             # NEXT_STEP: a sub-env that ended last step was only reset now -- not a transition.
-            mask = ~self.autoreset if self.mode == "next_step" else np.ones(N, bool)
+            mask = ~self.autoreset if next_step else all_real
             rewards = np.where(mask, np.asarray(rewards, np.float64), 0.0)
             done = (terminated | truncated) & mask
+            any_done = done.any()
 
-            if self.mode == "same_step" and done.any():
+            if any_done and not next_step:
                 # The true s_{t+1} of an ending episode; the obs returned is already the reset one.
                 idx = np.flatnonzero(done)
                 final = np.stack([infos["final_obs"][i] for i in idx])
@@ -247,25 +255,25 @@ class RolloutCollector:
 
             self.episode_return += rewards
             self.episode_length += mask
-            for i in np.flatnonzero(done):
-                episode_returns.append(float(self.episode_return[i]))
-                episode_lengths.append(int(self.episode_length[i]))
-            self.episode_return[done] = 0.0
-            self.episode_length[done] = 0
+            if any_done:
+                for i in np.flatnonzero(done):
+                    episode_returns.append(float(self.episode_return[i]))
+                    episode_lengths.append(int(self.episode_length[i]))
+                self.episode_return[done] = 0.0
+                self.episode_length[done] = 0
 
-            obs_buf.append(obs_t)
             act_buf.append(actions)
             logp_buf.append(logprobs)
-            rew_buf.append(torch.from_numpy(self.normalizer.reward(rewards, done, mask)))
-            term_buf.append(torch.from_numpy(terminated & mask))
-            trunc_buf.append(torch.from_numpy(truncated & mask))
-            mask_buf.append(torch.from_numpy(mask))
+            rew_np[t] = self.normalizer.reward(rewards, done, mask)
+            np.logical_and(terminated, mask, out=term_np[t])
+            np.logical_and(truncated, mask, out=trunc_np[t])
+            mask_np[t] = mask
 
             self.obs = np.ascontiguousarray(next_obs)
             self.normalizer.update_obs(self.obs)
-            self.autoreset = done if self.mode == "next_step" else np.zeros(N, bool)
+            self.autoreset = done if next_step else np.zeros(N, bool)
 
-        obs_all = torch.stack(obs_buf, dim=1)
+        obs_all = torch.from_numpy(obs_np).transpose(0, 1).contiguous()  # [N, T, obs_dim]
         with torch.inference_mode():
             last = agent.value(_tensor(self.normalizer.obs(self.obs)))
             values = agent.value(obs_all.flatten(0, 1))
@@ -278,16 +286,18 @@ class RolloutCollector:
         next_values = torch.cat([values[:, 1:], last.unsqueeze(1)], dim=1)
         for t, (idx, v) in final_values.items():
             next_values[torch.from_numpy(idx), t] = v.clone()
-        terminated = torch.stack(term_buf, dim=1)
-        truncated = torch.stack(trunc_buf, dim=1)
-        mask = torch.stack(mask_buf, dim=1)
+
+        def nt(a: np.ndarray) -> torch.Tensor:  # [T, N] numpy -> [N, T] tensor
+            return torch.from_numpy(np.ascontiguousarray(a.T))
+
+        terminated, truncated, mask = nt(term_np), nt(trunc_np), nt(mask_np)
         return {
             "obs": obs_all,
             "actions": torch.stack(act_buf, dim=1).clone(),
             "logprobs": torch.stack(logp_buf, dim=1).clone(),
             "values": values,
             "next_values": next_values,
-            "rewards": torch.stack(rew_buf, dim=1),
+            "rewards": nt(rew_np),
             "terminated": terminated,
             "truncated": truncated,
             "done": terminated | truncated,

@@ -74,3 +74,18 @@ def test_categorical_sampling_follows_the_policy():
     probs = torch.softmax(agent.actor(obs), -1).detach()
     freq = torch.stack([torch.bincount(actions[i::4], minlength=3) / 5000.0 for i in range(4)])
     assert (freq - probs).abs().max() < 0.03
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_run_mlp_is_the_module_call_bit_for_bit_values_and_gradients(activation):
+    from rl_core.control.agents import mlp, run_mlp
+
+    torch.manual_seed(0)
+    net = mlp([4, 64, 64, 3], activation, ortho_init=True, out_gain=0.01)
+    for rows in (1, 2, 512):
+        x = torch.randn(rows, 4)
+        plain, fast = net(x), run_mlp(net, x)
+        assert torch.equal(plain, fast)
+        g_plain = torch.autograd.grad(plain.square().sum(), list(net.parameters()))
+        g_fast = torch.autograd.grad(fast.square().sum(), list(net.parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(g_plain, g_fast))
