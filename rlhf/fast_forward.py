@@ -12,14 +12,19 @@ demo's 1.1M-parameter Llama, one thread, a shared machine): a batch-64 decode st
 It reads the parameters of the very module it is given (``layer.self_attn.q_proj.weight``, ...), so autograd,
 optimisers, checkpoints and saving see an ordinary HF model; only the Python around the arithmetic differs.
 :func:`lean_plan` decides once per model whether the lean path gives the HF forward's numbers: Llama, Mistral
-(no sliding window narrower than the row) and Qwen2 (q/k/v bias, every layer full attention) causal LMs with
-the default RoPE, SDPA or eager attention, no attention dropout while training, no gradient checkpointing,
-plain ``nn.Linear`` / ``nn.Embedding`` submodules (so a peft-wrapped model, whose linears are LoRA layers, falls
-back), no hooks or patched ``forward`` (accelerate's mixed-precision wrapper, offloading) and not inside a DDP /
-FSDP wrapper (whose forward hooks the gradient sync). Anything else runs the HF forward.
+(no sliding window narrower than the row) and Qwen2 (q/k/v bias, every layer full attention) causal LMs
+(:func:`causal_lm_logits`: the LM head) with the default RoPE, SDPA or eager attention, no attention dropout while
+training, no gradient checkpointing, no hooks or patched ``forward`` (accelerate's mixed-precision wrapper,
+offloading) and not inside a DDP / FSDP wrapper (whose forward hooks the gradient sync). A LoRA ``peft`` model
+runs too: its base model through the lean path, every submodule that is not a plain ``nn.Linear`` /
+``nn.Embedding`` (a LoRA layer, a ``modules_to_save`` copy) called as a module, so peft's own layer forward adds
+the scaled low-rank update, applies its dropout and obeys ``disable_adapter()`` (the DPO/PPO reference,
+:class:`rlhf.adapters.AdapterDisabled`) and merging; other peft methods (prompt learning, activated LoRA) change
+the forward itself and run peft's. Anything else runs the HF forward.
 ``set_fast_forward("off")`` (``fast_forward: off`` in a training config, or ``RLHF_FAST_FORWARD=off``) turns the
 lean path off everywhere.
-``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, gradients and sampled tokens against HF's.
+``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, gradients and sampled tokens against
+HF's (and peft's: adapter on with dropout, off, merged).
 
 Masks: ``None`` (plain causal), a ``[B, T]`` 0/1 padding mask (keys that are padding are hidden; every query
 sees itself, so a padding query's row is never empty -- its output is unused), or a 4-D bool ``[B, 1, Tq, Tk]``
@@ -28,9 +33,12 @@ mask used as given (the shared-prompt pair layout of :mod:`rlhf.sequence`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import weakref
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager as ContextManager
 from dataclasses import dataclass
 
 import torch
@@ -39,7 +47,11 @@ import torch.nn.functional as F
 __all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "lean_hidden", "lean_logits",
            "lean_usable"]
 
-_SUPPORTED = {"LlamaForCausalLM", "MistralForCausalLM", "Qwen2ForCausalLM"}
+_FAMILIES = ("Llama", "Mistral", "Qwen2")
+# the head each supported class puts on the decoder: the LM head of a causal LM, the score head of a
+# sequence-classification model (a reward model)
+_HEADS = {f"{family}For{kind}": head for family in _FAMILIES
+          for kind, head in (("CausalLM", "lm_head"),)}
 _mode = os.environ.get("RLHF_FAST_FORWARD", "auto")
 _plans: "weakref.WeakKeyDictionary[torch.nn.Module, LeanPlan | None]" = weakref.WeakKeyDictionary()
 _reported: set[str] = set()
@@ -63,6 +75,7 @@ class LeanPlan:
     reference freed after its pre-pass stayed resident: +0.45 GiB peak RSS in full DPO on the 135M shape)."""
 
     model_ref: weakref.ref
+    head: str  # "lm_head" (causal LM) or "score" (sequence classification)
     num_heads: int
     num_kv_heads: int
     head_dim: int
@@ -79,7 +92,7 @@ class LeanPlan:
 
 def _unsupported_reason(model: torch.nn.Module) -> str | None:
     name = type(model).__name__
-    if name not in _SUPPORTED:
+    if name not in _HEADS:
         return f"{name} is not a Llama-family causal LM"
     cfg = model.config
     if getattr(cfg, "_attn_implementation", None) not in ("sdpa", "eager"):
@@ -93,18 +106,27 @@ def _unsupported_reason(model: torch.nn.Module) -> str | None:
         return f"hidden_act {cfg.hidden_act!r}"
     if _checkpointing(model):
         return "gradient checkpointing"
-    if type(model.model.embed_tokens) is not torch.nn.Embedding or type(model.lm_head) is not torch.nn.Linear:
-        return "wrapped embedding or LM head (an adapter?)"
-    for layer in model.model.layers:
-        a, m = layer.self_attn, layer.mlp
-        if any(type(x) is not torch.nn.Linear for x in (a.q_proj, a.k_proj, a.v_proj, a.o_proj,
-                                                         m.gate_proj, m.up_proj, m.down_proj)):
-            return "wrapped linear layers (an adapter?)"
     if hasattr(model, "_hf_hook") or any(mod._forward_hooks or mod._forward_pre_hooks for mod in model.modules()):
         return "forward hooks (offloading, a wrapper?)"
     if "forward" in vars(model):  # accelerate's mixed-precision prepare patches forward (autocast + fp32 outputs)
         return "a patched forward (mixed precision?)"
     return None
+
+
+def _peft_base(model: torch.nn.Module) -> tuple[torch.nn.Module, str | None]:
+    """The HF model the lean forward runs for ``model``: ``model`` itself, or a LoRA peft model's base model
+    (whose LoRA linears the lean forward calls as modules, as the base model's own forward does). Other peft
+    methods change the forward itself (prompt learning prepends virtual tokens, activated LoRA needs per-call
+    offsets): the reason they need the peft forward."""
+    peft = sys.modules.get("peft")
+    if peft is None or not isinstance(model, peft.PeftModel):
+        return model, None
+    cfg = model.active_peft_config
+    if cfg.peft_type != "LORA" or getattr(cfg, "alora_invocation_tokens", None):
+        return model, f"peft method {cfg.peft_type}"
+    if "forward" in vars(model) or model._forward_hooks or model._forward_pre_hooks:
+        return model, "a patched or hooked peft forward"
+    return model.get_base_model(), None
 
 
 def _checkpointing(model: torch.nn.Module) -> bool:
@@ -114,25 +136,27 @@ def _checkpointing(model: torch.nn.Module) -> bool:
 
 def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
     """The lean forward's plan for ``model``, or None when the HF forward must run (decided once per model,
-    reported once per reason on stderr). A DDP/FSDP wrapper or a peft model is never unwrapped: their forwards
-    do work (gradient sync, adapters) that a call on the inner weights would skip."""
+    reported once per reason on stderr). A DDP/FSDP wrapper is never unwrapped: its forward does work (gradient
+    sync) that a call on the inner weights would skip. A LoRA peft model is planned on its base model, whose
+    LoRA layers the lean forward calls (:func:`_peft_base`)."""
     if _mode == "off":
         return None
     try:
         return _plans[model]
     except (KeyError, TypeError):
         pass
-    reason = _unsupported_reason(model)
+    inner, reason = _peft_base(model)
+    reason = reason or _unsupported_reason(inner)
     plan = None
     if reason is None:
-        cfg = model.config
+        cfg = inner.config
         heads = cfg.num_attention_heads
-        plan = LeanPlan(model_ref=weakref.ref(model), num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
+        plan = LeanPlan(model_ref=weakref.ref(inner), head=_HEADS[type(inner).__name__], num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
                         head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads,
-                        sliding_window=getattr(cfg, "sliding_window", None) if type(model).__name__ ==
-                        "MistralForCausalLM" else None)
+                        sliding_window=getattr(cfg, "sliding_window", None) if type(inner).__name__.startswith(
+                            "Mistral") else None)
     note = f"fast forward: {'lean Llama-family forward' if plan else 'Hugging Face forward'} for " \
-           f"{type(model).__name__}" + (f" ({reason})" if reason else "")
+           f"{type(inner).__name__}" + (" with LoRA" if inner is not model else "") + (f" ({reason})" if reason else "")
     if note not in _reported:
         _reported.add(note)
         print(note, file=sys.stderr, flush=True)
@@ -166,8 +190,14 @@ def _rotate_half(x: torch.Tensor) -> torch.Tensor:
     return torch.cat((-x2, x1), dim=-1)
 
 
-def _linear(x: torch.Tensor, layer: torch.nn.Linear) -> torch.Tensor:
-    return F.linear(x, layer.weight, layer.bias)
+def _linear(x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+    # a plain nn.Linear as a function call (no module-call overhead); anything else -- a peft LoRA layer, which
+    # adds its scaled low-rank update and obeys disable_adapter() / merge -- through its own forward
+    return F.linear(x, layer.weight, layer.bias) if type(layer) is torch.nn.Linear else layer(x)
+
+
+def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+    return F.embedding(ids, layer.weight, layer.padding_idx) if type(layer) is torch.nn.Embedding else layer(ids)
 
 
 class StaticCache:
@@ -212,7 +242,7 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1)."""
     base = plan.base
     B, T = input_ids.shape
-    x = F.embedding(input_ids, base.embed_tokens.weight, base.embed_tokens.padding_idx)
+    x = _embed(input_ids, base.embed_tokens)
     rot = base.rotary_emb
     freqs = position_ids[..., None].float() * rot.inv_freq.to(device=x.device, dtype=torch.float)
     emb = torch.cat((freqs, freqs), dim=-1)
@@ -267,17 +297,36 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
     """A causal LM's logits without a cache: ``[B, T, V]``; with a ``[B, T]`` bool ``logits_to_keep``, the kept
     positions only, ``[N, V]`` in row-major order; with an int ``n``, the last ``n`` positions ``[B, n, V]``
     (transformers' ``logits_to_keep`` contract). The lean forward where :func:`lean_plan` allows, else HF's."""
-    plan = lean_plan(model)
-    if plan is None or not lean_usable(plan, input_ids.shape[1]):
+    target, context = _adapter_disabled_target(model)
+    plan = lean_plan(target)
+    if plan is None or plan.head != "lm_head" or not lean_usable(plan, input_ids.shape[1]):
         extra = {} if logits_to_keep is None else {"logits_to_keep": logits_to_keep}
         return model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
                      use_cache=False, **extra).logits
-    h = lean_hidden(plan, input_ids, position_ids, attention_mask)
-    if isinstance(logits_to_keep, torch.Tensor):
-        h = h[logits_to_keep]
-    elif logits_to_keep:
-        h = h[:, -logits_to_keep:]
-    return lean_logits(plan, h)
+    with context():
+        h = lean_hidden(plan, input_ids, position_ids, attention_mask)
+        if isinstance(logits_to_keep, torch.Tensor):
+            h = h[logits_to_keep]
+        elif logits_to_keep:
+            h = h[:, -logits_to_keep:]
+        return lean_logits(plan, h)
+
+
+def _adapter_disabled_target(model: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[], ContextManager]]:
+    """``(model, no context)``, or for :class:`rlhf.adapters.AdapterDisabled` (the LoRA reference: the policy
+    with its adapter off, without gradients) the peft model and the context its own call runs in."""
+    from rlhf.adapters import AdapterDisabled, adapter_disabled  # here: rlhf.adapters imports the model stack
+
+    if not isinstance(model, AdapterDisabled):
+        return model, contextlib.nullcontext
+    peft_model = model.model
+
+    @contextlib.contextmanager
+    def context() -> Iterator[None]:
+        with torch.no_grad(), adapter_disabled(peft_model):
+            yield
+
+    return peft_model, context
 
 
 def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,9 @@ Each check runs the same inputs through the model's own HF forward (``set_fast_f
 lean path, on tiny random Llama (grouped-query attention, tied head), Qwen2 (q/k/v bias, untied) and Mistral (no
 window) models: logits at the real positions, token log-probs, gradients of every parameter, with right and
 left padding and the shared-prompt 4-D mask; the sampler's tokens and log-probs with its pre-allocated cache.
-Other architectures, peft models, gradient checkpointing and ``off`` must fall back to HF's forward.
+LoRA (peft) models run the lean path with their LoRA layers called as modules: adapter on (with dropout),
+off (the DPO/PPO reference) and merged give peft's numbers. Other architectures, other peft methods, gradient
+checkpointing and ``off`` must fall back to HF's forward.
 """
 
 from __future__ import annotations
@@ -160,13 +162,14 @@ def test_fallbacks():
     ckpt = _model("llama")
     ckpt.activation_checkpointing_enable()
     assert ff.lean_plan(ckpt) is None
-    from peft import LoraConfig, get_peft_model
+    from peft import PromptTuningConfig, get_peft_model
 
-    lora = get_peft_model(_model("llama"), LoraConfig(r=2, target_modules=["q_proj", "v_proj"]))
-    assert ff.lean_plan(lora) is None and ff.lean_plan(lora.get_base_model()) is None
-    wrapper = torch.nn.Module()
-    wrapper.module = _model("llama")
-    assert ff.lean_plan(wrapper) is None
+    prompt_tuning = get_peft_model(_model("llama"), PromptTuningConfig(task_type="CAUSAL_LM", num_virtual_tokens=2))
+    assert ff.lean_plan(prompt_tuning) is None  # virtual tokens change the forward itself
+    for inner in (_model("llama"), _lora("llama")):  # DDP-like: never unwrapped
+        wrapper = torch.nn.Module()
+        wrapper.module = inner
+        assert ff.lean_plan(wrapper) is None
     patched = _model("llama")
     patched.forward = patched.forward  # what accelerate's mixed-precision prepare does (autocast around it)
     assert ff.lean_plan(patched) is None
@@ -219,3 +222,88 @@ def test_a_planned_model_can_be_freed():
     del model
     gc.collect()
     assert alive() is None
+
+
+def _lora(arch: str, dropout: float = 0.0, **model_over):
+    from peft import LoraConfig, get_peft_model
+
+    # init_lora_weights=False: a random B, so the adapter changes the outputs (peft's default B = 0 would not)
+    cfg = LoraConfig(r=4, lora_alpha=8, lora_dropout=dropout, target_modules="all-linear", init_lora_weights=False)
+    torch.manual_seed(5)
+    return get_peft_model(_model(arch, **model_over), cfg)
+
+
+def _both_seeded(model, fn):
+    """:func:`_both` with the same RNG state per mode (LoRA dropout draws the same masks in the same order)."""
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        torch.manual_seed(11)
+        model.zero_grad(set_to_none=True)
+        value = fn()
+        value.sum().backward()
+        out.append((value.detach(), [p.grad.clone() for p in model.parameters() if p.requires_grad]))
+    return out
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2"])
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_lora_model_equal_peft_forward(arch, dropout):
+    """Adapter on, training (dropout included): the lean path's log-probs and every LoRA gradient equal peft's."""
+    model = _lora(arch, dropout).train()
+    assert ff.lean_plan(model) is not None
+    ids, mask, response = _batch("left")
+    (hf, hf_g), (lean, lean_g) = _both_seeded(model, lambda: sequence_logprobs(model, ids, mask, response)[0])
+    torch.testing.assert_close(lean, hf, **TOL)
+    assert len(lean_g) == len(hf_g) > 0
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, **TOL)
+    # the adapter matters here: with it the log-probs differ from the base model's
+    from rlhf.adapters import AdapterDisabled
+
+    assert not torch.allclose(AdapterDisabled(model.eval())(input_ids=ids, attention_mask=mask).logits[mask.bool()],
+                              model(input_ids=ids, attention_mask=mask).logits[mask.bool()], atol=1e-3)
+
+
+def test_lora_adapter_disabled_and_merged_equal_base_and_peft():
+    """The reference (``AdapterDisabled``: adapter off, no gradients) through the lean path gives the base
+    model's numbers; after ``merge_adapter`` the lean path gives the merged model's (= the adapter model's)."""
+    from rlhf.adapters import AdapterDisabled
+
+    model = _lora("llama").eval()
+    ids, mask, response = _batch("right")
+    ref = AdapterDisabled(model)
+    out = {}
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        lp, m = sequence_logprobs(ref, ids, mask, response)
+        out[mode, "ref"] = lp * m  # (values at padding are unused and differ: the lean path drops a right-pad mask)
+        with torch.no_grad():
+            out[mode, "adapter"] = sequence_logprobs(model, ids, mask, response)[0]
+    assert not out["auto", "ref"].requires_grad
+    torch.testing.assert_close(out["auto", "ref"], out["off", "ref"], **TOL)
+    torch.testing.assert_close(out["auto", "adapter"], out["off", "adapter"], **TOL)
+    base = model.get_base_model()
+    ff.set_fast_forward("off")
+    with model.disable_adapter(), torch.no_grad():
+        lp, m = sequence_logprobs(base, ids, mask, response)
+        torch.testing.assert_close(out["auto", "ref"], lp * m, **TOL)
+    assert not torch.allclose(out["auto", "ref"], out["auto", "adapter"], atol=1e-3)
+    model.merge_adapter()
+    ff.set_fast_forward("auto")
+    with torch.no_grad():
+        merged = sequence_logprobs(model, ids, mask, response)[0]
+    torch.testing.assert_close(merged, out["off", "adapter"], **TOL)
+
+
+def test_lora_sampler_gives_peft_tokens():
+    model = _lora("llama").eval()
+    ids, mask, _ = _batch("left", B=4, T=7)
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        out.append(sample(model, ids, mask, max_new_tokens=6, eos_token_id=[1], pad_token_id=0, do_sample=True,
+                          generator=torch.Generator().manual_seed(3)))
+    assert torch.equal(out[1].input_ids, out[0].input_ids)
+    torch.testing.assert_close(out[1].logprobs, out[0].logprobs, **TOL)
+
