@@ -17,6 +17,10 @@
 # 1.75 s vs sb3-contrib 25600 / 5120 / 5120, 13.66 / 3.78 / 2.32 s: medians 1.17x env steps, 0.46x wall clock;
 # with `sync`: 20480 / 20480 / 15360 env steps, 6.76 / 5.04 / 3.70 s (2.17x sb3's median 2.32 s in that run):
 # the same per-step cost (0.24-0.33 ms), but no seed passed the first evaluation, so native stays.
+# After the cheaper rollout step (bit-identical: the same env steps), benchmarks/control_vs_sb3.py --algos dqn trpo
+# --seeds 1 2 3 (13:58-14:01 UTC, load ~6, under load): ours 3.39 / 2.16 / 1.69 s, sb3-contrib 16.08 / 3.05 / 3.43 s:
+# medians 1.17x env steps, 0.63x wall clock; per env call ours is 0.5-0.6x sb3-contrib's, so 0.5x needs the first
+# evaluation to pass after 5 rollouts, and here it comes after the 6th (sync: re-checked, 20480 / 20480 / 15360 still).
 env_id: CartPole-v1
 algo: trpo
 total_env_steps: 100000
