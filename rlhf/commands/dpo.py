@@ -16,7 +16,7 @@ training over the held-out pairs and the training pairs the run will draw (all o
 ends the run inside the first epoch, the prefix of the epoch-0 order it consumes), batched by length, stored
 with the examples, and the reference model is freed, so a step costs one forward and backward of the policy.
 When the reference would be the very weights the policy starts from, in the policy's dtype (``ref_dtype: fp32``,
-no LoRA, no mixed precision), no reference model is loaded at all: the policy computes the reference log-probs
+no LoRA), no reference model is loaded at all: the policy computes the reference log-probs
 itself before its first update (eval mode, no gradients), one model load and one model copy less
 (:func:`policy_is_reference`; a resumed run does the same, as its weights are restored only after this pass).
 ``precompute_ref: false`` keeps the reference model in memory and runs it on every batch instead (the same
@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import contextlib
+import copy
 
 import torch
 
@@ -241,17 +242,14 @@ class DPOCollator:
 
 
 # ----------------------------------------------------------------------------- the phases of train_dpo
-def policy_is_reference(cfg: DPOConfig, mixed_precision: str = "no") -> bool:
+def policy_is_reference(cfg: DPOConfig) -> bool:
     """True when the policy itself, before its first update, IS the reference: the reference log-probs are
     precomputed (``precompute_ref``), the reference would be the same starting weights in the same dtype (fp32,
     as the policy is loaded; ``ref_dtype: fp32``), not LoRA (whose reference is the adapter-disabled policy) and
-    not reference-free. Under mixed precision (``mixed_precision`` of the accelerator, e.g. ``bf16``) a separate
-    reference is kept: accelerate patches the policy's forward at ``prepare``, and a policy already run before
-    that would keep the forward chosen for it unpatched (:func:`rlhf.fast_forward.lean_plan` decides once per
-    model), a different code path from today's. Then no reference model is loaded: the policy computes the
-    reference log-probs in eval mode without gradients, with the same numbers (tests/rlhf/test_dpo.py)."""
-    return (cfg.precompute_ref and cfg.ref_dtype == "fp32" and not cfg.peft.enabled
-            and cfg.loss_type not in REFERENCE_FREE and mixed_precision == "no")
+    not reference-free. Then no reference model is loaded: the policy computes the reference log-probs in eval
+    mode without gradients (under the run's autocast, as a loaded reference), with the same numbers
+    (tests/rlhf/test_dpo.py)."""
+    return cfg.precompute_ref and cfg.ref_dtype == "fp32" and not cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE
 
 
 def load_models(cfg: DPOConfig, device: Any, load_reference: bool = True
@@ -366,14 +364,20 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 2. tokenizer and the policy; the reference is the same starting model, frozen: a model of its own, the
     #    LoRA policy with its adapter disabled, or, when its log-probs are precomputed in the policy's dtype, the
     #    policy itself before its first update (no second model loaded)
-    self_reference = policy_is_reference(cfg, str(run.accelerator.mixed_precision))
+    self_reference = policy_is_reference(cfg)
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device, load_reference=not self_reference)
     policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
     policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
     if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
-        reference = AdapterDisabled(policy)  # LoRA: the starting model is the policy with its adapter disabled
+        # LoRA: the starting model is the policy with its adapter disabled; on the device its pre-pass batches
+        # go to (prepare would move the policy there anyway)
+        reference = AdapterDisabled(policy.to(run.accelerator.device))
     if self_reference:
-        reference = policy.to(run.accelerator.device)  # (prepare would move it there anyway)
+        # A shallow copy: the policy's very parameters and submodules, in a module object of its own, because
+        # rlhf.fast_forward picks a forward once per model object and accelerate's prepare may still change the
+        # policy in place (FSDP2's fully_shard hooks, mixed precision's patched forward): the choice made for the
+        # pre-pass must not stick to the policy. (prepare would move the policy to the device anyway.)
+        reference = copy.copy(policy.to(run.accelerator.device))
     run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
               + ("; reference-free: no reference model loaded" if reference is None else "")
               + ("; reference log-probs from the starting policy: no reference model loaded" if self_reference else ""))

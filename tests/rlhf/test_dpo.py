@@ -332,16 +332,18 @@ def _record_reference(monkeypatch):
     return seen
 
 
-def test_policy_is_its_own_reference(tiny, tmp_path, monkeypatch):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_policy_is_its_own_reference(tiny, tmp_path, monkeypatch, precision):
     """precompute_ref with ref_dtype fp32: no reference model is loaded, the policy computes the reference
-    log-probs before its first update, and they (and the whole run) equal those of a loaded reference."""
+    log-probs before its first update, and they (and the whole run) equal those of a loaded reference; under
+    bf16 autocast too (the pre-pass leaves the policy's forward to be chosen after accelerate's prepare)."""
     import rlhf.commands.dpo as dpo
 
     seen = _record_reference(monkeypatch)
-    own = train_dpo(_cfg(tiny, tmp_path / "own"))
+    own = train_dpo(_cfg(tiny, tmp_path / "own", precision=precision))
     assert seen["frozen_loads"] == [] and own["reference_model_loaded"] is False
-    monkeypatch.setattr(dpo, "policy_is_reference", lambda cfg, mixed_precision="no": False)
-    loaded = train_dpo(_cfg(tiny, tmp_path / "loaded"))
+    monkeypatch.setattr(dpo, "policy_is_reference", lambda cfg: False)
+    loaded = train_dpo(_cfg(tiny, tmp_path / "loaded", precision=precision))
     assert seen["frozen_loads"] == [tiny["model"]] and loaded["reference_model_loaded"] is True
     (a, b) = seen["refs"]
     assert len(a) == len(b) == 4 * 4 + 8  # the 16 training pairs the 4 steps draw, the 8 held-out ones
@@ -376,17 +378,16 @@ def test_policy_as_reference_uses_eval_mode_and_restores_training(tiny):
     assert own == reference_logps(frozen, examples, collate, batch_size=5, device="cpu")
 
 
-@pytest.mark.parametrize("ref_dtype,peft,mixed_precision,loss_type,expected", [
-    ("fp32", False, "no", "sigmoid", True), ("bf16", False, "no", "sigmoid", False),
-    ("fp32", True, "no", "sigmoid", False), ("fp32", False, "bf16", "sigmoid", False),
-    ("fp32", False, "no", "orpo", False)])
-def test_policy_is_reference_conditions(tiny, tmp_path, ref_dtype, peft, mixed_precision, loss_type, expected):
+@pytest.mark.parametrize("ref_dtype,peft,loss_type,expected", [
+    ("fp32", False, "sigmoid", True), ("bf16", False, "sigmoid", False), ("fp32", True, "sigmoid", False),
+    ("fp32", False, "orpo", False)])
+def test_policy_is_reference_conditions(tiny, tmp_path, ref_dtype, peft, loss_type, expected):
     from rlhf.adapters import PeftConfig
     from rlhf.commands.dpo import policy_is_reference
 
     cfg = _cfg(tiny, tmp_path, ref_dtype=ref_dtype, loss_type=loss_type, peft=PeftConfig(enabled=peft))
-    assert policy_is_reference(cfg, mixed_precision) is expected
-    assert policy_is_reference(_cfg(tiny, tmp_path, precompute_ref=False), "no") is False
+    assert policy_is_reference(cfg) is expected
+    assert policy_is_reference(_cfg(tiny, tmp_path, precompute_ref=False)) is False
 
 
 def test_resume_recomputes_reference_from_the_starting_model(tiny, tmp_path, monkeypatch):
