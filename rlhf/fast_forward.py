@@ -13,7 +13,8 @@ It reads the parameters of the very module it is given (``layer.self_attn.q_proj
 optimisers, checkpoints and saving see an ordinary HF model; only the Python around the arithmetic differs.
 :func:`lean_plan` decides once per model whether the lean path gives the HF forward's numbers: Llama, Mistral
 (no sliding window narrower than the row) and Qwen2 (q/k/v bias, every layer full attention) causal LMs
-(:func:`causal_lm_logits`: the LM head) with the default RoPE, SDPA or eager attention, no attention dropout while
+(:func:`causal_lm_logits`: the LM head) and sequence classifiers (:func:`classifier_scores`: reward models, the
+score head only where it is read) with the default RoPE, SDPA or eager attention, no attention dropout while
 training, no gradient checkpointing, no hooks or patched ``forward`` (accelerate's mixed-precision wrapper,
 offloading) and not inside a DDP / FSDP wrapper (whose forward hooks the gradient sync). A LoRA ``peft`` model
 runs too: its base model through the lean path, every submodule that is not a plain ``nn.Linear`` /
@@ -23,7 +24,7 @@ the scaled low-rank update, applies its dropout and obeys ``disable_adapter()`` 
 the forward itself and run peft's. Anything else runs the HF forward.
 ``set_fast_forward("off")`` (``fast_forward: off`` in a training config, or ``RLHF_FAST_FORWARD=off``) turns the
 lean path off everywhere.
-``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, gradients and sampled tokens against
+``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, reward scores, gradients and sampled tokens against
 HF's (and peft's: adapter on with dropout, off, merged).
 
 Masks: ``None`` (plain causal), a ``[B, T]`` 0/1 padding mask (keys that are padding are hidden; every query
@@ -44,14 +45,14 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "lean_hidden", "lean_logits",
-           "lean_usable"]
+__all__ = ["LeanPlan", "StaticCache", "lean_plan", "set_fast_forward", "causal_lm_logits", "classifier_scores",
+           "lean_hidden", "lean_logits", "lean_usable"]
 
 _FAMILIES = ("Llama", "Mistral", "Qwen2")
 # the head each supported class puts on the decoder: the LM head of a causal LM, the score head of a
 # sequence-classification model (a reward model)
 _HEADS = {f"{family}For{kind}": head for family in _FAMILIES
-          for kind, head in (("CausalLM", "lm_head"),)}
+          for kind, head in (("CausalLM", "lm_head"), ("SequenceClassification", "score"))}
 _mode = os.environ.get("RLHF_FAST_FORWARD", "auto")
 _plans: "weakref.WeakKeyDictionary[torch.nn.Module, LeanPlan | None]" = weakref.WeakKeyDictionary()
 _reported: set[str] = set()
@@ -93,7 +94,7 @@ class LeanPlan:
 def _unsupported_reason(model: torch.nn.Module) -> str | None:
     name = type(model).__name__
     if name not in _HEADS:
-        return f"{name} is not a Llama-family causal LM"
+        return f"{name} is not a Llama-family causal LM or sequence classifier"
     cfg = model.config
     if getattr(cfg, "_attn_implementation", None) not in ("sdpa", "eager"):
         return f"attention implementation {cfg._attn_implementation!r}"
@@ -310,6 +311,33 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
         elif logits_to_keep:
             h = h[:, -logits_to_keep:]
         return lean_logits(plan, h)
+
+
+def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor | None,
+                      position_ids: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor | None:
+    """A Llama-family sequence-classification model's score head through the lean forward, computed only where
+    it is read: at ``index`` (``[B, K]`` positions -> ``[B, K, num_labels]``), or with ``index=None`` at the
+    position HF's forward pools (the rightmost token that is not ``pad_token_id``) -> ``[B, num_labels]``, which
+    is what ``model(...).logits`` returns. None when the lean forward cannot run ``model``: the caller runs
+    HF's forward (a DDP wrapper, another architecture, ``off``)."""
+    target, context = _adapter_disabled_target(model)
+    plan = lean_plan(target)
+    if plan is None or plan.head != "score" or not lean_usable(plan, input_ids.shape[1]):
+        return None
+    with context():
+        h = lean_hidden(plan, input_ids, position_ids, attention_mask)
+        B, T = input_ids.shape
+        at = index
+        if at is None:
+            pad = plan.model.config.get_text_config().pad_token_id
+            if pad is None and B != 1:
+                raise ValueError("Cannot handle batch sizes > 1 if no padding token is defined.")  # HF's rule
+            at = torch.full((B,), T - 1, device=h.device, dtype=torch.long) if pad is None else \
+                (torch.arange(T, device=h.device) * (input_ids != pad)).argmax(-1)
+            at = at[:, None]
+        picked = h.gather(1, at[..., None].expand(-1, -1, h.shape[-1]))  # [B, K, H]
+        scores = _linear(picked, plan.model.score)
+        return scores if index is not None else scores[:, 0]
 
 
 def _adapter_disabled_target(model: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[], ContextManager]]:

@@ -36,6 +36,7 @@ import torch
 
 from rl_core.infra.config import UserError
 from rlhf.data import pad_sequences
+from rlhf.fast_forward import classifier_scores
 from rlhf.models import (adapter_task, fit_max_length, is_adapter_dir, load_reward_model, load_tokenizer,  # noqa: F401
                          model_max_length, resolve_model_source)
 from rlhf.pairs import encode_prompt_response, fit_to_length
@@ -46,9 +47,13 @@ __all__ = ["RewardModel", "reward_scores", "score_sequences", "model_max_length"
 
 def reward_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
     """Scalar rewards ``[B]`` (float32) of a sequence-classification model (``num_labels=1``) on a padded
-    batch ``[B, T]`` of either padding side: one forward pass, read at the last real token."""
-    out = model(input_ids=input_ids, attention_mask=attention_mask,
-                position_ids=position_ids_from_mask(attention_mask), use_cache=False)
+    batch ``[B, T]`` of either padding side: one forward pass, read at the last real token (the lean forward
+    of :mod:`rlhf.fast_forward` for Llama-family models: the score head at that token only)."""
+    position_ids = position_ids_from_mask(attention_mask)
+    lean = classifier_scores(model, input_ids, attention_mask, position_ids)
+    if lean is not None:
+        return lean[:, 0].float()
+    out = model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, use_cache=False)
     return out.logits[:, 0].float()
 
 

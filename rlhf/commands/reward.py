@@ -34,6 +34,7 @@ from rl_core.preference import bradley_terry_loss
 from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
+from rlhf.fast_forward import classifier_scores
 from rlhf.models import count_parameters, fit_max_length, load_reward_model, load_tokenizer
 from rlhf.pairs import (
     PreferenceCollator,
@@ -108,6 +109,11 @@ def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tupl
 
 def _shared_prompt_rewards(model: torch.nn.Module, head: torch.nn.Module, layout: dict[str, torch.Tensor]
                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    last = torch.stack([layout["chosen_last"], layout["rejected_last"]], 1)  # [B, 2]
+    lean = classifier_scores(model, layout["input_ids"], layout["attention_mask"], layout["position_ids"], last)
+    if lean is not None:  # the lean forward: the head at the two read positions only
+        chosen, rejected = lean[..., 0].float().unbind(1)
+        return chosen, rejected
     # The model pools its score at the row's last token only; the head's per-position output [B, W, 1] (read by
     # a forward hook, so DDP's forward still runs) has both responses' last tokens.
     captured: list[torch.Tensor] = []

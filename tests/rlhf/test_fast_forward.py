@@ -89,11 +89,9 @@ def test_logits_logprobs_and_gradients_equal_hf(arch, side):
         torch.testing.assert_close(a, b, **TOL)
 
 
-@pytest.mark.parametrize("arch", ["llama", "qwen2"])
-def test_shared_prompt_mask_equal_hf(arch):
-    model = _model(arch).train()
+def _pair_batch(B: int = 3, P: int = 4, C: int = 5, R: int = 3) -> dict[str, torch.Tensor]:
+    """A right-padded preference batch whose pairs share a P-token prompt (chosen C tokens, rejected R <= C)."""
     g = torch.Generator().manual_seed(2)
-    B, P, C, R = 3, 4, 5, 3
     prompt = torch.randint(2, V, (B, P), generator=g)
     chosen, rejected = torch.randint(2, V, (B, C), generator=g), torch.randint(2, V, (B, R), generator=g)
     c_ids, r_ids = torch.cat([prompt, chosen], 1), torch.cat([prompt, rejected, torch.zeros(B, C - R).long()], 1)
@@ -102,6 +100,13 @@ def test_shared_prompt_mask_equal_hf(arch):
              "chosen_attention_mask": torch.ones_like(c_ids), "rejected_attention_mask": r_mask,
              "chosen_response_mask": torch.cat([torch.zeros(B, P), torch.ones(B, C)], 1).long(),
              "rejected_response_mask": torch.cat([torch.zeros(B, P), torch.ones(B, R), torch.zeros(B, C - R)], 1).long()}
+    return batch
+
+
+@pytest.mark.parametrize("arch", ["llama", "qwen2"])
+def test_shared_prompt_mask_equal_hf(arch):
+    model = _model(arch).train()
+    batch = _pair_batch()
     layout = shared_prompt_layout(batch)
     assert layout is not None
     (hf, hf_g), (lean, lean_g) = _both(model, lambda: torch.stack(shared_prompt_logprobs(model, layout)))
@@ -166,10 +171,12 @@ def test_fallbacks():
 
     prompt_tuning = get_peft_model(_model("llama"), PromptTuningConfig(task_type="CAUSAL_LM", num_virtual_tokens=2))
     assert ff.lean_plan(prompt_tuning) is None  # virtual tokens change the forward itself
-    for inner in (_model("llama"), _lora("llama")):  # DDP-like: never unwrapped
+    for inner in (_model("llama"), _lora("llama"), _classifier("llama")):  # DDP-like: never unwrapped
         wrapper = torch.nn.Module()
         wrapper.module = inner
         assert ff.lean_plan(wrapper) is None
+    ids, mask, _ = _batch("right")
+    assert ff.classifier_scores(wrapper, ids, mask, position_ids_from_mask(mask)) is None
     patched = _model("llama")
     patched.forward = patched.forward  # what accelerate's mixed-precision prepare does (autocast around it)
     assert ff.lean_plan(patched) is None
@@ -307,3 +314,61 @@ def test_lora_sampler_gives_peft_tokens():
     assert torch.equal(out[1].input_ids, out[0].input_ids)
     torch.testing.assert_close(out[1].logprobs, out[0].logprobs, **TOL)
 
+
+def _classifier(arch: str, lora: bool = False):
+    import transformers
+
+    cls = {"llama": transformers.LlamaConfig, "qwen2": transformers.Qwen2Config}[arch]
+    cfg = cls(vocab_size=V, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+              num_key_value_heads=2, max_position_embeddings=64, pad_token_id=0, eos_token_id=1, num_labels=1)
+    torch.manual_seed(0)
+    model = transformers.AutoModelForSequenceClassification.from_config(cfg, dtype=torch.float32,
+                                                                         attn_implementation="sdpa")
+    if lora:
+        from peft import LoraConfig, get_peft_model
+
+        torch.manual_seed(5)
+        model = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules="all-linear", task_type="SEQ_CLS",
+                                                 init_lora_weights=False))
+    return model
+
+
+@pytest.mark.parametrize("arch,lora", [("llama", False), ("qwen2", False), ("llama", True)])
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_reward_scores_and_gradients_equal_hf(arch, lora, side):
+    """A reward model (``*ForSequenceClassification``, LoRA or not): the lean path's scores at HF's pooled
+    position, and the gradients of every trained parameter, equal HF's."""
+    from rlhf.reward_model import reward_scores
+
+    model = _classifier(arch, lora).train()
+    assert ff.lean_plan(model) is not None and ff.lean_plan(model).head == "score"
+    ids, mask, _ = _batch(side)
+    (hf, hf_g), (lean, lean_g) = _both_seeded(model, lambda: reward_scores(model, ids, mask))
+    assert ff.classifier_scores(model, ids, mask, position_ids_from_mask(mask)) is not None
+    torch.testing.assert_close(lean, hf, **TOL)
+    assert len(lean_g) == len(hf_g) > 0
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, **TOL)
+
+
+@pytest.mark.parametrize("lora", [False, True])
+def test_shared_prompt_pair_rewards_equal_hf(lora):
+    """Reward training's one-row pair layout: the head read at both responses' last tokens equals HF's forward
+    (whose per-position head output the HF path reads through a hook), values and gradients."""
+    from rlhf.commands.reward import pair_rewards
+
+    model = _classifier("llama", lora).train()
+    batch = _pair_batch()
+    (hf, hf_g), (lean, lean_g) = _both_seeded(model, lambda: torch.stack(pair_rewards(model, batch)))
+    torch.testing.assert_close(lean, hf, **TOL)
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, **TOL)
+
+
+def test_classifier_not_run_as_causal_lm_and_back():
+    """A reward model never takes the causal-LM lean path (it has no LM head) and a causal LM never the
+    classifier one: each falls back rather than reading the wrong head."""
+    ids, mask, _ = _batch("right")
+    assert ff.classifier_scores(_model("llama"), ids, mask, position_ids_from_mask(mask)) is None
+    ff.set_fast_forward("off")
+    assert ff.classifier_scores(_classifier("llama"), ids, mask, position_ids_from_mask(mask)) is None
