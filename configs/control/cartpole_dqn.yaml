@@ -17,8 +17,8 @@
 # medians 0.66x env steps, 0.54x wall clock (benchmarks/results/control_vs_sb3_dqn_sync.json).
 # Idle, all six algorithms (12:24-12:42 UTC): 0.66x env steps, 0.64x wall clock, both sides ~1.5 ms per env step.
 # Then training flushes subnormal floats to zero (rl_core.control.run.flush_denormals): Adam's moments of dead ReLU
-# units decay into the subnormal range (27% of the state after 10k env steps), where the fused Adam step took 18x
-# longer; results are bit-identical. benchmarks/control_vs_sb3.py --algos dqn trpo --seeds 1 2 3 --out
+# units decay into the subnormal range (27% of the state after 10k env steps), where the fused Adam step took 7x
+# longer on average (0.75 vs 0.11 ms); results are bit-identical. benchmarks/control_vs_sb3.py --algos dqn trpo --seeds 1 2 3 --out
 # runs/h19/cv.json (13:54-14:01 UTC, load 5.8 -> 6.0, peaks of 8, under load): ours 30000 / 20000 / 10000 env
 # steps (64.9 / 34.5 / 19.2 s), SB3 10240 / 35072 / 30208 (23.7 / 122.6 / 97.1 s): 0.66x env steps, 0.36x wall clock.
 env_id: CartPole-v1

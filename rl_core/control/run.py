@@ -51,7 +51,8 @@ def flush_denormals() -> Iterator[None]:
     Why: Adam's moment estimates of weights whose gradient is exactly zero (a dead ReLU unit's
     weights) decay geometrically (``m *= beta1``, ``v *= beta2``) into the subnormal range, where
     x86 arithmetic takes a microcode slow path: on DQN's 256 x 256 network a quarter of Adam's state
-    was subnormal after 10k env steps and the fused Adam step took 3.2 ms instead of 0.18 ms (18x).
+    was subnormal after 10k env steps, and the fused Adam step averaged 0.75 ms over that run against
+    0.11 ms flushed (on an all-subnormal state 3.2 ms against 0.18 ms).
     The values affected are below 1.2e-38, so the weight updates they feed (``lr * m / (sqrt(v) + eps)``
     with ``eps`` >= 1e-8) are below 1e-30, far under half an ulp of any weight above ~1e-23: adding
     them rounds to the same weight. The tests check that a run's parameters are bit-identical with
