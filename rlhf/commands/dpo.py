@@ -252,6 +252,16 @@ def policy_is_reference(cfg: DPOConfig) -> bool:
     return cfg.precompute_ref and cfg.ref_dtype == "fp32" and not cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE
 
 
+def pre_pass_view(policy: torch.nn.Module, device: Any) -> torch.nn.Module:
+    """The policy for a pass before accelerate's ``prepare`` (the reference pre-pass), on ``device``: a shallow
+    copy, i.e. the policy's very parameters and submodules in a module object of its own. Why: rlhf.fast_forward
+    picks a forward once per model object, and ``prepare`` may still change the policy in place (FSDP2's
+    ``fully_shard`` hooks, mixed precision's patched forward), so the choice made for the pre-pass must not stick
+    to the policy (with the policy itself, FSDP2 DPO failed and bf16 training took another forward). ``prepare``
+    would move the policy to the device anyway."""
+    return copy.copy(policy.to(device))
+
+
 def load_models(cfg: DPOConfig, device: Any, load_reference: bool = True
                 ) -> tuple[Any, torch.nn.Module, torch.nn.Module | None]:
     """``(tokenizer, policy, reference)``: the tokenizer (pad != EOS, right padding), the policy and the same
@@ -369,15 +379,10 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
     policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
     if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
-        # LoRA: the starting model is the policy with its adapter disabled; on the device its pre-pass batches
-        # go to (prepare would move the policy there anyway)
-        reference = AdapterDisabled(policy.to(run.accelerator.device))
+        # LoRA: the starting model is the policy with its adapter disabled (live: the prepared policy's own modules)
+        reference = AdapterDisabled(pre_pass_view(policy, run.accelerator.device) if cfg.precompute_ref else policy)
     if self_reference:
-        # A shallow copy: the policy's very parameters and submodules, in a module object of its own, because
-        # rlhf.fast_forward picks a forward once per model object and accelerate's prepare may still change the
-        # policy in place (FSDP2's fully_shard hooks, mixed precision's patched forward): the choice made for the
-        # pre-pass must not stick to the policy. (prepare would move the policy to the device anyway.)
-        reference = copy.copy(policy.to(run.accelerator.device))
+        reference = pre_pass_view(policy, run.accelerator.device)
     run.print(f"dpo: {count_parameters(policy):,} parameters, loss_type {cfg.loss_type}, beta {cfg.beta}"
               + ("; reference-free: no reference model loaded" if reference is None else "")
               + ("; reference log-probs from the starting policy: no reference model loaded" if self_reference else ""))

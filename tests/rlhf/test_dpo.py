@@ -403,3 +403,28 @@ def test_resume_recomputes_reference_from_the_starting_model(tiny, tmp_path, mon
     assert summary["resumed_from"].endswith("step-0000002") and seen["frozen_loads"] == []
     (a, b) = seen["refs"]
     assert a == b
+
+
+@pytest.mark.parametrize("lora", [False, True])
+def test_reference_pre_pass_leaves_the_policy_unplanned(tiny, tmp_path, monkeypatch, lora):
+    """The pre-pass (the policy as its own reference, or LoRA's adapter-off policy) runs on a shallow copy, so
+    no forward is chosen for the policy object before accelerate's prepare can still change it in place."""
+    import rlhf.commands.dpo as dpo
+    from rlhf import fast_forward
+    from rlhf.adapters import PeftConfig
+
+    seen, prepare, precompute = {}, dpo.prepare_for_training, dpo.precompute_reference
+
+    def prepared(*args, **kwargs):
+        seen["policy"] = prepare(*args, **kwargs)
+        return seen["policy"]
+
+    def pre_pass(run, cfg, reference, *rest):
+        precompute(run, cfg, reference, *rest)
+        seen["planned"] = seen["policy"] in fast_forward._plans
+
+    monkeypatch.setattr(dpo, "prepare_for_training", prepared)
+    monkeypatch.setattr(dpo, "precompute_reference", pre_pass)
+    train_dpo(_cfg(tiny, tmp_path / "run", max_steps=1, eval_data=None, save_models=False,
+                   peft=PeftConfig(enabled=lora)))
+    assert seen["planned"] is False
