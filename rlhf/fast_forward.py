@@ -76,6 +76,8 @@ class LeanPlan:
     reference freed after its pre-pass stayed resident: +0.45 GiB peak RSS in full DPO on the 135M shape)."""
 
     model_ref: weakref.ref
+    outer_ref: weakref.ref  # the model planned: the same as model_ref, or the peft model around it
+    types: tuple[type, type]  # (outer, model) classes when planned: FSDP2 swaps a module's class in place
     head: str  # "lm_head" (causal LM) or "score" (sequence classification)
     num_heads: int
     num_kv_heads: int
@@ -152,7 +154,9 @@ def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
     if reason is None:
         cfg = inner.config
         heads = cfg.num_attention_heads
-        plan = LeanPlan(model_ref=weakref.ref(inner), head=_HEADS[type(inner).__name__], num_heads=heads, num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
+        plan = LeanPlan(model_ref=weakref.ref(inner), outer_ref=weakref.ref(model), types=(type(model), type(inner)),
+                        head=_HEADS[type(inner).__name__], num_heads=heads,
+                        num_kv_heads=getattr(cfg, "num_key_value_heads", None) or heads,
                         head_dim=getattr(cfg, "head_dim", None) or cfg.hidden_size // heads,
                         sliding_window=getattr(cfg, "sliding_window", None) if type(inner).__name__.startswith(
                             "Mistral") else None)
@@ -174,6 +178,11 @@ def lean_usable(plan: LeanPlan, width: int) -> bool:
     m = plan.model
     if (m.training and getattr(m.config, "attention_dropout", 0.0)) or _checkpointing(m):
         return False  # (checkpointing may be switched on after the plan was made)
+    for mod, planned in zip((plan.outer_ref(), m), plan.types):
+        # changed in place after the plan (accelerate's mixed-precision forward patch, FSDP2's class swap and
+        # hooks): the model's own forward does work the lean path would skip
+        if type(mod) is not planned or "forward" in vars(mod) or mod._forward_hooks or mod._forward_pre_hooks:
+            return False
     return plan.sliding_window is None or width <= plan.sliding_window
 
 

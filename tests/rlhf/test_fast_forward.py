@@ -372,3 +372,31 @@ def test_classifier_not_run_as_causal_lm_and_back():
     assert ff.classifier_scores(_model("llama"), ids, mask, position_ids_from_mask(mask)) is None
     ff.set_fast_forward("off")
     assert ff.classifier_scores(_classifier("llama"), ids, mask, position_ids_from_mask(mask)) is None
+
+
+@pytest.mark.parametrize("kind", ["plain", "lora"])
+def test_a_model_changed_after_its_plan_runs_its_own_forward(kind):
+    """The plan is made once per model, but a model patched in place afterwards (accelerate's mixed-precision
+    forward, FSDP2's class swap and hooks) must run its own forward: checked per call."""
+    model = (_model("llama") if kind == "plain" else _lora("llama")).eval()
+    ids, mask, _ = _batch("right")
+    pos = position_ids_from_mask(mask)
+    assert ff.lean_usable(ff.lean_plan(model), ids.shape[1])
+    calls = []
+    inner_forward = model.forward
+
+    def patched(*args, **kwargs):
+        calls.append(1)
+        return inner_forward(*args, **kwargs)
+
+    model.forward = patched
+    with torch.no_grad():
+        ff.causal_lm_logits(model, ids, mask, pos)
+    assert calls == [1]
+    del model.forward
+    handle = model.register_forward_pre_hook(lambda module, args: calls.append(2))
+    with torch.no_grad():
+        ff.causal_lm_logits(model, ids, mask, pos)
+    assert calls == [1, 2]
+    handle.remove()
+    assert ff.lean_usable(ff.lean_plan(model), ids.shape[1])
