@@ -187,9 +187,10 @@ def lean_usable(plan: LeanPlan, width: int) -> bool:
 
 
 def _rms_norm(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
-    # HF's LlamaRMSNorm: normalise in float32, cast back, then scale
-    if x.dtype == torch.float32 and weight.dtype == torch.float32:
-        return F.rms_norm(x, (x.shape[-1],), weight, eps)
+    # HF's LlamaRMSNorm: normalise in float32, cast back, then scale. Written out rather than F.rms_norm: on CPU
+    # (torch 2.13) the fused op raised full DPO's peak RSS on the 135M shape (a 30-layer forward + backward:
+    # 3319 MiB vs 3241 written out, HF's 3297) and was slower in inference (0.51 vs 0.32 ms at 64 x 40 x 128),
+    # at the same training speed
     h = x.float()
     h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
     return weight * h.to(x.dtype)
