@@ -2,15 +2,37 @@
 # 2 cores (see the measured figures below): task -> base model -> SFT -> preference pairs -> reward model -> PPO and DPO -> evaluation -> report.
 #   .venv/bin/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
 # Each section is that stage's own config (configs/sentiment/<stage>.yaml, `rlhf <stage> --help`); the paths
-# between stages are derived from output_dir. The schedules are shorter than the stage configs' (fewer
-# pretraining steps, a quarter of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the
-# whole demo fits its time budget. A second `make demo` skips every finished stage; changing a section re-runs
-# that stage and what depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# Idle, fresh clone, this file as it is (2026-12-15, commit d6fddcb): install 80 s, pipeline 4 min 39 s, CPU s
-# base 98, sft 21, prefs 9, reward 46, ppo 55, dpo 29, eval 15 (273 in all); SFT 72% grammatical at T=1; PPO
-# +0.587 gold at KL 1.41, 85% grammatical; DPO +0.603 at KL 2.62, 70%; reward model 0.805 vs Bayes 0.907,
-# Pearson with gold 0.876. The figures below are the steps that led here (measured under load).
-# Measured on 2026-12-15 with this file (a fresh run, then --resume after ppo.max_steps 30 -> 20; machine under
+# between stages are derived from output_dir. The schedules differ from the stage configs' (a 2-layer model,
+# half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
+# budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
+# depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# This file (hdemo, issue 16; 2026-12-15, 1 thread, load 2-3.5; runs/hdemo/final2, its ppo, dpo and eval from
+# --resume passes as those sections changed): CPU s base 77, sft 18, prefs 7, reward 28, ppo 23, dpo 11, eval 6
+# (172 in all), against 211 for the 4-layer file below rerun the same hour (load 1-4: base 78, sft 19, prefs 7,
+# reward 35, ppo 39, dpo 22, eval 10). At T=1: SFT 84% grammatical (was 72%); PPO +0.652 gold at KL 1.37, 81%
+# (was +0.587 at 1.41, 85%); DPO +0.580 at KL 2.43, 62% (was +0.603 at 2.62, 70%); reward model held-out
+# accuracy 0.818 (expected 0.817) against a Bayes ceiling of 0.896 (was 0.805 / 0.907), Pearson with gold
+# 0.934 (was 0.876).
+# What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
+# seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 steps 84%. (2) The
+# held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
+# the 1,200 held-out pairs were ~10 of its 35 CPU s; DPO's took over half of its wall time). (3) 2000 preference
+# prompts (was 1000, 12k pairs): the 2-layer reward model overfit 6k pairs (train 0.93, held-out 0.807). PPO
+# 20 steps at lr 7e-5 (30 steps: +0.747 at KL 2.15 but 76% grammatical); DPO beta 0.25 (beta 0.1 at lr 3e-4
+# or 5e-4: KL 5-6 and 48% grammatical). Tried and not kept, on the 4-layer chain (SFT 72%): SFT 600 steps or
+# batch 64 (0.80 either, 2x the SFT cost), batch 128 at lr 2e-3 (0.83, 4x), pretrain 1000 + SFT 800 (0.81);
+# reward model lr 3e-4 / 5e-4 / 3e-3, 2 epochs, weight decay 0.1: held-out expected accuracy 0.789-0.808
+# (1 epoch at 1e-3: 0.797), so it was not short of steps. What stands in the way there: on held-out pairs whose
+# responses differ in grammaticality it reaches 0.72 against a ceiling of 0.95 (0.85 vs 0.88 where both are
+# grammatical): it detects ungrammatical (mostly polarity-incoherent) text poorly. And gold Pearson >= 0.95
+# conflicts with fluent-preferring annotators: a model that scored exactly their utility u = gold +
+# [grammatical] would reach only 0.86 with gold on these samples (0.83 with the 4-layer SFT's); on grammatical
+# samples alone this reward model's Pearson with gold is 0.957.
+# The 4-layer file before (idle, fresh clone, commit d6fddcb): install 80 s, pipeline 4 min 39 s, CPU s base
+# 98, sft 21, prefs 9, reward 46, ppo 55, dpo 29, eval 15 (273 in all); SFT 72% grammatical at T=1; PPO +0.587
+# gold at KL 1.41, 85% grammatical; DPO +0.603 at KL 2.62, 70%; reward model 0.805 vs Bayes 0.907, Pearson with
+# gold 0.876. The figures below are the steps that led there (measured under load).
+# Measured on 2026-12-15 with the 4-layer file (a fresh run, then --resume after ppo.max_steps 30 -> 20; machine under
 # load 4-6): CPU s base 108, sft 25, prefs 9, reward 49, ppo 62, dpo 27, eval 23, all stages 303 (wall 486).
 # Evaluation at temperature 1 (report.md): SFT 72% grammatical (was 54%); PPO gold +0.69 over SFT at KL 1.6,
 # 59% grammatical (was +0.50 at KL 2.9); DPO +0.64 at KL 2.5, 53% grammatical (was +0.31 at KL 0.75); reward
@@ -43,9 +65,10 @@ eval_intermediate: true
 task:
   seed: 0
 pretrain:
+  num_layers: 2  # was 4 (see the header): more fluent at T=1 for the same steps, ~0.6x the cost of a step
   max_length: 64
   batch_size: 32
-  max_steps: 1500
+  max_steps: 2500
   lr: 2.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.03
@@ -55,14 +78,14 @@ pretrain:
 sft:
   max_length: 64
   batch_size: 32
-  max_steps: 300
+  max_steps: 500
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.05
   eval_every: 50
   log_every: 10
 preferences:
-  max_train_prompts: 1000
+  max_train_prompts: 2000
   max_test_prompts: 200
   max_gold_eval_prompts: 200
   completions_per_prompt: 4
@@ -78,12 +101,12 @@ reward:
   num_epochs: 1
   lr: 1.0e-3
   warmup_ratio: 0.05
-  eval_every: 25
+  eval_every: 100  # was 25: the 7 extra passes over the 1,200 held-out pairs were ~10 of the stage's 35 CPU s
   log_every: 5
 ppo:
-  max_steps: 20  # was 30: gold is +0.77 by step 20 (runs/h16/full), and the demo needs the 30 s
+  max_steps: 20
   batch_size: 64
-  lr: 5.0e-5
+  lr: 7.0e-5
   max_new_tokens: 24
   num_eval_prompts: 100
   eval_every: 10
@@ -92,12 +115,12 @@ ppo:
   grammar_check: rlhf.tasks.sentiment:grammatical_fraction
 dpo:
   max_length: 96
-  beta: 0.1
+  beta: 0.25  # was 0.1: on the 2-layer chain 0.1 ran to KL 5-6 at 48% grammatical
   batch_size: 32
-  max_steps: 64  # 2k of the 6k pairs, as many steps as before pairing: all
+  max_steps: 64  # 2k of the 12k pairs
   lr: 3.0e-4
   warmup_ratio: 0.1
-  eval_every: 10
+  eval_every: 32  # was 10: the held-out-pair evaluations (policy + reference) took over half of its wall time
   save_every: 16
   log_every: 5
 rloo:
