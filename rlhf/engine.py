@@ -43,7 +43,7 @@ Contracts:
   (:func:`resume_position`; otherwise a one-line UserError).
 - Checkpoints live in ``output_dir/checkpoints/step-NNNNNNN`` (``accelerator.save_state`` plus
   ``trainer_state.json``), are written to a temporary directory, sealed with ``manifest.json`` (size and
-  sha256 of every file, written last) and renamed, and only the last ``keep_checkpoints`` are kept.
+  checksum of every file, written last) and renamed, and only the last ``keep_checkpoints`` are kept.
   ``--resume`` takes the newest one that matches its manifest (a damaged one is reported in one line and
   passed over); ``restore`` loads it and cuts ``metrics.jsonl`` back to the rows written before it.
 - SIGINT/SIGTERM set a flag; at the next step boundary the run saves a checkpoint and raises

@@ -23,6 +23,34 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)  # tests run in parallel processes on 2 cores; tiny models gain nothing from threads
 
+
+class _CurrentStderr:
+    """Writes to whatever ``sys.stderr`` is now (a test's capsys stream, or the session's)."""
+
+    def write(self, text: str) -> int:
+        import sys
+
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        import sys
+
+        sys.stderr.flush()
+
+
+# transformers' library logger binds its StreamHandler to the sys.stderr of the moment it is first configured:
+# configured inside a test, it keeps that test's capsys stream, and once the stream is closed every later
+# transformers warning in the process prints a "--- Logging error ---" traceback into another test's stderr
+# (tests/reliability/test_bad_input.py failed that way when run on its own). Route it to the current stderr.
+import logging as _logging  # noqa: E402
+
+from transformers.utils import logging as _hf_logging  # noqa: E402
+
+_hf_logging.get_logger("transformers")  # configures the library root logger and its default handler
+for _handler in _logging.getLogger("transformers").handlers:
+    if isinstance(_handler, _logging.StreamHandler):
+        _handler.setStream(_CurrentStderr())
+
 TINY_LM = dict(hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64, max_position_embeddings=64)
 
 

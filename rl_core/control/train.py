@@ -19,7 +19,7 @@ Outputs in ``output_dir``: metrics.jsonl, checkpoints/step-N/ (periodic, resumab
 checkpoint layer of :mod:`rl_core.infra.checkpoint`), checkpoint.pt (final), learning_curve.png, summary.json.
 
 Resume (``resume=True``) continues from the newest checkpoints/step-N that matches its manifest
-(size and sha256 of its files, written last; a damaged one is reported and passed over);
+(size and checksum of its files, written last; a damaged one is reported and passed over);
 SIGINT/SIGTERM checkpoint after the current update and stop (exit 130/143). The checkpoint holds the
 agent, the optimiser, the normaliser, the pickled training envs and every RNG (action sampling,
 minibatch shuffles, torch/numpy globals), and evaluation episodes are seeded by their index, so a

@@ -2,7 +2,7 @@
 
 A checkpoint is a DIRECTORY ``ROOT/step-NNNNNNN`` holding whatever files its writer puts there (accelerate's
 ``save_state`` plus ``trainer_state.json`` for the LM engine; one ``torch.save`` file for control) and a
-``manifest.json`` (size and sha256 of every other file, :func:`rl_core.infra.runs.write_manifest`) written LAST.
+``manifest.json`` (size and xxh3-128 checksum of every other file, :func:`rl_core.infra.runs.write_manifest`) written LAST.
 A directory whose manifest is missing or disagrees with its files is incomplete or damaged, and resume passes
 over it. ``ROOT`` is usually ``output_dir/checkpoints`` (:data:`CHECKPOINT_DIR`).
 
@@ -131,7 +131,7 @@ def begin_checkpoint(root: str | Path, step: int, width: int = WIDTH) -> Path:
 
 
 def seal_checkpoint(tmp: str | Path, final: str | Path) -> Path:
-    """Write ``tmp``'s manifest (last: sizes and sha256 of every file, checked on resume) and rename ``tmp`` to
+    """Write ``tmp``'s manifest (last: sizes and checksums of every file, checked on resume) and rename ``tmp`` to
     ``final``, replacing an older checkpoint of the same step."""
     tmp, final = Path(tmp), Path(final)
     write_manifest(tmp / MANIFEST_FILE)

@@ -38,7 +38,7 @@ CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.jsonl"
 SUMMARY_FILE = "summary.json"
 LOCK_FILE = ".lock"
-INPUTS_FILE = "inputs.json"  # size and sha256 of the files the run reads, checked by --resume
+INPUTS_FILE = "inputs.json"  # size and checksum of the files the run reads, checked by --resume
 ASIDE_DIR = ".overwritten-run"  # the run --overwrite replaces, until the new one has started
 _ASIDE_PARTIAL = ".overwritten-run.partial"  # being filled: a kill part-way leaves it, restored at next start
 LOCKS_ENV = "RLHF_OUTPUT_DIR_LOCKS"  # JSON {output dir: pid}: the locks a launcher holds for the processes it starts
@@ -65,7 +65,7 @@ def prepare_output_dir(output_dir: str | Path, cfg: Any, *, overwrite: bool = Fa
     - a directory that already holds a run is refused unless ``overwrite`` (move it aside, delete it once the
       new run has started) or ``resume`` (continue it: its saved config must match ``cfg``, unless
       ``check_config`` is False: `rlhf pipeline` re-runs the stages whose config changed);
-    - with ``record_inputs``, the size and sha256 of every input file are saved as ``inputs.json``, and a
+    - with ``record_inputs``, the size and checksum of every input file are saved as ``inputs.json``, and a
       ``resume`` whose inputs have changed since is refused naming the changed file (unless
       ``accept_changed_inputs``: then the new fingerprints are recorded);
     - the resolved config is saved as ``config.yaml``.
@@ -147,7 +147,7 @@ def input_files(path: str | Path, depth: int = 3) -> list[Path]:
 
 
 def input_fingerprints(cfg: Any, inputs: dict[str, str | Path | None] | None = None) -> dict[str, Any]:
-    """``{field: {"path": value, "files": {relative path: {"size", "sha256"}}}}`` of every input path."""
+    """``{field: {"path": value, "files": {relative path: {"size", "xxh3_128"}}}}`` of every input path."""
     named = input_paths(cfg) + [(k, str(v)) for k, v in (inputs or {}).items() if v and _exists(v)]
     prints: dict[str, Any] = {}
     for name, value in named:
@@ -155,8 +155,7 @@ def input_fingerprints(cfg: Any, inputs: dict[str, str | Path | None] | None = N
         files = {}
         for f in input_files(root):
             try:
-                files[str(f.relative_to(root)) if f != root else f.name] = {"size": f.stat().st_size,
-                                                                            "sha256": _sha256(f)}
+                files[str(f.relative_to(root)) if f != root else f.name] = file_entry(f)
             except OSError as e:
                 raise UserError(f"{name} {value}: cannot read {f}: {os_error_text(e)}") from None
         prints[name] = {"path": value, "files": files}
@@ -178,7 +177,10 @@ def inputs_change(saved: dict[str, Any], now: dict[str, Any]) -> str | None:
                 return f"{name}: {path} is gone"
             if got["size"] != want["size"]:
                 return f"{name}: {path} changed ({want['size']} -> {got['size']} bytes)"
-            if got["sha256"] != want["sha256"]:
+            algo = DIGEST if DIGEST in want else "sha256"
+            if algo not in got:  # fingerprinted before with the other checksum: compare the file itself
+                got = {algo: file_digest(path, algo)}
+            if got[algo] != want[algo]:
                 return f"{name}: {path} changed (same size, different content)"
         for rel in sorted(set(new) - set(old)):
             return f"{name}: {root / rel} is new"
@@ -653,26 +655,51 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
 MANIFEST_FILE = "manifest.json"
 
 
-def _sha256(path: Path) -> str:
-    import hashlib
+DIGEST = "xxh3_128"  # the checksum new manifests and input fingerprints record
 
-    h = hashlib.sha256()
+
+def file_digest(path: Path, algo: str = DIGEST) -> str:
+    """Hex checksum of a file's bytes. ``xxh3_128`` (xxHash, already installed with ``datasets``) by default:
+    it detects truncated and damaged files as well as sha256 does, and hashes several times faster (about 4 GB/s
+    against 0.7 on this project's CPU), which matters for a 135M model's 1.6 GB checkpoint. It is not meant to
+    detect tampering. ``sha256`` reads manifests and fingerprints written before (their entries name it)."""
+    if algo == "sha256":
+        import hashlib
+
+        h: Any = hashlib.sha256()
+    elif algo == "xxh3_128":
+        import xxhash
+
+        h = xxhash.xxh3_128()
+    else:
+        raise ValueError(f"unknown checksum {algo!r}")
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
+        for block in iter(lambda: f.read(1 << 22), b""):
             h.update(block)
     return h.hexdigest()
 
 
+def file_entry(path: Path) -> dict[str, Any]:
+    """``{"size", "xxh3_128"}`` of one file, as manifests and input fingerprints record it."""
+    return {"size": path.stat().st_size, DIGEST: file_digest(path)}
+
+
+def same_content(path: Path, want: dict[str, Any]) -> bool:
+    """Whether ``path``'s bytes match a recorded entry's checksum (whichever of DIGEST and sha256 it names)."""
+    algo = DIGEST if DIGEST in want else "sha256"
+    return file_digest(path, algo) == want[algo]
+
+
 def write_manifest(manifest: Path, files: list[Path] | None = None) -> None:
-    """Record the size and sha256 of ``files`` (default: every file under the manifest's directory) in
+    """Record the size and checksum (:func:`file_entry`) of ``files`` (default: every file under the manifest's directory) in
     ``manifest``, written atomically and LAST: a checkpoint whose manifest is missing or disagrees with its
     files is incomplete or damaged (:func:`manifest_problem`)."""
     manifest = Path(manifest)
     root = manifest.parent
     if files is None:
         files = [p for p in sorted(root.rglob("*")) if p.is_file() and p != manifest]
-    entries = {str(p.relative_to(root)): {"size": p.stat().st_size, "sha256": _sha256(p)} for p in files}
-    write_json(manifest, {"format": "rlhf.manifest/1", "files": entries})
+    entries = {str(p.relative_to(root)): file_entry(p) for p in files}
+    write_json(manifest, {"format": "rlhf.manifest/2", "files": entries})
 
 
 def manifest_problem(manifest: Path) -> str | None:
@@ -693,8 +720,8 @@ def manifest_problem(manifest: Path) -> str | None:
             return f"{rel} is missing"
         if size != want["size"]:
             return f"{rel} has {size} bytes, {want['size']} were written"
-        if _sha256(p) != want["sha256"]:
-            return f"{rel} does not match its sha256"
+        if not same_content(p, want):
+            return f"{rel} does not match its checksum"
     return None
 
 

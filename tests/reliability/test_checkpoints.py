@@ -1,6 +1,6 @@
 """Atomic, verified checkpoints.
 
-* A checkpoint is written to a temporary name and renamed into place; its manifest (size and sha256 of every
+* A checkpoint is written to a temporary name and renamed into place; its manifest (size and checksum of every
   file) is written last, so a checkpoint directory (engine) or file (control) is either complete or
   recognisably not.
 * ``--resume`` verifies the newest checkpoint against its manifest; a truncated, altered or incomplete one is

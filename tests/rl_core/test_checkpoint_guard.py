@@ -52,7 +52,7 @@ def test_usable_checkpoint_passes_over_damaged_ones(tmp_path, capsys):
     assert usable_checkpoint(root) == step_dir(root, 1)
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and all(line.startswith("warning: checkpoint ") for line in err)
-    assert "does not match its sha256" in err[0] and "no manifest.json" in err[1]
+    assert "does not match its checksum" in err[0] and "no manifest.json" in err[1]
     assert usable_checkpoint(tmp_path / "none") is None
 
 
@@ -120,3 +120,53 @@ def test_check_finite_parameters_names_the_tensor():
     check_finite_parameters([("a", torch.ones(2)), ("steps", torch.tensor([1]))], "control", "env step 8")
     with pytest.raises(NonFiniteError, match=r"^control: parameter b is non-finite at env step 8; checkpoint not"):
         check_finite_parameters([("a", torch.ones(2)), ("b", torch.tensor([1.0, math.inf]))], "control", "env step 8")
+
+
+def test_check_finite_parameters_is_exact_whatever_the_sum():
+    big = torch.full((4,), 3e38)  # finite weights whose sum overflows to inf: not an error
+    check_finite_parameters([("big", big), ("neg", -big)], "sft", "step 1")
+    for bad in (torch.tensor([1.0, math.nan]), torch.tensor([-math.inf, 1.0]), torch.tensor([math.inf, -math.inf])):
+        with pytest.raises(NonFiniteError, match="parameter w is non-finite"):
+            check_finite_parameters([("w", bad)], "sft", "step 1")
+
+
+def test_manifest_checksum_is_xxh3_and_earlier_sha256_manifests_still_verify(tmp_path):
+    import hashlib
+    import json
+
+    import xxhash
+
+    from rl_core.infra.runs import manifest_problem, write_manifest
+
+    d = tmp_path / "ckpt"
+    d.mkdir()
+    (d / "w.bin").write_bytes(b"weights" * 1000)
+    write_manifest(d / MANIFEST_FILE)
+    entry = json.loads((d / MANIFEST_FILE).read_text())["files"]["w.bin"]
+    assert entry == {"size": 7000, "xxh3_128": xxhash.xxh3_128(b"weights" * 1000).hexdigest()}
+    assert manifest_problem(d / MANIFEST_FILE) is None
+    # a manifest of the earlier format (sha256) verifies the same files, and catches a changed byte
+    (d / MANIFEST_FILE).write_text(json.dumps({"format": "rlhf.manifest/1", "files": {
+        "w.bin": {"size": 7000, "sha256": hashlib.sha256(b"weights" * 1000).hexdigest()}}}))
+    assert manifest_problem(d / MANIFEST_FILE) is None
+    (d / "w.bin").write_bytes(b"Weights" + b"weights" * 999)
+    assert manifest_problem(d / MANIFEST_FILE) == "w.bin does not match its checksum"
+
+
+def test_inputs_recorded_with_sha256_by_an_earlier_version_still_compare(tmp_path):
+    import dataclasses
+    import hashlib
+
+    from rl_core.infra.runs import input_fingerprints, inputs_change
+
+    f = tmp_path / "train.jsonl"
+    f.write_text('{"text": "a"}\n')
+    cfg = dataclasses.make_dataclass("Cfg", [("output_dir", str)])(str(tmp_path / "out"))
+    now = input_fingerprints(cfg, {"train_data": f})
+    assert set(now["train_data"]["files"]["train.jsonl"]) == {"size", "xxh3_128"}
+    old = {"train_data": {"path": str(f), "files": {"train.jsonl": {
+        "size": f.stat().st_size, "sha256": hashlib.sha256(f.read_bytes()).hexdigest()}}}}
+    assert inputs_change(old, now) is None
+    f.write_text('{"text": "b"}\n')  # same size, other bytes
+    assert inputs_change(old, input_fingerprints(cfg, {"train_data": f})) == \
+        f"train_data: {f} changed (same size, different content)"
