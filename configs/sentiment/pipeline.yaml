@@ -8,10 +8,10 @@
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
 # This file (hdemo, issue 16; 2026-12-15, a fresh run, 1 thread, load 2.5-4; runs/hdemo/final3): pipeline
 # 4 min 32 s, CPU s base 84, sft 21, prefs 8, reward 31, ppo 24, dpo 11, eval 7 (186 in all), against 211 for the
-# 4-layer file below rerun the same hour (load 1-4: base 78, sft 19, prefs 7, reward 35, ppo 39, dpo 22, eval 10). At T=1: SFT 84% grammatical (was 72%); PPO +0.652 gold at KL 1.37, 81%
-# (was +0.587 at 1.41, 85%); DPO +0.580 at KL 2.43, 62% (was +0.603 at 2.62, 70%); reward model held-out
-# accuracy 0.818 (expected 0.817) against a Bayes ceiling of 0.896 (was 0.805 / 0.907), Pearson with gold
-# 0.934 (was 0.876).
+# 4-layer file below rerun the same hour (load 1-4: base 78, sft 19, prefs 7, reward 35, ppo 39, dpo 22,
+# eval 10). At T=1: SFT 84% grammatical (was 72%); PPO +0.652 gold at KL 1.37, 81% (was +0.587 at 1.41, 85%);
+# DPO +0.580 at KL 2.43, 62% (was +0.603 at 2.62, 70%); reward model held-out accuracy 0.818 (expected 0.817)
+# against a Bayes ceiling of 0.896 (was 0.805 / 0.907), Pearson with gold 0.934 (was 0.876).
 # What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
 # seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 steps 84%. (2) The
 # held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
