@@ -6,27 +6,31 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file (hdemo, issue 16; 2026-12-15, a fresh run, 1 thread, load 2.5-4; runs/hdemo/final3): pipeline
-# 4 min 32 s, CPU s base 84, sft 21, prefs 8, reward 31, ppo 24, dpo 11, eval 7 (186 in all), against 211 for the
-# 4-layer file below rerun the same hour (load 1-4: base 78, sft 19, prefs 7, reward 35, ppo 39, dpo 22,
-# eval 10). At T=1: SFT 84% grammatical (was 72%); PPO +0.652 gold at KL 1.37, 81% (was +0.587 at 1.41, 85%);
-# DPO +0.580 at KL 2.43, 62% (was +0.603 at 2.62, 70%); reward model held-out accuracy 0.818 (expected 0.817)
-# against a Bayes ceiling of 0.896 (was 0.805 / 0.907), Pearson with gold 0.934 (was 0.876).
+# This file (hdemo, issue 16; 2026-12-15 14:26-14:32, nearly idle, 1 thread; runs/hdemo/final4, ppo/dpo/eval
+# from a --resume pass after ppo.max_steps 20 -> 25, dpo.lr 3e-4 -> 4e-4): CPU s base 96, sft 17, prefs 7, reward
+# 27, ppo 25, dpo 9, eval 7 (189 in all), against 203 for the 4-layer file below rerun right after (base 78, sft
+# 17, prefs 6, reward 32, ppo 40, dpo 20, eval 9; pipeline 3:27). At T=1: SFT 88% grammatical (was 72%); PPO
+# +0.585 gold at KL 1.25, 87% (the old file: +0.587 at 1.41, 85%, and +0.637 at 1.58, 79% in the rerun: PPO
+# varies run to run); DPO +0.432 at KL 1.34, 87% (was +0.603 at 2.62, 70%); reward model held-out accuracy
+# 0.831 (expected 0.838) against a Bayes ceiling of 0.902 (was 0.805 / 0.907), Pearson with gold 0.953 (was
+# 0.876). The same file with 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4 (runs/hdemo/final3, load 2.5-4,
+# 186 CPU s): SFT 84%, PPO +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with 62%, RM 0.818 / 0.896, 0.934;
+# 3000 steps with PPO 20 steps, DPO lr 3e-4: PPO +0.533 at KL 1.12, DPO +0.415 at KL 0.85, both 89%.
 # What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
-# seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 steps 84%. (2) The
-# held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
-# the 1,200 held-out pairs were ~10 of its 35 CPU s; DPO's took over half of its wall time). (3) 2000 preference
+# seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 84%, 3000 + 500
+# 88%. (2) The held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9
+# passes over the 1,200 held-out pairs were ~10 of its 35 CPU s; DPO's took over half of its wall time). (3) 2000 preference
 # prompts (was 1000, 12k pairs): the 2-layer reward model overfit 6k pairs (train 0.93, held-out 0.807). PPO
-# 20 steps at lr 7e-5 (30 steps: +0.747 at KL 2.15 but 76% grammatical); DPO beta 0.25 (beta 0.1 at lr 3e-4
+# lr 7e-5 (at 2500 steps, 30 PPO steps: +0.747 at KL 2.15 but 76% grammatical); DPO beta 0.25 (beta 0.1 at lr 3e-4
 # or 5e-4: KL 5-6 and 48% grammatical). Tried and not kept, on the 4-layer chain (SFT 72%): SFT 600 steps or
 # batch 64 (0.80 either, 2x the SFT cost), batch 128 at lr 2e-3 (0.83, 4x), pretrain 1000 + SFT 800 (0.81);
 # reward model lr 3e-4 / 5e-4 / 3e-3, 2 epochs, weight decay 0.1: held-out expected accuracy 0.789-0.808
 # (1 epoch at 1e-3: 0.797), so it was not short of steps. What stands in the way there: on held-out pairs whose
-# responses differ in grammaticality it reaches 0.72 against a ceiling of 0.95 (0.85 vs 0.88 where both are
-# grammatical): it detects ungrammatical (mostly polarity-incoherent) text poorly. And gold Pearson >= 0.95
-# conflicts with fluent-preferring annotators: a model that scored exactly their utility u = gold +
-# [grammatical] would reach only 0.86 with gold on these samples (0.83 with the 4-layer SFT's); on grammatical
-# samples alone this reward model's Pearson with gold is 0.957.
+# responses differ in grammaticality this file's reward model reaches 0.74 against a ceiling of 0.95 (0.86 vs
+# 0.89 where both are grammatical): it detects ungrammatical (mostly polarity-incoherent) text poorly. Gold
+# Pearson is no measure of that: a model that scored exactly the annotators' utility u = gold + [grammatical]
+# would reach only 0.85 with gold on these samples (0.83 on the 4-layer SFT's); this one reaches 0.953 because
+# it follows gold more than grammaticality (Pearson with u 0.87; with gold on the grammatical samples 0.97).
 # The 4-layer file before (idle, fresh clone, commit d6fddcb): install 80 s, pipeline 4 min 39 s, CPU s base
 # 98, sft 21, prefs 9, reward 46, ppo 55, dpo 29, eval 15 (273 in all); SFT 72% grammatical at T=1; PPO +0.587
 # gold at KL 1.41, 85% grammatical; DPO +0.603 at KL 2.62, 70%; reward model 0.805 vs Bayes 0.907, Pearson with
@@ -67,7 +71,7 @@ pretrain:
   num_layers: 2  # was 4 (see the header): more fluent at T=1 for the same steps, ~0.6x the cost of a step
   max_length: 64
   batch_size: 32
-  max_steps: 2500
+  max_steps: 3000
   lr: 2.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.03
@@ -103,7 +107,7 @@ reward:
   eval_every: 100  # was 25: the 7 extra passes over the 1,200 held-out pairs were ~10 of the stage's 35 CPU s
   log_every: 5
 ppo:
-  max_steps: 20
+  max_steps: 25
   batch_size: 64
   lr: 7.0e-5
   max_new_tokens: 24
@@ -117,7 +121,7 @@ dpo:
   beta: 0.25  # was 0.1: on the 2-layer chain 0.1 ran to KL 5-6 at 48% grammatical
   batch_size: 32
   max_steps: 64  # 2k of the 12k pairs
-  lr: 3.0e-4
+  lr: 4.0e-4
   warmup_ratio: 0.1
   eval_every: 32  # was 10: the held-out-pair evaluations (policy + reference) took over half of its wall time
   save_every: 16
