@@ -17,20 +17,20 @@
 # 186 CPU s): SFT 84%, PPO +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with 62%, RM 0.818 / 0.896, 0.934;
 # 3000 steps with PPO 20 steps, DPO lr 3e-4: PPO +0.533 at KL 1.12, DPO +0.415 at KL 0.85, both 89%.
 # What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
-# seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 84%, 3000 + 500
-# 88%. (2) The held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9
-# passes over the 1,200 held-out pairs were ~10 of its 35 CPU s; DPO's took over half of its wall time).
-# (3) 2000 preference prompts (was 1000, 12k pairs): the 2-layer reward model overfit 6k pairs (train 0.93,
-# held-out 0.807). PPO lr 7e-5 (at 2500 steps, 30 PPO steps: +0.747 at KL 2.15 but 76% grammatical); DPO
-# beta 0.25 (beta 0.1 at lr 3e-4 or 5e-4: KL 5-6 and 48% grammatical). Tried and not kept, on the 4-layer chain (SFT 72%): SFT 600 steps or
-# batch 64 (0.80 either, 2x the SFT cost), batch 128 at lr 2e-3 (0.83, 4x), pretrain 1000 + SFT 800 (0.81);
-# reward model lr 3e-4 / 5e-4 / 3e-3, 2 epochs, weight decay 0.1: held-out expected accuracy 0.789-0.808
-# (1 epoch at 1e-3: 0.797), so it was not short of steps. What stands in the way there: on held-out pairs whose
-# responses differ in grammaticality this file's reward model reaches 0.74 against a ceiling of 0.95 (0.86 vs
-# 0.89 where both are grammatical): it detects ungrammatical (mostly polarity-incoherent) text poorly. Gold
-# Pearson is no measure of that: a model that scored exactly the annotators' utility u = gold + [grammatical]
-# would reach only 0.85 with gold on these samples (0.83 on the 4-layer SFT's); this one reaches 0.953 because
-# it follows gold more than grammaticality (Pearson with u 0.87; with gold on the grammatical samples 0.97).
+# seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 84%, 3000 + 500 88%.
+# (2) The held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
+# the 1,200 held-out pairs were ~10 of its 35 CPU s; DPO's took over half of its wall time). (3) 2000 preference
+# prompts (was 1000, 12k pairs): the 2-layer reward model overfit 6k pairs (train 0.93, held-out 0.807). PPO lr 7e-5
+# (at 2500 steps, 30 PPO steps: +0.747 at KL 2.15 but 76% grammatical); DPO beta 0.25 (beta 0.1 at lr 3e-4 or 5e-4:
+# KL 5-6 and 48% grammatical). Tried and not kept, on the 4-layer chain (SFT 72%): SFT 600 steps or batch 64 (0.80
+# either, 2x the SFT cost), batch 128 at lr 2e-3 (0.83, 4x), pretrain 1000 + SFT 800 (0.81); reward model lr 3e-4 /
+# 5e-4 / 3e-3, 2 epochs, weight decay 0.1: held-out expected accuracy 0.789-0.808 (1 epoch at 1e-3: 0.797), so it
+# was not short of steps. What stands in the way there: on held-out pairs whose responses differ in grammaticality
+# this file's reward model reaches 0.74 against a ceiling of 0.95 (0.86 vs 0.89 where both are grammatical): it
+# detects ungrammatical (mostly polarity-incoherent) text poorly. Gold Pearson is no measure of that: a model that
+# scored exactly the annotators' utility u = gold + [grammatical] would reach only 0.85 with gold on these samples
+# (0.83 on the 4-layer SFT's); this one reaches 0.953 because it follows gold more than grammaticality (Pearson with
+# u 0.87; with gold on the grammatical samples 0.97).
 # The 4-layer file before (idle, fresh clone, commit d6fddcb): install 80 s, pipeline 4 min 39 s, CPU s base
 # 98, sft 21, prefs 9, reward 46, ppo 55, dpo 29, eval 15 (273 in all); SFT 72% grammatical at T=1; PPO +0.587
 # gold at KL 1.41, 85% grammatical; DPO +0.603 at KL 2.62, 70%; reward model 0.805 vs Bayes 0.907, Pearson with
