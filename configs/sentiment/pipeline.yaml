@@ -6,16 +6,16 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file (hdemo, issue 16; 2026-12-15 14:26-14:32, nearly idle, 1 thread; runs/hdemo/final4, ppo/dpo/eval
-# from a --resume pass after ppo.max_steps 20 -> 25, dpo.lr 3e-4 -> 4e-4): CPU s base 96, sft 17, prefs 7, reward
-# 27, ppo 25, dpo 9, eval 7 (189 in all), against 203 for the 4-layer file below rerun right after (base 78, sft
-# 17, prefs 6, reward 32, ppo 40, dpo 20, eval 9; pipeline 3:27). At T=1: SFT 88% grammatical (was 72%); PPO
-# +0.585 gold at KL 1.25, 87% (the old file: +0.587 at 1.41, 85%, and +0.637 at 1.58, 79% in the rerun: PPO
-# varies run to run); DPO +0.432 at KL 1.34, 87% (was +0.603 at 2.62, 70%); reward model held-out accuracy
-# 0.831 (expected 0.838) against a Bayes ceiling of 0.902 (was 0.805 / 0.907), Pearson with gold 0.953 (was
-# 0.876). The same file with 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4 (runs/hdemo/final3, load 2.5-4,
-# 186 CPU s): SFT 84%, PPO +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with 62%, RM 0.818 / 0.896, 0.934;
-# 3000 steps with PPO 20 steps, DPO lr 3e-4: PPO +0.533 at KL 1.12, DPO +0.415 at KL 0.85, both 89%.
+# This file (hdemo, issue 16; 2026-12-15 14:35, a fresh run, nearly idle, 1 thread; runs/hdemo/final5): pipeline
+# 2:48, CPU s base 78, sft 15, prefs 7, reward 24, ppo 25, dpo 9, eval 6 (164 in all), against 203 for the 4-layer
+# file below rerun at 14:31 (runs/hdemo/old_idle: base 78, sft 17, prefs 6, reward 32, ppo 40, dpo 20, eval 9;
+# pipeline 3:27). At T=1: SFT 88% grammatical (was 72%); PPO +0.585 gold at KL 1.25, 87% (the old file: +0.587 at
+# 1.41, 85%, and +0.637 at 1.58, 79% in the rerun: PPO varies run to run); DPO +0.432 at KL 1.34, 87% (was +0.603 at
+# 2.62, 70%); reward model held-out accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902 (was 0.805 /
+# 0.907), Pearson with gold 0.953 (was 0.876). The same file with 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4
+# (runs/hdemo/final3, load 2.5-4, 186 CPU s): SFT 84%, PPO +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with
+# 62%, RM 0.818 / 0.896, 0.934; 3000 steps with PPO 20 steps, DPO lr 3e-4: PPO +0.533 at KL 1.12, DPO +0.415 at KL
+# 0.85, both 89%.
 # What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
 # seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 84%, 3000 + 500 88%.
 # (2) The held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
