@@ -1,4 +1,4 @@
-# `make demo`: the whole story on the embedded sentiment task in one run directory, in about 5 minutes of CPU on
+# `make demo`: the whole story on the embedded sentiment task in one run directory, in about 3 minutes of CPU on
 # 2 cores (see the measured figures below): task -> base model -> SFT -> preference pairs -> reward model -> PPO and DPO -> evaluation -> report.
 #   .venv/bin/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
 # Each section is that stage's own config (configs/sentiment/<stage>.yaml, `rlhf <stage> --help`); the paths
@@ -6,16 +6,16 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file (hdemo, issue 16; 2026-12-15 14:35, a fresh run, nearly idle, 1 thread; runs/hdemo/final5): pipeline
-# 2:48, CPU s base 78, sft 15, prefs 7, reward 24, ppo 25, dpo 9, eval 6 (164 in all), against 203 for the 4-layer
-# file below rerun at 14:31 (runs/hdemo/old_idle: base 78, sft 17, prefs 6, reward 32, ppo 40, dpo 20, eval 9;
-# pipeline 3:27). At T=1: SFT 88% grammatical (was 72%); PPO +0.585 gold at KL 1.25, 87% (the old file: +0.587 at
-# 1.41, 85%, and +0.637 at 1.58, 79% in the rerun: PPO varies run to run); DPO +0.432 at KL 1.34, 87% (was +0.603 at
-# 2.62, 70%); reward model held-out accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902 (was 0.805 /
-# 0.907), Pearson with gold 0.953 (was 0.876). The same file with 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4
-# (runs/hdemo/final3, load 2.5-4, 186 CPU s): SFT 84%, PPO +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with
-# 62%, RM 0.818 / 0.896, 0.934; 3000 steps with PPO 20 steps, DPO lr 3e-4: PPO +0.533 at KL 1.12, DPO +0.415 at KL
-# 0.85, both 89%.
+# This file, a fresh clone on an idle machine, 1 thread (2026-12-15 15:15, commit 2329e75 with ppo.max_steps 25;
+# then ppo.max_steps 30, the rest identical, 15:26): make demo 218 s with installation, pipeline 2:42 (CPU s base
+# 76, sft 14, prefs 6, reward 24, ppo 24, dpo 8, eval 7). At T=1: SFT 88% grammatical; PPO 30 steps +0.678 gold at
+# KL 1.95 with 85% (25 steps: +0.585 at KL 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%); DPO +0.432 at KL 1.34 with
+# 87% (96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL 3.00, 73%: not kept); reward model held-out
+# accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902, Pearson with gold 0.953.
+# Before (hdemo, 14:35, runs/hdemo/final5, ppo 25 steps): the same figures; the 4-layer file rerun at 14:31
+# (runs/hdemo/old_idle): pipeline 3:27, 203 CPU s, SFT 72%, PPO +0.637 at KL 1.58 with 79%, DPO +0.603 at KL 2.62
+# with 70%. With 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4 (runs/hdemo/final3, load 2.5-4): SFT 84%, PPO
+# +0.652 at KL 1.37 with 81%, DPO +0.580 at KL 2.43 with 62%, RM 0.818 / 0.896, 0.934.
 # What paid: (1) pretrain.num_layers 2 (was 4): at the same 1500 + 300 steps SFT is 78% grammatical (2 sampling
 # seeds, vs 72%) and each step costs ~0.6x, in every stage; 2000 + 500 steps 81%, 2500 + 500 84%, 3000 + 500 88%.
 # (2) The held-out evaluations: reward eval_every 25 -> 100 and dpo 10 -> 32 (7 of the reward stage's 9 passes over
@@ -107,7 +107,7 @@ reward:
   eval_every: 100  # was 25: the 7 extra passes over the 1,200 held-out pairs were ~10 of the stage's 35 CPU s
   log_every: 5
 ppo:
-  max_steps: 25
+  max_steps: 30  # 25: +0.585 gold at KL 1.25 (87% grammatical); 30: +0.678 at KL 1.95 (85%); 40: 83%
   batch_size: 64
   lr: 7.0e-5
   max_new_tokens: 24
