@@ -6,9 +6,8 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file, a fresh clone on an idle machine, 1 thread (2026-12-15 15:15, commit 2329e75 with ppo.max_steps 25;
-# then ppo.max_steps 30, the rest identical, 15:26): make demo 218 s with installation, pipeline 2:42 (CPU s base
-# 76, sft 14, prefs 6, reward 24, ppo 24, dpo 8, eval 7). At T=1: SFT 88% grammatical; PPO 30 steps +0.678 gold at
+# This file, a fresh clone on an idle machine, 1 thread (2026-12-15 15:30, commit 6587432): make demo 219 s with
+# installation, pipeline 2:44 (CPU s base 72, sft 13, prefs 6, reward 23, ppo 30, dpo 8, eval 7). At T=1: SFT 88% grammatical; PPO 30 steps +0.678 gold at
 # KL 1.95 with 85% (25 steps: +0.585 at KL 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%); DPO +0.432 at KL 1.34 with
 # 87% (96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL 3.00, 73%: not kept); reward model held-out
 # accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902, Pearson with gold 0.953.
