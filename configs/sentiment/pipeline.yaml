@@ -11,6 +11,9 @@
 # KL 1.95 with 85% (25 steps: +0.585 at KL 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%); DPO +0.432 at KL 1.34 with
 # 87% (96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL 3.00, 73%: not kept); reward model held-out
 # accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902, Pearson with gold 0.953.
+# Tried and not kept (15:38, idle, same clone): pretrain 4500 steps: SFT 91% grammatical, RM 0.842 / 0.902 but
+# Pearson 0.945, PPO +0.608 at KL 1.82 with 78%, DPO +0.510 at KL 2.25 with 70% (200 CPU s): the aligned models
+# lose more fluency than SFT gains.
 # Before (hdemo, 14:35, runs/hdemo/final5, ppo 25 steps): the same figures; the 4-layer file rerun at 14:31
 # (runs/hdemo/old_idle): pipeline 3:27, 203 CPU s, SFT 72%, PPO +0.637 at KL 1.58 with 79%, DPO +0.603 at KL 2.62
 # with 70%. With 2500 pretraining steps, PPO 20 steps, DPO lr 3e-4 (runs/hdemo/final3, load 2.5-4): SFT 84%, PPO
