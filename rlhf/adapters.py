@@ -107,10 +107,17 @@ class AdapterDisabled:
     def __init__(self, model: Any):
         self.model = model
 
-    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        """The context every call of the reference runs in: no gradients, the adapter switched off (also entered
+        by :mod:`rlhf.fast_forward`, which runs the peft model's weights without calling it)."""
         import torch
 
         with torch.no_grad(), adapter_disabled(self.model):
+            yield
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        with self.active():
             return self.model(*args, **kwargs)
 
     def forward(self, *args: Any, **kwargs: Any) -> Any:

@@ -38,7 +38,7 @@ import contextlib
 import os
 import sys
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from contextlib import AbstractContextManager as ContextManager
 from dataclasses import dataclass
 
@@ -353,18 +353,11 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
 def _adapter_disabled_target(model: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[], ContextManager]]:
     """``(model, no context)``, or for :class:`rlhf.adapters.AdapterDisabled` (the LoRA reference: the policy
     with its adapter off, without gradients) the peft model and the context its own call runs in."""
-    from rlhf.adapters import AdapterDisabled, adapter_disabled  # here: rlhf.adapters imports the model stack
+    from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
 
     if not isinstance(model, AdapterDisabled):
         return model, contextlib.nullcontext
-    peft_model = model.model
-
-    @contextlib.contextmanager
-    def context() -> Iterator[None]:
-        with torch.no_grad(), adapter_disabled(peft_model):
-            yield
-
-    return peft_model, context
+    return model.model, model.active
 
 
 def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:

@@ -177,10 +177,8 @@ def inputs_change(saved: dict[str, Any], now: dict[str, Any]) -> str | None:
                 return f"{name}: {path} is gone"
             if got["size"] != want["size"]:
                 return f"{name}: {path} changed ({want['size']} -> {got['size']} bytes)"
-            algo = DIGEST if DIGEST in want else "sha256"
-            if algo not in got:  # fingerprinted before with the other checksum: compare the file itself
-                got = {algo: file_digest(path, algo)}
-            if got[algo] != want[algo]:
+            # recorded with today's checksum: compare the two; by an earlier version (sha256): hash the file again
+            if not (got[DIGEST] == want[DIGEST] if DIGEST in want else same_content(path, want)):
                 return f"{name}: {path} changed (same size, different content)"
         for rel in sorted(set(new) - set(old)):
             return f"{name}: {root / rel} is new"

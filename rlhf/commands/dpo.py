@@ -376,6 +376,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     #    policy itself before its first update (no second model loaded)
     self_reference = policy_is_reference(cfg)
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device, load_reference=not self_reference)
+    reference_model_loaded = reference is not None  # a model of its own (not LoRA's, not the policy itself)
     policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
     policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
     if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
@@ -436,7 +437,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "loss_type": cfg.loss_type,
         "beta": cfg.beta,
         "precompute_ref": cfg.precompute_ref,
-        "reference_model_loaded": cfg.loss_type not in REFERENCE_FREE and not cfg.peft.enabled and not self_reference,
+        "reference_model_loaded": reference_model_loaded,
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,
