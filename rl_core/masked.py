@@ -39,6 +39,13 @@ def _sum(x: torch.Tensor, dim: Dim) -> torch.Tensor:
     return x.sum() if dim is None else x.sum(dim=dim)
 
 
+def _count(x: torch.Tensor, dim: Dim) -> int:
+    """How many elements ``_sum(x, dim)`` adds into each of its results."""
+    if dim is None:
+        return x.numel()
+    return math.prod(x.shape[d] for d in ((dim,) if isinstance(dim, int) else dim))
+
+
 def masked_sum(x: torch.Tensor, mask: torch.Tensor | None = None, dim: Dim = None) -> torch.Tensor:
     """Sum of ``x`` over the real elements, over ``dim`` (``None``: all dims, a 0-d tensor).
 
@@ -64,6 +71,8 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor | None = None, dim: Dim = No
             if mask[i]: s += x[i]; n += 1
         mean = s / max(n, 1)
     """
+    if mask is None:  # every element is real: the same value without building and applying an all-true mask
+        return _sum(x, dim) / max(_count(x, dim), 1)
     x, keep = _broadcast(x, mask)
     total = _sum(torch.where(keep, x, torch.zeros_like(x)), dim)
     count = _sum(keep.to(total.dtype), dim)

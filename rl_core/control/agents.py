@@ -16,6 +16,7 @@ Shapes: ``obs`` ``[N, obs_dim]``; ``actions`` ``[N]`` (int64, Discrete) or ``[N,
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -128,6 +129,54 @@ class ActorCritic(nn.Module):
             actions = out if deterministic else out + std * torch.randn(out.shape, generator=generator)
             logprobs = self._gaussian_logprob(out, actions)
         return actions, logprobs, self.value(obs) if with_value else None
+
+    def rollout_sampler(self, generator: torch.Generator | None, n_steps: int, n_envs: int
+                        ) -> Callable[[int, np.ndarray], np.ndarray]:
+        """The rollout's per-step sampler, ``(t, obs [N, obs_dim] float32) -> actions`` (numpy), for a
+        rollout of ``n_steps`` steps of ``n_envs`` envs under the current (fixed) weights.
+
+        The same policy as :meth:`act`, written in numpy on a copy of the actor's weights: on the
+        few-rows-per-step batch of a rollout a 64-unit MLP costs about 1 us per numpy op against about 4
+        per torch op, and the step is all dispatch. Discrete: the inverse-CDF draw of :meth:`act` with its
+        uniforms drawn up front as one ``[n_steps, n_envs, 1]`` tensor (the generator's stream is the same
+        as ``n_steps`` draws of ``[n_envs, 1]``). Box: ``mean + std * eps`` with ``eps`` drawn from the
+        generator each step (a batched normal draw takes another stream). The two libraries' BLAS round
+        the last bit differently, so a probability can differ by an ulp from the torch forward; the
+        rollout's log-probs are computed afterwards in one batch by :meth:`evaluate` (torch), which the
+        update then differentiates against.
+        """
+        layers = []
+        for layer in self.actor:
+            if type(layer) is nn.Linear:
+                layers.append((np.ascontiguousarray(layer.weight.detach().numpy().T), layer.bias.detach().numpy().copy()))
+            elif type(layer) is nn.Tanh:
+                layers.append(np.tanh)
+            elif type(layer) is nn.ReLU:
+                layers.append(lambda x: np.maximum(x, 0.0))
+            else:
+                raise TypeError(f"rollout_sampler: unsupported actor layer {type(layer).__name__}")
+
+        def forward(x: np.ndarray) -> np.ndarray:
+            for layer in layers:
+                x = x @ layer[0] + layer[1] if type(layer) is tuple else layer(x)
+            return x
+
+        if self.kind == "discrete":
+            u = torch.rand((n_steps, n_envs, 1), generator=generator).numpy()
+            last = self.actor[-1].out_features - 1
+
+            def sample(t: int, obs: np.ndarray) -> np.ndarray:
+                logits = forward(obs)
+                cdf = np.cumsum(np.exp(logits - logits.max(axis=-1, keepdims=True)), axis=-1)
+                # a = #{k : cdf_k <= u * total}; the minimum guards rounding of the last cdf entry
+                return np.minimum((cdf <= u[t] * cdf[:, -1:]).sum(axis=-1), last)
+        else:
+            std = self.log_std.detach().exp().numpy().copy()
+
+            def sample(t: int, obs: np.ndarray) -> np.ndarray:
+                mean = forward(obs)
+                return mean + std * torch.randn(mean.shape, generator=generator).numpy()
+        return sample
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

@@ -44,7 +44,7 @@ from rl_core.control.run import (
     rng_state,
 )
 from rl_core.infra.config import UserError
-from rl_core.infra.guard import NonFiniteGuard
+from rl_core.infra.guard import NonFiniteGuard, clip_grad_norm_
 from rl_core.offpolicy import (
     clipped_double_q_target,
     deterministic_actor_loss,
@@ -279,7 +279,7 @@ def _step(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: t
     norm = None
     finite = math.isfinite(loss)
     if max_grad_norm is not None:
-        norm = float(torch.nn.utils.clip_grad_norm_(params, max_grad_norm))
+        norm = float(clip_grad_norm_(params, max_grad_norm))
         finite = finite and math.isfinite(norm)
     if finite:
         optimizer.step()

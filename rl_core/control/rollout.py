@@ -202,8 +202,7 @@ class RolloutCollector:
         if not (np.isfinite(rewards).all() and np.isfinite(obs).all()):
             self.nonfinite_steps += 1
 
-    def _env_actions(self, actions: torch.Tensor) -> np.ndarray:
-        a = actions.numpy()
+    def _env_actions(self, a: np.ndarray) -> np.ndarray:
         if self.spec["kind"] == "box":
             return np.clip(a, self.spec["low"], self.spec["high"])
         return a
@@ -222,20 +221,22 @@ class RolloutCollector:
         # per-step results go into preallocated [T, N] numpy arrays (one tensor each at the end): the
         # per-step cost of a 64-unit policy is mostly Python/numpy/torch dispatch, not arithmetic
         obs_np = np.empty((T, N, self.obs.shape[-1]), np.float32)  # normalised, C-ordered (see _tensor)
+        act_np = (np.empty((T, N), np.int64) if self.spec["kind"] == "discrete"
+                  else np.empty((T, N, self.spec["dim"]), np.float32))
         rew_np = np.empty((T, N), np.float32)
         term_np, trunc_np, mask_np = (np.empty((T, N), bool) for _ in range(3))
-        act_buf, logp_buf, final_values = [], [], {}
+        final_values = {}
         episode_returns: list[float] = []
         episode_lengths: list[int] = []
         all_real = np.ones(N, bool)
         next_step = self.mode == "next_step"
+        # the weights are fixed during the rollout: actions come from a numpy copy of the actor, and the
+        # log-probs and values of all T x N slots from one batched torch pass after the loop
+        sample = agent.rollout_sampler(generator, T, N)
         for t in range(T):
             obs_np[t] = self.normalizer.obs(self.obs)
-            obs_t = torch.from_numpy(obs_np[t])  # a view of a row that is never written again
-            with torch.inference_mode():
-                # the critic is fixed during the rollout: its values come in one batch after the loop
-                actions, logprobs, _ = agent.act(obs_t, generator, with_value=False)
-            next_obs, rewards, terminated, truncated, infos = self.envs.step(self._env_actions(actions))
+            act_np[t] = sample(t, obs_np[t])
+            next_obs, rewards, terminated, truncated, infos = self.envs.step(self._env_actions(act_np[t]))
             terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
             self._check_finite(next_obs, rewards)
             # NEXT_STEP: a sub-env that ended last step was only reset now -- not a transition.
@@ -262,8 +263,6 @@ class RolloutCollector:
                 self.episode_return[done] = 0.0
                 self.episode_length[done] = 0
 
-            act_buf.append(actions)
-            logp_buf.append(logprobs)
             rew_np[t] = self.normalizer.reward(rewards, done, mask)
             np.logical_and(terminated, mask, out=term_np[t])
             np.logical_and(truncated, mask, out=trunc_np[t])
@@ -274,10 +273,12 @@ class RolloutCollector:
             self.autoreset = done if next_step else np.zeros(N, bool)
 
         obs_all = torch.from_numpy(obs_np).transpose(0, 1).contiguous()  # [N, T, obs_dim]
+        actions = torch.from_numpy(act_np).transpose(0, 1).contiguous()  # [N, T] or [N, T, act_dim]
         with torch.inference_mode():
             last = agent.value(_tensor(self.normalizer.obs(self.obs)))
-            values = agent.value(obs_all.flatten(0, 1))
+            logprobs, _, values = agent.evaluate(obs_all.flatten(0, 1), actions.flatten(0, 1))
         # [N, T]; clone leaves inference mode
+        logprobs = logprobs.reshape(N, T).clone()
         values = torch.zeros(N, T) if values is None else values.reshape(N, T).clone()
         last = torch.zeros(N) if last is None else last.clone()
         # next_values[:, t] = V(obs of slot t+1): in NEXT_STEP that is the true final obs after an
@@ -293,8 +294,8 @@ class RolloutCollector:
         terminated, truncated, mask = nt(term_np), nt(trunc_np), nt(mask_np)
         return {
             "obs": obs_all,
-            "actions": torch.stack(act_buf, dim=1).clone(),
-            "logprobs": torch.stack(logp_buf, dim=1).clone(),
+            "actions": actions,
+            "logprobs": logprobs,
             "values": values,
             "next_values": next_values,
             "rewards": nt(rew_np),

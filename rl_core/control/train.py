@@ -60,6 +60,7 @@ from rl_core.control.run import (
     rng_state,
 )
 from rl_core.infra.config import UserError
+from rl_core.infra.guard import clip_grad_norm_
 from rl_core.infra.runs import SUMMARY_FILE, write_json
 from rl_core.kl import kl_estimate, ppo_penalty_coef_update
 from rl_core.losses import value_loss
@@ -129,7 +130,7 @@ def train_onpolicy(cfg: ControlConfig, resume: bool = False) -> dict[str, Any]:
 
     def clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float) -> float:
         # the non-finite guard: a NaN/inf loss or gradient never reaches the weights (Adam skips grad-less params)
-        norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+        norm = float(clip_grad_norm_(params, max_norm))
         if math.isfinite(norm):
             guard.ok()
         else:

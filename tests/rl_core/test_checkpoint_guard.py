@@ -22,7 +22,13 @@ from rl_core.infra.checkpoint import (
     write_checkpoint,
 )
 from rl_core.infra.config import UserError
-from rl_core.infra.guard import NonFiniteError, NonFiniteGuard, check_finite_parameters, guarded_clip_grad_norm
+from rl_core.infra.guard import (
+    NonFiniteError,
+    NonFiniteGuard,
+    check_finite_parameters,
+    clip_grad_norm_,
+    guarded_clip_grad_norm,
+)
 from rl_core.infra.runs import MANIFEST_FILE
 
 
@@ -170,3 +176,23 @@ def test_inputs_recorded_with_sha256_by_an_earlier_version_still_compare(tmp_pat
     f.write_text('{"text": "b"}\n')  # same size, other bytes
     assert inputs_change(old, input_fingerprints(cfg, {"train_data": f})) == \
         f"train_data: {f} changed (same size, different content)"
+
+
+@pytest.mark.parametrize("max_norm", [math.inf, 1e6, 0.05])
+def test_clip_grad_norm_is_torchs_bit_for_bit(max_norm):
+    """rl_core's clip_grad_norm_ against torch.nn.utils.clip_grad_norm_ on the same gradients: the same norm
+    and the same clipped gradients, to the bit (unclipped, barely clipped and clipped)."""
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(s)) for s in ((64, 4), (64,), (1, 64), (1,))]
+    grads = [torch.randn_like(p) for p in params]
+    twins = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    for p, q, g in zip(params, twins, grads):
+        p.grad, q.grad = g.clone(), g.clone()
+    twins[2].grad = None  # a parameter without a gradient is passed over by both
+    params[2].grad = None
+    ours = clip_grad_norm_(params, max_norm)
+    theirs = torch.nn.utils.clip_grad_norm_(twins, max_norm)
+    assert torch.equal(ours, theirs)
+    for p, q in zip(params, twins):
+        assert (p.grad is None and q.grad is None) or torch.equal(p.grad, q.grad)
+    assert float(clip_grad_norm_([torch.nn.Parameter(torch.ones(2))], 1.0)) == 0.0  # no gradients: norm 0

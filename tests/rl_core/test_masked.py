@@ -128,3 +128,18 @@ def test_explained_variance_edge_cases():
     assert explained_variance(torch.zeros(3), torch.ones(3)) != explained_variance(torch.zeros(3), torch.ones(3))
     assert math.isnan(explained_variance(r, r, torch.zeros(3)))
     assert explained_variance(torch.full((3,), 2.0), r) == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("dim", [None, 0, -1, (0, 1)])
+def test_unmasked_mean_is_the_all_ones_mask_bit_for_bit(dim):
+    """``mask=None`` takes a shortcut (no all-true mask): the same value and gradient, to the bit, as an all-ones
+    mask, and 0 on an empty tensor."""
+    x = torch.randn(6, 9, dtype=torch.float32, requires_grad=True)
+    ones = torch.ones(6, 9)
+    a = masked_mean(x, None, dim)
+    b = masked_mean(x, ones, dim)
+    assert torch.equal(a, b)
+    (ga,) = torch.autograd.grad((a * torch.arange(a.numel()).reshape(a.shape)).sum(), x)
+    (gb,) = torch.autograd.grad((b * torch.arange(b.numel()).reshape(b.shape)).sum(), x)
+    assert torch.equal(ga, gb)
+    assert float(masked_mean(torch.zeros(0))) == 0.0

@@ -89,3 +89,25 @@ def test_run_mlp_is_the_module_call_bit_for_bit_values_and_gradients(activation)
         g_plain = torch.autograd.grad(plain.square().sum(), list(net.parameters()))
         g_fast = torch.autograd.grad(fast.square().sum(), list(net.parameters()))
         assert all(torch.equal(a, b) for a, b in zip(g_plain, g_fast))
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_rollout_sampler_draws_what_act_draws(activation):
+    """The numpy sampler of the rollout against :meth:`ActorCritic.act` (torch) from the same generator state:
+    the same discrete actions (the uniforms drawn up front are the same stream as per-step draws) and, for a
+    Gaussian, the same actions to float tolerance; the generator ends in the same state either way."""
+    torch.manual_seed(0)
+    n_steps, n_envs = 50, 3
+    obs = torch.randn(n_steps, n_envs, 5)
+    for spec in ({"kind": "discrete", "n": 4}, {"kind": "box", "dim": 2, "low": -np.ones(2), "high": np.ones(2)}):
+        agent = ActorCritic(5, spec, [16, 16], activation, ortho_init=False, log_std_init=-0.5)
+        g_torch, g_np = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+        sample = agent.rollout_sampler(g_np, n_steps, n_envs)
+        for t in range(n_steps):
+            expected, _, _ = agent.act(obs[t], g_torch, with_value=False)
+            got = sample(t, obs[t].numpy())
+            if spec["kind"] == "discrete":
+                assert got.dtype == np.int64 and np.array_equal(got, expected.numpy())
+            else:
+                np.testing.assert_allclose(got, expected.detach().numpy(), rtol=1e-5, atol=1e-6)
+        assert torch.equal(g_torch.get_state(), g_np.get_state())

@@ -32,9 +32,12 @@ class ProbeAgent:
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return obs[:, 0] * 100 + obs[:, 1]
 
-    def act(self, obs, generator=None, deterministic=False, with_value=True):
+    def rollout_sampler(self, generator, n_steps, n_envs):
+        return lambda t, obs: np.zeros(len(obs), np.int64)
+
+    def evaluate(self, obs, actions):
         n = obs.shape[0]
-        return torch.zeros(n, dtype=torch.long), torch.zeros(n), self.value(obs) if with_value else None
+        return torch.zeros(n), torch.zeros(n), self.value(obs)
 
 
 def count_envs(mode: str, n: int = 2):
