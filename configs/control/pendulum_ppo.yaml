@@ -1,10 +1,11 @@
 # PPO on Pendulum-v1 (Box actions, diagonal Gaussian): observation and reward normalisation,
 # 4 envs x 1024 steps, gamma 0.9, GAE 0.95, 10 epochs of minibatches of 256, lr 1e-3 annealed
 # linearly (constant lr with minibatches of 64 solved early, then collapsed its entropy and regressed).
-# Target: deterministic eval mean >= -200. Measured 2026-12-15 (eval every 10000 steps, stop on solve): seeds 1
-# and 2 first reach it at 73728 env steps (-165, -188), seed 3 at 253952 (-184; -203 at 70k, then regressed).
-# (Measured with per-step critic values in the rollout; since commit 020d9b1 they come in one batch, which
-# rounds differently, so a rerun's figures can differ. Not re-measured.)
+# Target: deterministic eval mean >= -200. Measured 2026-12-15 16:03 UTC (commit c8d6a6e, `rlhf control --config
+# configs/control/pendulum_ppo.yaml --seed S --stop_on_solve true --eval_every 10000`, 1 thread): seeds 1 and 2
+# first reach it at 73728 env steps (-192.6, -176.5), seed 3 at 180224 (-149.1; -231 at 172k).
+# (An earlier measurement, with the rollout's actions and values from per-step torch forwards, which round
+# differently: 73728 / 73728 / 253952.)
 env_id: Pendulum-v1
 algo: ppo
 total_env_steps: 300000
