@@ -1,6 +1,6 @@
 """Benchmark (not a test): LoRA and memory on a 135M-shape model, `rlhf sft` / `rlhf dpo` against TRL + PEFT.
 
-    .venv/bin/python benchmarks/peft_vs_trl.py                          # 4 steps of batch 4, max_length 128, 2 threads
+    .venv/bin/python benchmarks/peft_vs_trl.py                          # 8 steps of batch 4, max_length 128, 2 threads
     .venv/bin/python benchmarks/peft_vs_trl.py --steps 6 --repeats 2 --stages dpo --variants full,lora
 
 The model is a random-init Llama of SmolLM2-135M's shape (hidden 576, 30 layers, 9 heads, 3 KV heads,
@@ -20,10 +20,11 @@ Variants, each for ours and for TRL (SFTTrainer / DPOTrainer with a ``peft.LoraC
 
 Every configuration runs in a FRESH subprocess, so its peak resident memory (``ru_maxrss``: torch's CPU
 tensors included) is its own; configurations run interleaved, ``--repeats`` times; the tables give medians.
-``s/step`` is each library's own training-loop time (our summary's ``loop_time_s`` / ``train_time_s``; TRL's
-``train_runtime``) over the steps; SFT ``tokens/s`` counts non-padding tokens; DPO ``pairs/s`` counts pairs.
-Model loading, tokenisation and (ours, full DPO) the reference pre-pass are outside the loop time; the wall time
-of the whole call is reported too. Results go to ``benchmarks/results/peft_vs_trl.json``.
+``s/step`` is each library's own training-loop time (our summary's ``loop_time_s``; TRL's ``train_runtime``)
+over the steps -- for our DPO plus its reference pre-pass (``reference_pass_s``), since TRL computes the same
+reference log-probs inside its loop; SFT ``tokens/s`` counts non-padding tokens; DPO ``pairs/s`` counts pairs.
+Model loading and tokenisation are outside the loop time; the wall time of the whole call is reported too.
+Results go to ``benchmarks/results/peft_vs_trl.json``.
 """
 
 from __future__ import annotations
@@ -131,7 +132,10 @@ def _ours(stage: str, variant: str, args: argparse.Namespace, out: str) -> dict:
         return {"loop_s": s["loop_time_s"], "wall_s": wall, "tokens": s["train_tokens"], "loss": s["train_loss"]}
     s = train_dpo(DPOConfig(**common, beta=0.1, save_models=False, ref_batch_size=args.batch_size))
     wall = time.perf_counter() - t0
-    return {"loop_s": s["train_time_s"], "wall_s": wall, "loss": s["train"].get("train/loss")}
+    # the reference log-probs: ours in a pre-pass before the loop, TRL's inside its loop (per batch): the same work,
+    # so ours counts the pre-pass too
+    return {"loop_s": s["loop_time_s"] + s["reference_pass_s"], "loop_only_s": s["loop_time_s"],
+            "reference_pass_s": s["reference_pass_s"], "wall_s": wall, "loss": s["train"].get("train/loss")}
 
 
 def _trl(stage: str, variant: str, args: argparse.Namespace, out: str) -> dict:
@@ -191,7 +195,8 @@ def _worker(args: argparse.Namespace) -> dict:
 # ----------------------------------------------------------------------------- driver
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=4)
+    p.add_argument("--steps", type=int, default=8, help="training steps (both libraries' first steps are slower: "
+                   "at 4 steps TRL's LoRA SFT measured 1.20 s/step, at 8 0.72)")
     p.add_argument("--batch_size", type=int, default=4)
     p.add_argument("--max_length", type=int, default=128)
     p.add_argument("--vocab", type=int, default=4000)
@@ -254,7 +259,8 @@ def main() -> None:
         for v in variants:
             ours, trl = med.get(f"{stage}/rlhf/{v}"), med.get(f"{stage}/trl/{v}")
             if ours and trl:
-                ratios.append(f"{v}: {unit} ours/trl {ours[rate] / trl[rate]:.2f}x, peak RSS ours/trl "
+                ratios.append(f"{v}: {unit} ours/trl {ours[rate] / trl[rate]:.2f}x (wall time of the whole call "
+                              f"trl/ours {trl['wall_s'] / ours['wall_s']:.2f}x), peak RSS ours/trl "
                               f"{ours['peak_rss_mib'] / trl['peak_rss_mib']:.2f}")
         full, lora = med.get(f"{stage}/rlhf/full"), med.get(f"{stage}/rlhf/lora")
         if full and lora:

@@ -53,6 +53,7 @@ from typing import Any, Literal
 
 import contextlib
 import copy
+import time
 
 import torch
 
@@ -398,8 +399,11 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed (a resumed
     #    run too: the policy holds the starting weights until setup_training restores the checkpoint's)
     train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
+    reference_pass_s = 0.0  # the pre-pass's wall time: outside the training loop's, but the same work per pair
     if cfg.precompute_ref and reference is not None:
+        t0 = time.perf_counter()
         precompute_reference(run, cfg, reference, train_set, eval_set, train_dl, collate)
+        reference_pass_s = time.perf_counter() - t0
         reference = None
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
         eval_set = sorted(eval_set, key=pair_length)
@@ -438,6 +442,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "beta": cfg.beta,
         "precompute_ref": cfg.precompute_ref,
         "reference_model_loaded": reference_model_loaded,
+        "reference_pass_s": reference_pass_s,
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,
