@@ -6,11 +6,17 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file, a fresh clone on an idle machine, 1 thread (2026-12-15 15:30, commit 6587432): make demo 219 s with
-# installation, pipeline 2:44 (CPU s base 72, sft 13, prefs 6, reward 23, ppo 30, dpo 8, eval 7). At T=1: SFT 88% grammatical; PPO 30 steps +0.678 gold at
-# KL 1.95 with 85% (25 steps: +0.585 at KL 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%); DPO +0.432 at KL 1.34 with
-# 87% (96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL 3.00, 73%: not kept); reward model held-out
-# accuracy 0.831 (expected 0.838) against a Bayes ceiling of 0.902, Pearson with gold 0.953.
+# This file (2026-12-15 16:58-17:05 UTC, idle, 1 thread, the chain of the fresh clone below rerun from the base
+# model): SFT 1000 steps (was 500) and DPO lr 3e-4 (was 4e-4). Pipeline CPU s base 71, sft 27, prefs 6, reward 23,
+# ppo 31, dpo 8, eval 6 (174 in all). At T=1: SFT 90% grammatical (was 88%); PPO +0.697 gold over SFT at KL 1.72
+# with 86% (was +0.678 at 1.95, 85%); DPO +0.459 at KL 0.74 with 88% (was +0.432 at 1.34, 87%); reward model
+# held-out accuracy 0.821 against a Bayes ceiling of 0.894, Pearson with gold 0.955 (was 0.831 / 0.902, 0.953).
+# DPO on the same SFT model, tried: lr 4e-4 +0.497 at KL 1.11 with 83% (flagged as trading fluency); 48 steps
+# +0.397 at 0.70, 87%; beta 0.35 +0.433 at 0.93, 89%.
+# The file before, a fresh clone on an idle machine (15:30, commit 6587432): make demo 219 s with installation,
+# pipeline 2:44 (CPU s base 72, sft 13, prefs 6, reward 23, ppo 30, dpo 8, eval 7). PPO 25 steps: +0.585 at KL
+# 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%; DPO 96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL
+# 3.00, 73%: not kept.
 # Tried and not kept (15:38, idle, same clone): pretrain 4500 steps: SFT 91% grammatical, RM 0.842 / 0.902 but
 # Pearson 0.945, PPO +0.608 at KL 1.82 with 78%, DPO +0.510 at KL 2.25 with 70% (200 CPU s): the aligned models
 # lose more fluency than SFT gains.
@@ -83,7 +89,7 @@ pretrain:
 sft:
   max_length: 64
   batch_size: 32
-  max_steps: 500
+  max_steps: 1000  # 500: 88% grammatical at T=1; 1000: 90% (and PPO/DPO no less fluent), +14 CPU s
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.05
@@ -123,7 +129,7 @@ dpo:
   beta: 0.25  # was 0.1: on the 2-layer chain 0.1 ran to KL 5-6 at 48% grammatical
   batch_size: 32
   max_steps: 64  # 2k of the 12k pairs
-  lr: 4.0e-4
+  lr: 3.0e-4  # 4e-4 after the 1000-step SFT: +0.497 gold at KL 1.11 but 83% grammatical; 3e-4: +0.459 at 0.74, 88%
   warmup_ratio: 0.1
   eval_every: 32  # was 10: the held-out-pair evaluations (policy + reference) took over half of its wall time
   save_every: 16
