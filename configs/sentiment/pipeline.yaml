@@ -6,12 +6,12 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# This file (2026-12-15 16:58-17:05 UTC, idle, 1 thread, the chain of the fresh clone below rerun from the base
-# model): SFT 1000 steps (was 500) and DPO lr 3e-4 (was 4e-4). Pipeline CPU s base 71, sft 27, prefs 6, reward 23,
-# ppo 31, dpo 8, eval 6 (174 in all). At T=1: SFT 90% grammatical (was 88%); PPO +0.697 gold over SFT at KL 1.72
+# This file, a fresh clone on an idle machine, 1 thread (2026-12-15 16:41 UTC, commit 522ec86; make demo 221 s
+# with installation, pipeline 2:49): SFT 1000 steps (was 500) and DPO lr 3e-4 (was 4e-4). Pipeline CPU s base
+# 67, sft 26, prefs 6, reward 23, ppo 29, dpo 8, eval 7 (167 in all). At T=1: SFT 90% grammatical (was 88%); PPO +0.697 gold over SFT at KL 1.72
 # with 86% (was +0.678 at 1.95, 85%); DPO +0.459 at KL 0.74 with 88% (was +0.432 at 1.34, 87%); reward model
 # held-out accuracy 0.821 against a Bayes ceiling of 0.894, Pearson with gold 0.955 (was 0.831 / 0.902, 0.953).
-# DPO on the same SFT model, tried: lr 4e-4 +0.497 at KL 1.11 with 83% (flagged as trading fluency); 48 steps
+# DPO on the same SFT model, tried (16:35 UTC, idle, --resume from the base model): lr 4e-4 +0.497 at KL 1.11 with 83% (flagged as trading fluency); 48 steps
 # +0.397 at 0.70, 87%; beta 0.35 +0.433 at 0.93, 89%.
 # The file before, a fresh clone on an idle machine (15:30, commit 6587432): make demo 219 s with installation,
 # pipeline 2:44 (CPU s base 72, sft 13, prefs 6, reward 23, ppo 30, dpo 8, eval 7). PPO 25 steps: +0.585 at KL
