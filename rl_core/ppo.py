@@ -27,7 +27,6 @@ from rl_core.losses import (
     ppo_kl_penalty_loss,
     value_loss,
 )
-from rl_core.infra.guard import clip_grad_norm_
 from rl_core.kl import kl_loss_terms
 from rl_core.masked import explained_variance, masked_mean, masked_whiten
 
@@ -149,7 +148,8 @@ def ppo_update(
         generator: RNG for the shuffles.
         backward: ``backward(loss)``; default ``loss.backward()`` (pass ``accelerator.backward``).
         clip_grad_norm: ``clip_grad_norm(params, max_norm) -> total_norm``; default
-            :func:`rl_core.infra.guard.clip_grad_norm_` (torch's, cheaper; pass ``accelerator.clip_grad_norm_``).
+            ``torch.nn.utils.clip_grad_norm_`` (pass ``accelerator.clip_grad_norm_``, or the cheaper
+            :func:`rl_core.infra.guard.clip_grad_norm_` as ``rlhf control`` does).
         reduce_stat: ``reduce_stat(x) -> mean of x over data-parallel workers``; applied to each
             minibatch's ``approx_kl`` before the target-KL test, so that every worker stops at the same
             minibatch (a worker that stopped alone would leave the others waiting in the gradient
@@ -204,7 +204,7 @@ def ppo_update(
         raise ValueError("loss_aggregation='dr_grpo' needs max_completion_length")
     params = list(params)
     backward = backward if backward is not None else (lambda loss: loss.backward())
-    clip_grad_norm = clip_grad_norm if clip_grad_norm is not None else clip_grad_norm_
+    clip_grad_norm = clip_grad_norm if clip_grad_norm is not None else torch.nn.utils.clip_grad_norm_
     max_norm = math.inf if max_grad_norm is None else float(max_grad_norm)
     if lr is not None:
         for group in optimizer.param_groups:
