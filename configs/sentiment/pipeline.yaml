@@ -13,6 +13,10 @@
 # held-out accuracy 0.821 against a Bayes ceiling of 0.894, Pearson with gold 0.955 (was 0.831 / 0.902, 0.953).
 # DPO on the same SFT model, tried (16:35 UTC, idle, --resume from the base model): lr 4e-4 +0.497 at KL 1.11 with 83% (flagged as trading fluency); 48 steps
 # +0.397 at 0.70, 87%; beta 0.35 +0.433 at 0.93, 89%.
+# Annotators' fluency_weight, tried on this file's SFT model (17:00-17:08 UTC, idle): 1.5: RM 0.789 / 0.898, Pearson
+# 0.941, PPO +0.670 at KL 1.51 with 88%, DPO +0.382 at 0.54 with 90%; 2.0: RM 0.780 / 0.906, Pearson 0.935, PPO
+# +0.678 at KL 1.60 with 89%, DPO +0.389 at 0.57 with 91%. Fluency rises, but the reward model falls further
+# from its ceiling and below 0.95 Pearson, so 1.0 stays.
 # The file before, a fresh clone on an idle machine (15:30, commit 6587432): make demo 219 s with installation,
 # pipeline 2:44 (CPU s base 72, sft 13, prefs 6, reward 23, ppo 30, dpo 8, eval 7). PPO 25 steps: +0.585 at KL
 # 1.25, 87%; 40 steps: +0.734 at KL 2.52, 83%; DPO 96 steps: +0.490 at KL 2.55, 75%; 128 steps: +0.587 at KL
