@@ -215,7 +215,9 @@ class RolloutCollector:
         (1 on real transitions); plus ``episode_returns`` / ``episode_lengths`` (raw rewards) of
         the episodes that ended, and ``env_steps`` (real transitions).
 
-        Without a critic (``agent.value`` returns None) values and next_values are zeros.
+        ``agent`` is an :class:`~rl_core.control.agents.ActorCritic` or anything with its ``rollout_sampler``
+        (the per-step actions), ``evaluate`` (the log-probs and values of all slots, in one batch afterwards)
+        and ``value``. Without a critic (``agent.value`` returns None) values and next_values are zeros.
         """
         N, T = self.num_envs, n_steps
         # per-step results go into preallocated [T, N] numpy arrays (one tensor each at the end): the
