@@ -18,7 +18,8 @@ autocast are switched off so the comparison is of the loops, not of precision).
 
 Runs (``--runs``): ``trl``; ``grpo_trl_settings`` (our GRPO with TRL's exact update: one gradient step per
 batch, k3 KL in the loss with beta = kl_coef); ``ppo`` and ``grpo`` (our sentiment configs' updates: KL in the
-reward, 2 epochs of minibatches of 32), ``rloo`` (configs/sentiment/rloo.yaml's update); ``--overrides`` changes
+reward, 2 epochs of minibatches of 32), ``rloo`` (configs/sentiment/rloo.yaml's update: one step per batch, kl_coef
+0.02); ``--overrides`` changes
 any of their PPOConfig fields (e.g. ``'{"rloo": {"kl_coef": 0.05}}'``).
 
     nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 50 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
@@ -60,8 +61,9 @@ VARIANTS = {
     "grpo_trl_settings": ("grpo", dict(ppo_epochs=1, minibatch_size=None, grpo_kl="loss")),
     # configs/sentiment/grpo.yaml's update: KL in the reward, 2 epochs of minibatches of 32
     "grpo": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward")),
-    # configs/sentiment/rloo.yaml's update: leave-one-out baseline, KL in the reward, 2 epochs of minibatches of 32
-    "rloo": ("rloo", dict(ppo_epochs=2, minibatch_size=32)),
+    # configs/sentiment/rloo.yaml's update: leave-one-out baseline, KL in the reward, one gradient step per batch,
+    # kl_coef 0.02 (results from before 2026-12-15 17:20 UTC used 2 epochs of minibatches of 32 at --kl_coef)
+    "rloo": ("rloo", dict(ppo_epochs=1, minibatch_size=None, kl_coef=0.02)),
     # configs/sentiment/grpo.yaml's update tuned for speed: twice the learning rate, a weaker KL penalty
     "grpo_fast": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward", lr=FAST_LR, kl_coef=FAST_KL)),
 }
