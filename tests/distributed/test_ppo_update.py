@@ -41,7 +41,7 @@ def test_one_update_on_two_processes_equals_one_process(one_process, tmp_path, t
            "--model", str(tiny_model_dir), "--out", str(tmp_path)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
     if proc.returncode != 0 and "terminate called without an active exception" in proc.stderr:
-        # An intermittent std::terminate in a worker under FSDP2 on gloo (seen once in about 20 CI runs; not
+        # An intermittent std::terminate in a worker under FSDP2 on gloo (seen once in this project's CI runs; not
         # reproduced in 10 runs of this test alone or under load); the launch is tried once more and must succeed.
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-4000:]
