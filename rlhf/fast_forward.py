@@ -308,12 +308,12 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
     """A causal LM's logits without a cache: ``[B, T, V]``; with a ``[B, T]`` bool ``logits_to_keep``, the kept
     positions only, ``[N, V]`` in row-major order; with an int ``n``, the last ``n`` positions ``[B, n, V]``
     (transformers' ``logits_to_keep`` contract). The lean forward where :func:`lean_plan` allows, else HF's."""
-    target, context = _adapter_disabled_target(model)
-    plan = lean_plan(target)
-    if plan is None or plan.head != "lm_head" or not lean_usable(plan, input_ids.shape[1]):
+    lean = _lean_call(model, "lm_head", input_ids.shape[1])
+    if lean is None:
         extra = {} if logits_to_keep is None else {"logits_to_keep": logits_to_keep}
         return model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
                      use_cache=False, **extra).logits
+    plan, context = lean
     with context():
         h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         if isinstance(logits_to_keep, torch.Tensor):
@@ -330,10 +330,10 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
     position HF's forward pools (the rightmost token that is not ``pad_token_id``) -> ``[B, num_labels]``, which
     is what ``model(...).logits`` returns. None when the lean forward cannot run ``model``: the caller runs
     HF's forward (a DDP wrapper, another architecture, ``off``)."""
-    target, context = _adapter_disabled_target(model)
-    plan = lean_plan(target)
-    if plan is None or plan.head != "score" or not lean_usable(plan, input_ids.shape[1]):
+    lean = _lean_call(model, "score", input_ids.shape[1])
+    if lean is None:
         return None
+    plan, context = lean
     with context():
         h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         B, T = input_ids.shape
@@ -350,14 +350,20 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
         return scores if index is not None else scores[:, 0]
 
 
-def _adapter_disabled_target(model: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[], ContextManager]]:
-    """``(model, no context)``, or for :class:`rlhf.adapters.AdapterDisabled` (the LoRA reference: the policy
-    with its adapter off, without gradients) the peft model and the context its own call runs in."""
+def _lean_call(model: torch.nn.Module, head: str, width: int
+               ) -> tuple[LeanPlan, Callable[[], ContextManager]] | None:
+    """``(plan, context)`` when this call of ``model`` (a row of ``width`` tokens, read through ``head``) can take
+    the lean forward, else None. The context is the one the model's own call runs in: none, or for
+    :class:`rlhf.adapters.AdapterDisabled` (the LoRA reference: the policy with its adapter off, without
+    gradients) its ``active()``, and the plan is then the wrapped peft model's."""
     from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
 
-    if not isinstance(model, AdapterDisabled):
-        return model, contextlib.nullcontext
-    return model.model, model.active
+    target, context = (model.model, model.active) if isinstance(model, AdapterDisabled) else \
+        (model, contextlib.nullcontext)
+    plan = lean_plan(target)
+    if plan is None or plan.head != head or not lean_usable(plan, width):
+        return None
+    return plan, context
 
 
 def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:

@@ -53,6 +53,13 @@ def observation_dim(space: Any) -> int:
     raise UserError(f"unsupported observation space {space}: rlhf control supports 1-D Box observations")
 
 
+# the activations :func:`mlp` builds, as (torch, numpy) functions: run_mlp and ActorCritic.rollout_sampler
+_ACTIVATIONS: dict[type, tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[np.ndarray], np.ndarray]]] = {
+    nn.Tanh: (torch.tanh, np.tanh),
+    nn.ReLU: (torch.relu, lambda x: np.maximum(x, 0.0)),
+}
+
+
 def run_mlp(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     """``net(x)`` for an :func:`mlp` without ``nn.Module.__call__`` per layer: the same ``F.linear`` and
     activation ops in the same order (so bit-identical results), minus the hook dispatch, which is a
@@ -60,10 +67,8 @@ def run_mlp(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     for layer in net:
         if type(layer) is nn.Linear:
             x = F.linear(x, layer.weight, layer.bias)
-        elif type(layer) is nn.Tanh:
-            x = torch.tanh(x)
-        elif type(layer) is nn.ReLU:
-            x = torch.relu(x)
+        elif type(layer) in _ACTIVATIONS:
+            x = _ACTIVATIONS[type(layer)][0](x)
         else:
             x = layer(x)
     return x
@@ -105,12 +110,12 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor | None:
         return None if self.critic is None else run_mlp(self.critic, obs).squeeze(-1)
 
-    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
-            with_value: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Sample (or, deterministic, take the argmax / mean) actions: ``(actions, logprobs, values)``.
 
-        Box actions are returned UNCLIPPED; the rollout clips a copy to the env bounds for stepping.
-        ``with_value=False`` skips the critic (values None): the rollout values its states in one batch.
+        Box actions are returned UNCLIPPED; the rollout clips a copy to the env bounds for stepping. (The
+        rollout itself samples through :meth:`rollout_sampler`, the same policy in numpy.)
         """
         out = run_mlp(self.actor, obs)
         if self.kind == "discrete":
@@ -128,7 +133,7 @@ class ActorCritic(nn.Module):
             std = self.log_std.exp()
             actions = out if deterministic else out + std * torch.randn(out.shape, generator=generator)
             logprobs = self._gaussian_logprob(out, actions)
-        return actions, logprobs, self.value(obs) if with_value else None
+        return actions, logprobs, self.value(obs)
 
     def rollout_sampler(self, generator: torch.Generator | None, n_steps: int, n_envs: int
                         ) -> Callable[[int, np.ndarray], np.ndarray]:
@@ -149,10 +154,8 @@ class ActorCritic(nn.Module):
         for layer in self.actor:
             if type(layer) is nn.Linear:
                 layers.append((np.ascontiguousarray(layer.weight.detach().numpy().T), layer.bias.detach().numpy().copy()))
-            elif type(layer) is nn.Tanh:
-                layers.append(np.tanh)
-            elif type(layer) is nn.ReLU:
-                layers.append(lambda x: np.maximum(x, 0.0))
+            elif type(layer) in _ACTIVATIONS:
+                layers.append(_ACTIVATIONS[type(layer)][1])
             else:
                 raise TypeError(f"rollout_sampler: unsupported actor layer {type(layer).__name__}")
 

@@ -104,7 +104,7 @@ def test_rollout_sampler_draws_what_act_draws(activation):
         g_torch, g_np = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
         sample = agent.rollout_sampler(g_np, n_steps, n_envs)
         for t in range(n_steps):
-            expected, _, _ = agent.act(obs[t], g_torch, with_value=False)
+            expected, _, _ = agent.act(obs[t], g_torch)
             got = sample(t, obs[t].numpy())
             if spec["kind"] == "discrete":
                 assert got.dtype == np.int64 and np.array_equal(got, expected.numpy())
