@@ -155,6 +155,11 @@ __all__ += ["dpo_loss", "DPO_KINDS"]
 DPO_KINDS = ("sigmoid", "ipo", "cdpo", "hinge")
 
 
+def _response_nll(chosen_logps: torch.Tensor, chosen_lengths: torch.Tensor) -> torch.Tensor:
+    """Token-level mean NLL of the chosen responses, ``-sum_i logp_i / sum_i n_i`` (the SFT term)."""
+    return -chosen_logps.sum() / chosen_lengths.detach().to(chosen_logps.dtype).clamp(min=1.0).sum().clamp(min=1.0)
+
+
 def dpo_loss(
     policy_chosen_logps: torch.Tensor,
     policy_rejected_logps: torch.Tensor,
@@ -166,6 +171,7 @@ def dpo_loss(
     *,
     chosen_lengths: torch.Tensor | None = None,
     rejected_lengths: torch.Tensor | None = None,
+    sft_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The DPO family of losses on sequence log-probs (Rafailov et al. 2023, eq. 7).
 
@@ -193,6 +199,13 @@ def dpo_loss(
 
     The loss is the mean over pairs. With policy == reference, ``h = 0`` and the sigmoid loss is ``ln 2``.
 
+    ``sft_weight`` > 0 adds ``sft_weight`` times the chosen responses' negative log-likelihood, averaged over
+    their tokens in the batch (``-sum_i pc_i / sum_i nc_i``; needs ``chosen_lengths``): RPO (Pang et al. 2024,
+    "Iterative Reasoning Preference Optimization", eq. 1), which is TRL 1.20's ``loss_type=["sigmoid", "sft"]``
+    with ``loss_weights=[1, sft_weight]``. The DPO term alone can lower the likelihood of the chosen response
+    too, as long as the rejected one falls faster, moving mass to responses neither side shows; the NLL term
+    holds the chosen ones up. Its value is reported as ``nll_loss``.
+
     Naive form (python floats), per pair::
 
         h = (pc - rc) - (pr - rr)
@@ -219,6 +232,10 @@ def dpo_loss(
             raise ValueError(f"label_smoothing must be in [0, 0.5) for cdpo, got {label_smoothing}")
     elif label_smoothing != 0.0:
         raise ValueError(f"label_smoothing applies to kind='cdpo' only (got {label_smoothing} with kind={kind!r})")
+    if not sft_weight >= 0:
+        raise ValueError(f"sft_weight must be >= 0, got {sft_weight}")
+    if sft_weight > 0 and chosen_lengths is None:
+        raise ValueError("sft_weight > 0 needs chosen_lengths (the NLL is a mean over the chosen tokens)")
 
     chosen_logratios = policy_chosen_logps - ref_chosen_logps.detach()
     rejected_logratios = policy_rejected_logps - ref_rejected_logps.detach()
@@ -230,9 +247,14 @@ def dpo_loss(
             n_c, n_r = _lengths(h, chosen_lengths, rejected_lengths)
             h = chosen_logratios / n_c - rejected_logratios / n_r
     loss = _margin_losses(h, kind, beta, label_smoothing).mean()
+    nll = _response_nll(policy_chosen_logps, chosen_lengths) if sft_weight > 0 else None
+    if nll is not None:
+        loss = loss + sft_weight * nll
 
     stats = _pair_stats(loss, beta * chosen_logratios, beta * rejected_logratios, policy_chosen_logps,
                         policy_rejected_logps)
+    if nll is not None:
+        stats["nll_loss"] = _f(nll)
     return loss, stats
 
 
@@ -240,11 +262,6 @@ def dpo_loss(
 __all__ += ["cpo_loss", "simpo_loss", "orpo_loss", "CPO_KINDS"]
 
 CPO_KINDS = ("sigmoid", "hinge", "ipo", "simpo")
-
-
-def _response_nll(chosen_logps: torch.Tensor, chosen_lengths: torch.Tensor) -> torch.Tensor:
-    """Token-level mean NLL of the chosen responses, ``-sum_i logp_i / sum_i n_i`` (the SFT term)."""
-    return -chosen_logps.sum() / chosen_lengths.detach().to(chosen_logps.dtype).clamp(min=1.0).sum().clamp(min=1.0)
 
 
 def cpo_loss(

@@ -98,6 +98,9 @@ class DPOConfig(TrainConfig):
                                  "simpo_gamma; try beta 2)")
     simpo_gamma: float = option(0.5, "simpo: target reward margin gamma (Meng et al. 2024)")
     label_smoothing: float = option(0.0, "cdpo: probability that a preference label is flipped, in [0, 0.5)")
+    sft_weight: float = option(0.0, "add this times the chosen responses' token-mean NLL to the loss (RPO, Pang et "
+                               "al. 2024; TRL's loss_type [sigmoid, sft] with loss_weights [1, w]): keeps the "
+                               "chosen responses likely; DPO-family loss types only")
     precompute_ref: bool = option(True, "compute the reference log-probs once before training and free the reference "
                                   "model (false: keep it in memory and run it on every batch)")
     ref_batch_size: int = option(64, "pairs per forward in the reference precompute pass")
@@ -125,10 +128,12 @@ class DPOConfig(TrainConfig):
         zero, one = torch.zeros(1), torch.ones(1)
         if self.loss_type == "orpo":
             check(self.label_smoothing == 0.0, "label_smoothing does not apply to loss_type orpo")
+        check(self.sft_weight == 0.0 or self.loss_type not in REFERENCE_FREE,
+              f"sft_weight applies to the DPO-family loss types; {self.loss_type} has its own NLL settings")
         try:
             pair_loss({"chosen_logps": -one, "rejected_logps": -one, "chosen_lengths": one, "rejected_lengths": one},
                       zero, zero, beta=self.beta, loss_type=self.loss_type, label_smoothing=self.label_smoothing,
-                      simpo_gamma=self.simpo_gamma)
+                      simpo_gamma=self.simpo_gamma, sft_weight=self.sft_weight)
         except ValueError as e:  # the loss names its loss_type argument `kind`
             raise ConfigError(str(e).replace("kind='", "loss_type '").replace("kind=", "loss_type ")) from None
 
@@ -157,12 +162,13 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
 
 
 def pair_loss(lp: dict[str, torch.Tensor], ref_chosen: torch.Tensor | None, ref_rejected: torch.Tensor | None, *,
-              beta: float, loss_type: LossType, label_smoothing: float = 0.0, simpo_gamma: float = 0.5
-              ) -> tuple[torch.Tensor, dict[str, float]]:
+              beta: float, loss_type: LossType, label_smoothing: float = 0.0, simpo_gamma: float = 0.5,
+              sft_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """The loss of ``loss_type`` on pair log-probs ``lp`` (:func:`pair_logps`): the DPO family
     (:func:`rl_core.preference.dpo_loss`) against the reference log-probs, or, reference-free, ORPO
     (:func:`rl_core.preference.orpo_loss`, ``beta`` = its lambda) or SimPO
-    (:func:`rl_core.preference.simpo_loss`, ``beta`` and ``simpo_gamma``), which ignore ``ref_*``."""
+    (:func:`rl_core.preference.simpo_loss`, ``beta`` and ``simpo_gamma``), which ignore ``ref_*``.
+    ``sft_weight``: the DPO family's RPO term (:func:`rl_core.preference.dpo_loss`)."""
     lengths = {"chosen_lengths": lp["chosen_lengths"], "rejected_lengths": lp["rejected_lengths"]}
     if loss_type == "orpo":
         return orpo_loss(lp["chosen_logps"], lp["rejected_logps"], *lengths.values(), beta)
@@ -170,12 +176,12 @@ def pair_loss(lp: dict[str, torch.Tensor], ref_chosen: torch.Tensor | None, ref_
         return simpo_loss(lp["chosen_logps"], lp["rejected_logps"], *lengths.values(), beta, simpo_gamma,
                           label_smoothing)
     return dpo_loss(lp["chosen_logps"], lp["rejected_logps"], ref_chosen, ref_rejected, beta, loss_type,
-                    label_smoothing, **lengths)
+                    label_smoothing, **lengths, sft_weight=sft_weight)
 
 
 def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, beta: float, loss_type: LossType,
-                   label_smoothing: float = 0.0, reference: torch.nn.Module | None = None, simpo_gamma: float = 0.5
-                   ) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
+                   label_smoothing: float = 0.0, reference: torch.nn.Module | None = None, simpo_gamma: float = 0.5,
+                   sft_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float], dict[str, torch.Tensor]]:
     """DPO loss of one collated batch: ``(loss, stats, logps)``.
 
     The policy runs one concatenated forward (:func:`pair_logps`); the reference log-probs come from
@@ -196,7 +202,7 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, b
             ref = pair_logps(reference, batch)
         ref_chosen, ref_rejected = ref["chosen_logps"], ref["rejected_logps"]
     loss, stats = pair_loss(lp, ref_chosen, ref_rejected, beta=beta, loss_type=loss_type,
-                            label_smoothing=label_smoothing, simpo_gamma=simpo_gamma)
+                            label_smoothing=label_smoothing, simpo_gamma=simpo_gamma, sft_weight=sft_weight)
     return loss, stats, {**lp, "ref_chosen_logps": ref_chosen, "ref_rejected_logps": ref_rejected}
 
 
@@ -320,8 +326,8 @@ def train_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPO
     """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count."""
     loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
                                     label_smoothing=cfg.label_smoothing, reference=reference,
-                                    simpo_gamma=cfg.simpo_gamma)
-    out = {k: stats[k] for k in STAT_NAMES}
+                                    simpo_gamma=cfg.simpo_gamma, sft_weight=cfg.sft_weight)
+    out = {k: stats[k] for k in (*STAT_NAMES, "nll_loss") if k in stats}
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
     return loss, out
 
@@ -336,7 +342,8 @@ def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOCo
     for i in range(lp["chosen_logps"].shape[0]):
         one = {k: v[i:i + 1] for k, v in lp.items()}
         _, stats = pair_loss(one, one["ref_chosen_logps"], one["ref_rejected_logps"], beta=cfg.beta,
-                             loss_type=cfg.loss_type, label_smoothing=cfg.label_smoothing, simpo_gamma=cfg.simpo_gamma)
+                             loss_type=cfg.loss_type, label_smoothing=cfg.label_smoothing, simpo_gamma=cfg.simpo_gamma,
+                             sft_weight=cfg.sft_weight)
         for k in ("loss", *STAT_NAMES):
             per_pair.setdefault(k, []).append(stats[k])
     sums = {k: torch.tensor(v, dtype=torch.float64, device=lp["chosen_logps"].device) for k, v in per_pair.items()}

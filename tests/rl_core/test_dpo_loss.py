@@ -166,3 +166,34 @@ def test_argument_checks():
         dpo_loss(z[:, None], z[:, None], z[:, None], z[:, None], 0.1, "sigmoid")
     with pytest.raises(ValueError, match="both"):
         dpo_loss(z, z, z, z, 0.1, "ipo", chosen_lengths=torch.ones(3))
+
+
+@pytest.mark.parametrize("kind", ["sigmoid", "ipo", "hinge"])
+@pytest.mark.parametrize("w", [0.5, 2.0])
+def test_sft_weight_adds_the_chosen_token_mean_nll(kind, w):
+    """RPO: the loss plus w times the chosen responses' NLL per token over the batch (TRL's
+    loss_type ["sigmoid", "sft"], loss_weights [1, w]), and the gradient of that term reaches pi_c only."""
+    pc, pr, rc, rr, nc, nr = _case(seed=3)
+    lengths = {"chosen_lengths": _t(nc), "rejected_lengths": _t(nr)}
+    base = naive_dpo(pc, pr, rc, rr, 0.1, kind, 0.0, nc if kind == "ipo" else None, nr if kind == "ipo" else None)
+    tokens = sum(max(n, 1) for n in nc)  # an empty response counts as one token, as the length normalisers do
+    nll = -sum(pc) / tokens
+    pct = _t(pc).requires_grad_()
+    loss, stats = dpo_loss(pct, _t(pr), _t(rc), _t(rr), 0.1, kind, **lengths, sft_weight=w)
+    assert loss.item() == pytest.approx(base["loss"] + w * nll, rel=1e-10)
+    assert stats["nll_loss"] == pytest.approx(nll, rel=1e-10)
+    loss.backward()
+    plain = _t(pc).requires_grad_()
+    dpo_loss(plain, _t(pr), _t(rc), _t(rr), 0.1, kind, **lengths)[0].backward()
+    # d(w * nll)/d pc_i = -w / tokens, the same for every pair
+    assert torch.allclose(pct.grad - plain.grad, torch.full((len(pc),), -w / tokens, dtype=torch.float64))
+
+
+def test_sft_weight_checks():
+    z = torch.zeros(2)
+    with pytest.raises(ValueError, match="chosen_lengths"):
+        dpo_loss(z, z, z, z, 0.1, "sigmoid", sft_weight=1.0)
+    with pytest.raises(ValueError, match="sft_weight"):
+        dpo_loss(z, z, z, z, 0.1, "sigmoid", chosen_lengths=z + 1, rejected_lengths=z + 1, sft_weight=-1.0)
+    _, stats = dpo_loss(z, z, z, z, 0.1, "sigmoid")
+    assert "nll_loss" not in stats  # only reported when the term is on

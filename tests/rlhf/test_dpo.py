@@ -91,34 +91,38 @@ def _perturbed(model, seed=0, scale=0.05):
 
 
 # ----------------------------------------------------------------------------- TRL parity
-def _trl_trainer(policy, reference, tok, rows, loss_type, beta, label_smoothing, out):
+def _trl_trainer(policy, reference, tok, rows, loss_type, beta, label_smoothing, out, sft_weight=0.0):
     from datasets import Dataset
     from trl import DPOConfig as TRLDPOConfig
     from trl import DPOTrainer
 
+    # our sft_weight is TRL's second loss_type "sft" with loss_weights [1, w]
+    losses = {"loss_type": [loss_type, "sft"], "loss_weights": [1.0, sft_weight]} if sft_weight else {
+        "loss_type": [loss_type]}
     args = TRLDPOConfig(output_dir=str(out), per_device_train_batch_size=len(rows), bf16=False,
                         activation_checkpointing=False, report_to=[], use_cpu=True, max_length=64, beta=beta,
-                        loss_type=[loss_type], label_smoothing=label_smoothing, save_strategy="no",
-                        logging_steps=1, disable_tqdm=True)
+                        label_smoothing=label_smoothing, save_strategy="no",
+                        logging_steps=1, disable_tqdm=True, **losses)
     return DPOTrainer(model=policy, ref_model=reference, args=args, train_dataset=Dataset.from_list(rows),
                       processing_class=tok)
 
 
 # (our loss_type, TRL's loss_type, label_smoothing, pairs). TRL 1.20 has no cDPO loss_type: its "aot" loss
 # is -(1-eps) log sigmoid(beta d) - eps log sigmoid(-beta d) on the SORTED batch, which for one pair is cDPO.
-PARITY_CASES = [("sigmoid", "sigmoid", 0.0, 6), ("hinge", "hinge", 0.0, 6), ("ipo", "ipo", 0.0, 6),
-                ("cdpo", "aot", 0.2, 1)]
+# The last number is sft_weight (RPO's NLL term).
+PARITY_CASES = [("sigmoid", "sigmoid", 0.0, 6, 0.0), ("hinge", "hinge", 0.0, 6, 0.0), ("ipo", "ipo", 0.0, 6, 0.0),
+                ("cdpo", "aot", 0.2, 1, 0.0), ("sigmoid", "sigmoid", 0.0, 6, 0.7)]
 
 
-@pytest.mark.parametrize("ours,theirs,eps,n", PARITY_CASES)
-def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n):
+@pytest.mark.parametrize("ours,theirs,eps,n,sft_weight", PARITY_CASES)
+def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n, sft_weight):
     rows = _pairs(n, seed=5)
     data = _write_jsonl(tmp_path / "pairs.jsonl", rows)
     reference, tok = _load(tiny["model"])
     policy = _perturbed(reference)
     trl_policy, trl_ref = copy.deepcopy(policy), copy.deepcopy(reference)
     beta = 0.5
-    trainer = _trl_trainer(trl_policy, trl_ref, tok, rows, theirs, beta, eps, tmp_path / "trl")
+    trainer = _trl_trainer(trl_policy, trl_ref, tok, rows, theirs, beta, eps, tmp_path / "trl", sft_weight)
 
     # the same token ids: TRL's tokenisation of the text pairs equals rlhf.commands.preferences'
     examples, _ = build_preference_dataset(str(data), tok, max_length=64)
@@ -134,11 +138,13 @@ def test_trl_parity_loss_metrics_and_grads(tiny, tmp_path, ours, theirs, eps, n)
     trl_metrics = {k: v[-1] for k, v in trainer._metrics["train"].items()}
 
     # ours: the same pairs through PreferenceCollator + one concatenated forward + dpo_loss, live reference
-    cfg = DPOConfig(output_dir=str(tmp_path / "ours"), beta=beta, loss_type=ours, label_smoothing=eps)
+    cfg = DPOConfig(output_dir=str(tmp_path / "ours"), beta=beta, loss_type=ours, label_smoothing=eps,
+                    sft_weight=sft_weight)
     batch = DPOCollator(PreferenceCollator(tok.pad_token_id, padding_side="right"))(examples)
     policy.train()
     loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
-                                    label_smoothing=cfg.label_smoothing, reference=reference)
+                                    label_smoothing=cfg.label_smoothing, reference=reference,
+                                    sft_weight=cfg.sft_weight)
     loss.backward()
 
     assert loss.item() == pytest.approx(trl_loss.item(), abs=1e-5)
@@ -307,7 +313,12 @@ def test_config_checks():
         DPOConfig(loss_type="cdpo", label_smoothing=0.5)
     with pytest.raises(ConfigError, match="beta"):
         DPOConfig(beta=0.0)
+    with pytest.raises(ConfigError, match="sft_weight"):
+        DPOConfig(loss_type="orpo", sft_weight=1.0)
+    with pytest.raises(ConfigError, match="sft_weight"):
+        DPOConfig(sft_weight=-0.5)
     DPOConfig(loss_type="cdpo", label_smoothing=0.1)
+    DPOConfig(loss_type="ipo", sft_weight=0.5)
 
 
 # ----------------------------------------------------------------------------- the policy as its own reference
