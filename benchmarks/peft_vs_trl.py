@@ -124,7 +124,7 @@ def _ours(stage: str, variant: str, args: argparse.Namespace, out: str) -> dict:
                   lr_scheduler="constant", warmup_ratio=0.0, max_grad_norm=1.0, log_every=args.steps, save_every=0,
                   tensorboard=False, seed=0, group_by_length=False,
                   peft=PeftConfig(enabled=lora, **LORA), gradient_checkpointing=variant == "lora+gc",
-                  release_memory=bool(args.release_memory))
+                  release_memory=bool(args.release_memory), precision=args.precision)
     t0 = time.perf_counter()
     if stage == "sft":
         s = train_sft(SFTConfig(**common))
@@ -151,12 +151,12 @@ def _trl(stage: str, variant: str, args: argparse.Namespace, out: str) -> dict:
                              task_type="CAUSAL_LM") if lora else None
     common = dict(output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
                   learning_rate=args.lr, lr_scheduler_type="constant", warmup_steps=0, max_grad_norm=1.0,
-                  weight_decay=0.0, seed=0, bf16=False, fp16=False, use_cpu=True, report_to=[], save_strategy="no",
+                  weight_decay=0.0, seed=0, bf16=args.precision == "bf16", fp16=False, use_cpu=True, report_to=[], save_strategy="no",
                   logging_steps=args.steps, disable_tqdm=True, dataloader_num_workers=0, max_length=args.max_length,
                   gradient_checkpointing=variant == "lora+gc")
     t0 = time.perf_counter()
     tok = AutoTokenizer.from_pretrained(args.model_dir)
-    model = AutoModelForCausalLM.from_pretrained(args.model_dir)
+    model = AutoModelForCausalLM.from_pretrained(args.model_dir, attn_implementation=args.trl_attn)
     rows = [json.loads(line) for line in Path(args.data_file).read_text().splitlines()]
     ds = datasets.Dataset.from_list(rows)
     if stage == "sft":
@@ -198,6 +198,12 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=8, help="training steps (both libraries' first steps are slower: "
                    "at 4 steps TRL's LoRA SFT measured 1.20 s/step, at 8 0.72)")
     p.add_argument("--batch_size", type=int, default=4)
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="both libraries: bf16 autocast (ours --precision bf16, TRL bf16=True); on a CPU with AMX "
+                        "its matmuls run several times faster than fp32's")
+    p.add_argument("--trl_attn", choices=("sdpa", "eager"), default="sdpa",
+                   help="TRL's model's attn_implementation (transformers' default sdpa; in bf16 on CPU eager is "
+                        "the faster: SDPA's bf16 backward is slow there)")
     p.add_argument("--max_length", type=int, default=128)
     p.add_argument("--vocab", type=int, default=4000)
     p.add_argument("--reviews_per_example", type=int, default=4, help="task completions joined per response")
@@ -223,11 +229,12 @@ def main() -> None:
            "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
     stages = [s for s in args.stages.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
-    keys = ("steps", "batch_size", "max_length", "lr", "threads", "release_memory")
+    keys = ("steps", "batch_size", "max_length", "lr", "threads", "release_memory", "precision", "trl_attn")
     runs: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="peft_bench_data_") as tmp:
         model, sft_data, pairs = prepare(Path(tmp), args)
         print(f"{args.steps} steps x batch {args.batch_size}, max_length {args.max_length}, {args.threads} threads, "
+              f"precision {args.precision}, TRL attention {args.trl_attn}, "
               f"{args.repeats} repeats, ours release_memory {bool(args.release_memory)}; load {os.getloadavg()[0]:.2f}", flush=True)
         for stage in stages:
             contenders = [f"{stage}/{impl}/{v}" for v in variants for impl in ("rlhf", "trl")]

@@ -93,6 +93,12 @@ class LeanPlan:
         return self.model.model
 
 
+def _amp_patched(mod: torch.nn.Module) -> bool:
+    """Whether ``mod.forward`` is accelerate's native mixed-precision patch: the original forward (kept as
+    ``_original_forward``) run under autocast, its outputs cast to float32."""
+    return "forward" in vars(mod) and "_original_forward" in vars(mod)
+
+
 def _unsupported_reason(model: torch.nn.Module) -> str | None:
     name = type(model).__name__
     if name not in _HEADS:
@@ -111,8 +117,8 @@ def _unsupported_reason(model: torch.nn.Module) -> str | None:
         return "gradient checkpointing"
     if hasattr(model, "_hf_hook") or any(mod._forward_hooks or mod._forward_pre_hooks for mod in model.modules()):
         return "forward hooks (offloading, a wrapper?)"
-    if "forward" in vars(model):  # accelerate's mixed-precision prepare patches forward (autocast + fp32 outputs)
-        return "a patched forward (mixed precision?)"
+    if "forward" in vars(model) and not _amp_patched(model):  # accelerate's mixed-precision patch: lean_usable
+        return "a patched forward"
     return None
 
 
@@ -127,7 +133,7 @@ def _peft_base(model: torch.nn.Module) -> tuple[torch.nn.Module, str | None]:
     cfg = model.active_peft_config
     if cfg.peft_type != "LORA" or getattr(cfg, "alora_invocation_tokens", None):
         return model, f"peft method {cfg.peft_type}"
-    if "forward" in vars(model) or model._forward_hooks or model._forward_pre_hooks:
+    if ("forward" in vars(model) and not _amp_patched(model)) or model._forward_hooks or model._forward_pre_hooks:
         return model, "a patched or hooked peft forward"
     return model.get_base_model(), None
 
@@ -172,6 +178,10 @@ def lean_plan(model: torch.nn.Module) -> LeanPlan | None:
     return plan
 
 
+def _autocast_on(device: torch.device) -> bool:
+    return device.type in ("cpu", "cuda") and torch.is_autocast_enabled(device.type)
+
+
 def lean_usable(plan: LeanPlan, width: int) -> bool:
     """Per call: training-mode attention dropout, gradient checkpointing and a Mistral window narrower than the
     row need HF's forward."""
@@ -179,9 +189,13 @@ def lean_usable(plan: LeanPlan, width: int) -> bool:
     if (m.training and getattr(m.config, "attention_dropout", 0.0)) or _checkpointing(m):
         return False  # (checkpointing may be switched on after the plan was made)
     for mod, planned in zip((plan.outer_ref(), m), plan.types):
-        # changed in place after the plan (accelerate's mixed-precision forward patch, FSDP2's class swap and
-        # hooks): the model's own forward does work the lean path would skip
-        if type(mod) is not planned or "forward" in vars(mod) or mod._forward_hooks or mod._forward_pre_hooks:
+        # changed in place after the plan (FSDP2's class swap and hooks, a patched forward): the model's own
+        # forward does work the lean path would skip. accelerate's mixed-precision patch is the exception when
+        # autocast is already on (the engine runs every loss under accelerator.autocast()): all it adds then is
+        # the float32 outputs, which the caller gives (:func:`_lean_call`)
+        if type(mod) is not planned or mod._forward_hooks or mod._forward_pre_hooks:
+            return False
+        if "forward" in vars(mod) and not (_amp_patched(mod) and _autocast_on(plan.base.embed_tokens.weight.device)):
             return False
     return plan.sliding_window is None or width <= plan.sliding_window
 
@@ -205,6 +219,33 @@ def _linear(x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
     # a plain nn.Linear as a function call (no module-call overhead); anything else -- a peft LoRA layer, which
     # adds its scaled low-rank update and obeys disable_adapter() / merge -- through its own forward
     return F.linear(x, layer.weight, layer.bias) if type(layer) is torch.nn.Linear else layer(x)
+
+
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, is_causal: bool,
+               scale: float, gqa: bool) -> torch.Tensor:
+    """Softmax attention ``[B, H, T, D]``: SDPA, except for a half-precision CPU forward that will be
+    differentiated, which runs the explicit form (HF's eager attention: scores, mask, fp32 softmax, values).
+
+    Why: on CPU, SDPA's backward in bf16 is several times slower than the three explicit ops (measured on the
+    135M shape, batch 4 x 9 heads x 128 positions: 7.6 ms against 3.0 ms a layer; in fp32 SDPA's is the faster,
+    4.0 against 5.4 ms), so under ``--precision bf16`` training paid more for attention's backward than for all
+    of a layer's matmuls. Same math: tests/rlhf/test_fast_forward.py compares the two.
+    """
+    half = (torch.bfloat16, torch.float16)
+    low = q.dtype in half or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") in half)
+    if not (q.device.type == "cpu" and low and torch.is_grad_enabled()):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, scale=scale,
+                                              enable_gqa=gqa)
+    if gqa:
+        rep = q.shape[1] // k.shape[1]
+        k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
+    if is_causal:
+        T, S = q.shape[-2], k.shape[-2]
+        mask = torch.ones(T, S, dtype=torch.bool, device=q.device).tril(S - T)
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf"))
+    return torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype), v)
 
 
 def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
@@ -292,8 +333,7 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         k = k * cos + _rotate_half(k) * sin
         if cache is not None:
             k, v = cache.write(i, k, v, start)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, scale=a.scaling,
-                                           enable_gqa=gqa)
+        o = _attention(q, k, v, mask, is_causal, a.scaling, gqa)
         x = x + _linear(o.transpose(1, 2).reshape(B, T, H * D), a.o_proj)
         m = layer.mlp
         h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
@@ -313,14 +353,15 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
         extra = {} if logits_to_keep is None else {"logits_to_keep": logits_to_keep}
         return model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
                      use_cache=False, **extra).logits
-    plan, context = lean
+    plan, context, fp32 = lean
     with context():
         h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         if isinstance(logits_to_keep, torch.Tensor):
             h = h[logits_to_keep]
         elif logits_to_keep:
             h = h[:, -logits_to_keep:]
-        return lean_logits(plan, h)
+        logits = lean_logits(plan, h)
+        return logits.float() if fp32 else logits
 
 
 def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor | None,
@@ -333,7 +374,7 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
     lean = _lean_call(model, "score", input_ids.shape[1])
     if lean is None:
         return None
-    plan, context = lean
+    plan, context, fp32 = lean
     with context():
         h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         B, T = input_ids.shape
@@ -347,15 +388,17 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
             at = at[:, None]
         picked = h.gather(1, at[..., None].expand(-1, -1, h.shape[-1]))  # [B, K, H]
         scores = _linear(picked, plan.model.score)
+        scores = scores.float() if fp32 else scores
         return scores if index is not None else scores[:, 0]
 
 
 def _lean_call(model: torch.nn.Module, head: str, width: int
-               ) -> tuple[LeanPlan, Callable[[], ContextManager]] | None:
-    """``(plan, context)`` when this call of ``model`` (a row of ``width`` tokens, read through ``head``) can take
-    the lean forward, else None. The context is the one the model's own call runs in: none, or for
+               ) -> tuple[LeanPlan, Callable[[], ContextManager], bool] | None:
+    """``(plan, context, fp32)`` when this call of ``model`` (a row of ``width`` tokens, read through ``head``) can
+    take the lean forward, else None. The context is the one the model's own call runs in: none, or for
     :class:`rlhf.adapters.AdapterDisabled` (the LoRA reference: the policy with its adapter off, without
-    gradients) its ``active()``, and the plan is then the wrapped peft model's."""
+    gradients) its ``active()``, and the plan is then the wrapped peft model's. ``fp32``: the model's forward is
+    accelerate's mixed-precision patch, whose outputs are float32, so the lean outputs are cast to it too."""
     from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
 
     target, context = (model.model, model.active) if isinstance(model, AdapterDisabled) else \
@@ -363,7 +406,7 @@ def _lean_call(model: torch.nn.Module, head: str, width: int
     plan = lean_plan(target)
     if plan is None or plan.head != head or not lean_usable(plan, width):
         return None
-    return plan, context
+    return plan, context, any(_amp_patched(m) for m in (plan.outer_ref(), plan.model))
 
 
 def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:

@@ -204,6 +204,70 @@ def test_eager_attention_and_bf16_weights_equal_hf(variant):
     torch.testing.assert_close(out[1], out[0], **TOL)
 
 
+@pytest.mark.parametrize("gqa", [False, True])
+@pytest.mark.parametrize("masking", ["causal", "mask"])
+def test_half_precision_training_attention_equals_sdpa(gqa, masking):
+    """The explicit attention that bf16 training on CPU runs (SDPA's bf16 backward is slow there) gives SDPA's
+    values and gradients: bf16 inputs against SDPA on float64 copies, to bf16's precision."""
+    g = torch.Generator().manual_seed(3)
+    B, H, T, D = 2, 4, 7, 8
+    KV = 2 if gqa else H
+    q, k, v = (torch.randn(B, n, T, D, generator=g) for n in (H, KV, KV))
+    mask = None
+    if masking == "mask":  # left padding: row 1's first two keys are padding; a padding query sees itself
+        keys = torch.ones(B, T, dtype=torch.bool)
+        keys[1, :2] = False
+        i = torch.arange(T)
+        mask = ((i[None, :] <= i[:, None]) & keys[:, None, None, :]) | (i[None, :] == i[:, None])
+    half = [t.to(torch.bfloat16).requires_grad_() for t in (q, k, v)]
+    full = [t.detach().double().requires_grad_() for t in half]
+    out = ff._attention(*half, mask, masking == "causal", D ** -0.5, gqa)
+    want = torch.nn.functional.scaled_dot_product_attention(*full, attn_mask=mask, is_causal=masking == "causal",
+                                                            scale=D ** -0.5, enable_gqa=gqa)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.double(), want, rtol=2e-2, atol=2e-2)
+    w = torch.randn(out.shape, generator=g)
+    (out.float() * w).sum().backward()
+    (want * w.double()).sum().backward()
+    for a, b in zip(half, full):
+        torch.testing.assert_close(a.grad.double(), b.grad, rtol=5e-2, atol=5e-2)
+
+
+def test_accelerate_bf16_model_runs_lean_under_autocast():
+    """``--precision bf16``: accelerate patches the prepared model's forward (autocast + float32 outputs). Under
+    the engine's ``accelerator.autocast()`` the lean forward runs it (HF's values and gradients to bf16's
+    precision, float32 logits); outside autocast the patched forward is HF's to run."""
+    from accelerate import Accelerator
+    from accelerate.state import AcceleratorState, GradientState
+
+    AcceleratorState._reset_state(reset_partial_state=False)  # as rlhf.engine.start_run: earlier tests' precision
+    GradientState._reset_state()
+    model = Accelerator(mixed_precision="bf16", cpu=True).prepare(_model("llama").train())
+    AcceleratorState._reset_state(reset_partial_state=False)  # leave no bf16 state to later tests
+    GradientState._reset_state()
+    plan = ff.lean_plan(model)
+    assert plan is not None and ff._amp_patched(model)
+    assert not ff.lean_usable(plan, 12)  # no autocast active: the patched forward is the one that casts
+    ids, mask, response = _batch("left")
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        model.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            if mode == "auto":
+                assert ff.lean_usable(plan, 12)
+            logits = ff.causal_lm_logits(model, ids, mask, position_ids_from_mask(mask))
+            lp = sequence_logprobs(model, ids, mask, response)[0]
+        assert logits.dtype == torch.float32
+        lp.sum().backward()
+        out.append((logits.detach(), lp.detach(), [p.grad.clone() for p in model.parameters()]))
+    real = mask.bool()
+    torch.testing.assert_close(out[1][0][real], out[0][0][real], rtol=3e-2, atol=3e-2)
+    torch.testing.assert_close(out[1][1], out[0][1], rtol=3e-2, atol=3e-2)
+    for a, b in zip(out[1][2], out[0][2]):
+        torch.testing.assert_close(a, b, rtol=5e-2, atol=5e-2)
+
+
 def test_environment_off_wins_over_a_configs_auto(monkeypatch):
     """``RLHF_FAST_FORWARD=off`` switches the lean forward off even where a training config applies its default
     ``fast_forward: auto`` (start_run calls set_fast_forward(cfg.fast_forward))."""
