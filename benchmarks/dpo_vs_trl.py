@@ -71,8 +71,12 @@ from _pairs import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length + precompute)", "trl (padding_free)"]
-CONTENDERS = ["rlhf", "rlhf (live ref)", "rlhf (HF forward)", *TRL]
+TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length + precompute)", "trl (padding_free)",
+       "trl (bf16)", "trl (bf16 + group_by_length + precompute)"]
+# The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (DPOConfig.bf16 is True unless
+# fp16 is set, on CPU too); the others are fp32 like ours. On a CPU with AMX its matrix products are several
+# times faster (benchmarks/README.md).
+CONTENDERS = ["rlhf", "rlhf (live ref)", "rlhf (HF forward)", "rlhf (bf16)", *TRL]
 DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
@@ -107,7 +111,8 @@ def _worker(args: argparse.Namespace) -> dict:
                         beta=args.beta, lr_scheduler="linear", log_every=args.steps, save_every=0,
                         save_models=False, tensorboard=False, precompute_ref=args.worker != "rlhf (live ref)",
                         ref_batch_size=args.batch_size,
-                        fast_forward="off" if args.worker == "rlhf (HF forward)" else "auto", **common)
+                        fast_forward="off" if args.worker == "rlhf (HF forward)" else "auto",
+                        precision="bf16" if "bf16" in args.worker else "fp32", **common)
         t0 = time.perf_counter()
         summary = train_dpo(cfg)
         wall = time.perf_counter() - t0
@@ -137,7 +142,7 @@ def _worker(args: argparse.Namespace) -> dict:
         targs = DPOConfig(output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
                           max_length=args.max_length, beta=args.beta, learning_rate=args.lr,
                           lr_scheduler_type="linear", warmup_steps=common["warmup_ratio"],
-                          max_grad_norm=common["max_grad_norm"], seed=0, bf16=False,
+                          max_grad_norm=common["max_grad_norm"], seed=0, bf16="bf16" in args.worker,
                           activation_checkpointing=False, use_cpu=True, report_to=[],
                           # its default strategy: one checkpoint, at the last step (as our final checkpoint)
                           save_strategy="steps", save_steps=max(args.steps, 500), logging_steps=args.steps,

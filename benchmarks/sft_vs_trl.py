@@ -63,9 +63,13 @@ from _pairs import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)", "trl (packing at our tokens per step)"]
+TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)", "trl (packing at our tokens per step)",
+       "trl (bf16)", "trl (bf16 + group_by_length)", "trl (bf16 + padding_free)"]
 BIGGER_BATCH = {"trl (packing)"}  # more tokens per optimizer step than ours: not the same work
-CONTENDERS = ["rlhf", "rlhf (HF forward)", *TRL]  # the second: our loop on transformers' forward
+# "rlhf (HF forward)": our loop on transformers' forward. The "(bf16)" contenders train under bf16 autocast,
+# which is TRL's own default (SFTConfig.bf16 is True unless fp16 is set, on CPU too); the others are fp32 like ours.
+# On a CPU with AMX bf16's matrix products are several times faster (benchmarks/README.md).
+CONTENDERS = ["rlhf", "rlhf (HF forward)", "rlhf (bf16)", *TRL]
 
 
 def _sft_rows(work: Path, n_rows: int) -> str:
@@ -94,7 +98,8 @@ def _worker(args: argparse.Namespace) -> dict:
                         eval_data=None, batch_size=args.batch_size, max_length=args.max_length, max_steps=args.steps,
                         lr=1e-3, lr_scheduler="constant", warmup_ratio=0.0, max_grad_norm=1.0, weight_decay=0.0,
                         log_every=args.log_every, save_every=0, tensorboard=False, seed=0,
-                        fast_forward="off" if name == "rlhf (HF forward)" else "auto")
+                        fast_forward="off" if name == "rlhf (HF forward)" else "auto",
+                        precision="bf16" if "bf16" in name else "fp32")
         s = train_sft(cfg)
         return {"tokens": s["train_tokens"], "seconds": s["loop_time_s"], "loss": s["train_loss"],
                 "tokens_per_s": s["train_tokens"] / s["loop_time_s"]}
@@ -111,7 +116,9 @@ def _worker(args: argparse.Namespace) -> dict:
     ds = datasets.Dataset.from_list([{"prompt": r["prompt"], "completion": " " + r["completion"]} for r in rows])
     variant = {"trl": {}, "trl (group_by_length)": {"train_sampling_strategy": "group_by_length"},
                "trl (packing)": {"packing": True}, "trl (padding_free)": {"padding_free": True},
-               "trl (packing at our tokens per step)": {"packing": True}}[name]
+               "trl (packing at our tokens per step)": {"packing": True}, "trl (bf16)": {},
+               "trl (bf16 + group_by_length)": {"train_sampling_strategy": "group_by_length"},
+               "trl (bf16 + padding_free)": {"padding_free": True}}[name]
     rows_per_step = args.batch_size
     if name == "trl (packing at our tokens per step)":
         ours, _ = build_lm_dataset(args.data_file, tok, max_length=args.max_length)
@@ -121,7 +128,7 @@ def _worker(args: argparse.Namespace) -> dict:
                     max_steps=args.steps, learning_rate=1e-3, lr_scheduler_type="constant", max_grad_norm=1.0,
                     weight_decay=0.0, warmup_steps=0, logging_steps=args.log_every, save_strategy="no",
                     report_to="none", max_length=args.max_length, completion_only_loss=True, use_cpu=True,
-                    bf16=False, fp16=False, dataloader_num_workers=0, seed=0, disable_tqdm=True,
+                    bf16="bf16" in name, fp16=False, dataloader_num_workers=0, seed=0, disable_tqdm=True,
                     include_num_input_tokens_seen="non_padding", **variant)
     trainer = SFTTrainer(model=model, args=cfg, train_dataset=ds, processing_class=tok)
     if not variant.get("packing"):
