@@ -63,8 +63,10 @@ from _pairs import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TRL = ["trl", "trl (group_by_length)"]
-CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)"]
+TRL = ["trl", "trl (group_by_length)", "trl (bf16)", "trl (bf16 + group_by_length)"]
+# The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (RewardConfig.bf16 is True unless
+# fp16 is set, on CPU too); the others are fp32 like ours (benchmarks/README.md).
+CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)", "rlhf (bf16)"]
 DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
@@ -83,7 +85,8 @@ def _worker(args: argparse.Namespace) -> dict:
         cfg = RewardConfig(output_dir=out, model=args.model_dir, train_data=args.data_file, eval_data=None,
                            batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
                            lr_scheduler="cosine", warmup_ratio=0.0, max_grad_norm=1.0, seed=0, log_every=10,
-                           save_every=0, tensorboard=False, group_by_length=args.worker == "rlhf")
+                           save_every=0, tensorboard=False, group_by_length=args.worker != "rlhf (no grouping)",
+                           precision="bf16" if "bf16" in args.worker else "fp32")
         summary = train_reward(cfg)
         wall = time.perf_counter() - t0
         loop_pps = summary["train_pairs_per_second"]
@@ -103,12 +106,12 @@ def _worker(args: argparse.Namespace) -> dict:
         dataset = Dataset.from_list([{"chosen_ids": e["prompt_ids"] + e["chosen_ids"],
                                       "rejected_ids": e["prompt_ids"] + e["rejected_ids"],
                                       "length": pair_length(e)} for e in examples])
-        grouped = args.worker == "trl (group_by_length)"
+        grouped = "group_by_length" in args.worker
         extra = dict(train_sampling_strategy="group_by_length", length_column_name="length",
                      remove_unused_columns=False) if grouped else {}
         targs = RewardConfig(**extra, output_dir=out, per_device_train_batch_size=args.batch_size, max_steps=args.steps,
                              max_length=args.max_length, learning_rate=args.lr, lr_scheduler_type="cosine",
-                             warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, seed=0, bf16=False,
+                             warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, seed=0, bf16="bf16" in args.worker,
                              activation_checkpointing=False, use_cpu=not torch.cuda.is_available(), report_to=[],
                              save_strategy="no", logging_steps=10, disable_tqdm=True, dataloader_num_workers=0)
         trainer = RewardTrainer(model=model, args=targs, train_dataset=dataset, processing_class=tok)
