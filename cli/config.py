@@ -140,6 +140,13 @@ def coerce(value: Any, tp: Any, key: str, from_cli: bool = False) -> Any:
 
 
 # ------------------------------------------------------------------------ building
+def _shown_key(prefix: str, key: Any) -> str:
+    """``'prefix.key'`` for an error message; a key with a newline or another control character escaped, since
+    errors are one line."""
+    name = f"{prefix}{key}"
+    return f"'{name}'" if name.isprintable() else repr(name)
+
+
 def _closest(name: str, valid: list[str], prefix: str = "") -> str:
     close = difflib.get_close_matches(name, valid, n=1, cutoff=0.5)
     if close:
@@ -160,7 +167,7 @@ def build_config(cls: type, data: dict[str, Any] | None, *, prefix: str = "", fr
     for key, value in data.items():
         key_norm = key.replace("-", "_") if isinstance(key, str) else key
         if key_norm not in fields:
-            raise ConfigError(f"unknown key '{prefix}{key}'{_closest(str(key_norm), list(fields), prefix)}")
+            raise ConfigError(f"unknown key {_shown_key(prefix, key)}{_closest(str(key_norm), list(fields), prefix)}")
         tp = hints[key_norm]
         _, inner = _is_optional(tp)
         if dataclasses.is_dataclass(inner):
@@ -194,7 +201,7 @@ def _check_keys(cls: type, data: dict[str, Any], prefix: str) -> None:
     for key in data:
         k = key.replace("-", "_") if isinstance(key, str) else key
         if k not in valid:
-            raise ConfigError(f"unknown key '{prefix}{key}'{_closest(str(k), valid, prefix)}")
+            raise ConfigError(f"unknown key {_shown_key(prefix, key)}{_closest(str(k), valid, prefix)}")
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:

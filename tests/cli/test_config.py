@@ -74,6 +74,8 @@ def test_defaults_yaml_flags_precedence(tmp_path):
     ("batch_size: 1.5\n", "batch_size: expected int"),
     ("flag: 3\n", "flag: expected true or false"),
     ("sub: {stepz: 1}\n", "unknown key 'sub.stepz'; did you mean 'sub.steps'?"),
+    ('"a\\nb": 1\n', "unknown key 'a\\nb'"),  # a key with a newline is shown escaped (found by hypothesis)
+    ('sub: {"x\\ty": 1}\n', "unknown key 'sub.x\\ty'"),
     ("sub: 3\n", "expected a section"),
     ("- 1\n- 2\n", "must hold a mapping"),
 ])
