@@ -41,7 +41,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _pairs import run_contenders  # noqa: E402
+from _pairs import run_contenders, run_worker  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = ["sft", "dpo"]
@@ -222,7 +222,9 @@ def main() -> None:
     p.add_argument("--data_file", default="", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
-        print("RESULT " + json.dumps(_worker(args)), flush=True)
+        # run_worker: the output directories (saved adapters and models) go in one removed at the end; without
+        # it every contender left its 135M-shape outputs under /tmp
+        print("RESULT " + json.dumps(run_worker(_worker, args)), flush=True)
         return
 
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
