@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
+import shutil
 import sys
 
 import pytest
 
 from cli.main import main
-from tests.distributed.test_launch import REPO, TRAINING, _max_diff, accelerate_config, check_equals_one_process, \
-    cut_after_first_checkpoint, launch_pipeline
+from tests.distributed.test_launch import TRAINING, _max_diff, accelerate_config, check_equals_one_process, \
+    cut_after_first_checkpoint, launch_pipeline, run_launch
 
 
 @pytest.fixture(scope="module")
@@ -77,8 +77,11 @@ def test_sharded_checkpoint_resumes_under_fsdp_and_is_refused_unsharded(pipeline
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
            str(accelerate_config(tmp_path / "acc.yaml", "fsdp_cpu.yaml")), "-m", "cli.main", "dpo", "--config",
            str(run / "config.yaml"), "--resume"]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400,
-                          env={**os.environ, "RLHF_THREADS": "1"})
+    def recut() -> None:  # a retry resumes the same cut run, not the one the first try finished
+        shutil.rmtree(run)
+        cut_after_first_checkpoint(out / "dpo", run)
+
+    proc = run_launch(cmd, timeout=400, env={**os.environ, "RLHF_THREADS": "1"}, reset=recut)
     assert proc.returncode == 0, proc.stderr[-4000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["resumed_from"].endswith("step-0000001") and summary["steps"] == 2

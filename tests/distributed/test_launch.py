@@ -17,6 +17,7 @@ import shutil
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -56,13 +57,31 @@ def _max_diff(a: Path, b: Path) -> float:
     return max(float((wa[k] - wb[k]).abs().max()) for k in wa)
 
 
+# An intermittent std::terminate in one worker as it exits, after its work is done and saved, under gloo (FSDP2 and
+# DDP runs; seen in this project's CI runs about once in ten full suites, not reproduced in 10 runs of one test).
+# The launch is run once more from a clean start, and that run must pass.
+EXIT_ABORT = "terminate called without an active exception"
+
+
+def run_launch(cmd: list[str], *, timeout: int, env: dict | None = None,
+               reset: Callable[[], None] | None = None) -> subprocess.CompletedProcess:
+    """``subprocess.run`` of an ``accelerate launch`` command from the repository, retried once on
+    :data:`EXIT_ABORT` after ``reset()`` restores what the first try changed (its outputs, a run it resumed)."""
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
+    if proc.returncode != 0 and EXIT_ABORT in proc.stderr:
+        if reset is not None:
+            reset()
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
+    return proc
+
+
 def launch_pipeline(root: Path, config: str = "multi_cpu.yaml") -> tuple[Path, str]:
     """The tiny pipeline (pipeline_2proc.yaml) under ``accelerate launch`` with configs/accelerate/``config``."""
     out = root / "run"
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
            str(accelerate_config(root / "acc.yaml", config)), "-m", "cli.main", "pipeline", "--config", str(PIPELINE),
            "--output_dir", str(out)]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=500)
+    proc = run_launch(cmd, timeout=500, reset=lambda: shutil.rmtree(out, ignore_errors=True))
     assert proc.returncode == 0, proc.stderr[-4000:]
     return out, proc.stderr
 

@@ -11,13 +11,12 @@ tests/distributed/ppo_update_worker.py: every layout samples the whole batch wit
 
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import pytest
 
 from tests.distributed import ppo_update_worker as worker
-from tests.distributed.test_launch import REPO, accelerate_config
+from tests.distributed.test_launch import accelerate_config, run_launch
 
 
 def _weights(path):
@@ -39,11 +38,7 @@ def test_one_update_on_two_processes_equals_one_process(one_process, tmp_path, t
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
            str(accelerate_config(tmp_path / "acc.yaml", config)), "-m", "tests.distributed.ppo_update_worker",
            "--model", str(tiny_model_dir), "--out", str(tmp_path)]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
-    if proc.returncode != 0 and "terminate called without an active exception" in proc.stderr:
-        # An intermittent std::terminate in a worker under FSDP2 on gloo (seen once in this project's CI runs; not
-        # reproduced in 10 runs of this test alone or under load); the launch is tried once more and must succeed.
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
+    proc = run_launch(cmd, timeout=400)  # (its outputs are overwritten by a retry)
     assert proc.returncode == 0, proc.stderr[-4000:]
     start = _weights(tiny_model_dir / "model.safetensors")
     for algo in worker.ALGOS:
