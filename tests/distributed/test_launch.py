@@ -57,9 +57,9 @@ def _max_diff(a: Path, b: Path) -> float:
     return max(float((wa[k] - wb[k]).abs().max()) for k in wa)
 
 
-# An intermittent std::terminate in one worker as it exits, after its work is done and saved, under gloo (FSDP2 and
-# DDP runs; seen in this project's CI runs about once in ten full suites, not reproduced in 10 runs of one test).
-# The launch is run once more from a clean start, and that run must pass.
+# An intermittent std::terminate in one worker as it exits, after its work is done and saved, under FSDP2 on gloo
+# (seen twice in this project's CI runs: the ppo_update test, then the FSDP resume test; not reproduced in 10 runs
+# of the former). The launch is run once more from a clean start, and that run must pass.
 EXIT_ABORT = "terminate called without an active exception"
 
 
