@@ -99,6 +99,11 @@ def _amp_patched(mod: torch.nn.Module) -> bool:
     return "forward" in vars(mod) and "_original_forward" in vars(mod)
 
 
+def _other_patch(mod: torch.nn.Module) -> bool:
+    """Whether ``mod.forward`` was replaced by anything but accelerate's mixed-precision patch."""
+    return "forward" in vars(mod) and not _amp_patched(mod)
+
+
 def _unsupported_reason(model: torch.nn.Module) -> str | None:
     name = type(model).__name__
     if name not in _HEADS:
@@ -117,7 +122,7 @@ def _unsupported_reason(model: torch.nn.Module) -> str | None:
         return "gradient checkpointing"
     if hasattr(model, "_hf_hook") or any(mod._forward_hooks or mod._forward_pre_hooks for mod in model.modules()):
         return "forward hooks (offloading, a wrapper?)"
-    if "forward" in vars(model) and not _amp_patched(model):  # accelerate's mixed-precision patch: lean_usable
+    if _other_patch(model):  # (accelerate's mixed-precision patch is decided per call: lean_usable)
         return "a patched forward"
     return None
 
@@ -133,7 +138,7 @@ def _peft_base(model: torch.nn.Module) -> tuple[torch.nn.Module, str | None]:
     cfg = model.active_peft_config
     if cfg.peft_type != "LORA" or getattr(cfg, "alora_invocation_tokens", None):
         return model, f"peft method {cfg.peft_type}"
-    if ("forward" in vars(model) and not _amp_patched(model)) or model._forward_hooks or model._forward_pre_hooks:
+    if _other_patch(model) or model._forward_hooks or model._forward_pre_hooks:
         return model, "a patched or hooked peft forward"
     return model.get_base_model(), None
 
@@ -193,9 +198,9 @@ def lean_usable(plan: LeanPlan, width: int) -> bool:
         # forward does work the lean path would skip. accelerate's mixed-precision patch is the exception when
         # autocast is already on (the engine runs every loss under accelerator.autocast()): all it adds then is
         # the float32 outputs, which the caller gives (:func:`_lean_call`)
-        if type(mod) is not planned or mod._forward_hooks or mod._forward_pre_hooks:
+        if type(mod) is not planned or mod._forward_hooks or mod._forward_pre_hooks or _other_patch(mod):
             return False
-        if "forward" in vars(mod) and not (_amp_patched(mod) and _autocast_on(plan.base.embed_tokens.weight.device)):
+        if _amp_patched(mod) and not _autocast_on(plan.base.embed_tokens.weight.device):
             return False
     return plan.sliding_window is None or width <= plan.sliding_window
 
@@ -221,19 +226,25 @@ def _linear(x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
     return F.linear(x, layer.weight, layer.bias) if type(layer) is torch.nn.Linear else layer(x)
 
 
+def _explicit_attention(x: torch.Tensor) -> bool:
+    """Whether a forward on ``x`` (the embeddings) runs :func:`_attention`'s explicit form: a half-precision
+    (dtype or autocast) CPU forward that will be differentiated. Decided once per forward."""
+    half = (torch.bfloat16, torch.float16)
+    return x.device.type == "cpu" and torch.is_grad_enabled() and (
+        x.dtype in half or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") in half))
+
+
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, is_causal: bool,
-               scale: float, gqa: bool) -> torch.Tensor:
-    """Softmax attention ``[B, H, T, D]``: SDPA, except for a half-precision CPU forward that will be
-    differentiated, which runs the explicit form (HF's eager attention: scores, mask, fp32 softmax, values).
+               scale: float, gqa: bool, explicit: bool) -> torch.Tensor:
+    """Softmax attention ``[B, H, T, D]``: SDPA, or with ``explicit`` (:func:`_explicit_attention`) the
+    explicit form (HF's eager attention: scores, mask, fp32 softmax, values).
 
     Why: on CPU, SDPA's backward in bf16 is several times slower than the three explicit ops (measured on the
     135M shape, batch 4 x 9 heads x 128 positions: 7.6 ms against 3.0 ms a layer; in fp32 SDPA's is the faster,
     4.0 against 5.4 ms), so under ``--precision bf16`` training paid more for attention's backward than for all
     of a layer's matmuls. Same math: tests/rlhf/test_fast_forward.py compares the two.
     """
-    half = (torch.bfloat16, torch.float16)
-    low = q.dtype in half or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") in half)
-    if not (q.device.type == "cpu" and low and torch.is_grad_enabled()):
+    if not explicit:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, scale=scale,
                                               enable_gqa=gqa)
     if gqa:
@@ -323,6 +334,7 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
             mask = ((k <= q) & keys) | (k == q)  # [B, 1, T, S]: a padding query sees itself only
     H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
     gqa = H != KV
+    explicit = _explicit_attention(x)
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
@@ -333,7 +345,7 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         k = k * cos + _rotate_half(k) * sin
         if cache is not None:
             k, v = cache.write(i, k, v, start)
-        o = _attention(q, k, v, mask, is_causal, a.scaling, gqa)
+        o = _attention(q, k, v, mask, is_causal, a.scaling, gqa, explicit)
         x = x + _linear(o.transpose(1, 2).reshape(B, T, H * D), a.o_proj)
         m = layer.mlp
         h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)

@@ -128,8 +128,6 @@ class DPOConfig(TrainConfig):
         zero, one = torch.zeros(1), torch.ones(1)
         if self.loss_type == "orpo":
             check(self.label_smoothing == 0.0, "label_smoothing does not apply to loss_type orpo")
-        check(self.sft_weight == 0.0 or self.loss_type not in REFERENCE_FREE,
-              f"sft_weight applies to the DPO-family loss types; {self.loss_type} has its own NLL settings")
         try:
             pair_loss({"chosen_logps": -one, "rejected_logps": -one, "chosen_lengths": one, "rejected_lengths": one},
                       zero, zero, beta=self.beta, loss_type=self.loss_type, label_smoothing=self.label_smoothing,
@@ -170,6 +168,8 @@ def pair_loss(lp: dict[str, torch.Tensor], ref_chosen: torch.Tensor | None, ref_
     (:func:`rl_core.preference.simpo_loss`, ``beta`` and ``simpo_gamma``), which ignore ``ref_*``.
     ``sft_weight``: the DPO family's RPO term (:func:`rl_core.preference.dpo_loss`)."""
     lengths = {"chosen_lengths": lp["chosen_lengths"], "rejected_lengths": lp["rejected_lengths"]}
+    if sft_weight and loss_type in REFERENCE_FREE:
+        raise ValueError(f"sft_weight applies to the DPO-family loss types; {loss_type} has its own NLL settings")
     if loss_type == "orpo":
         return orpo_loss(lp["chosen_logps"], lp["rejected_logps"], *lengths.values(), beta)
     if loss_type == "simpo":

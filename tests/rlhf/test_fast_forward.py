@@ -221,7 +221,7 @@ def test_half_precision_training_attention_equals_sdpa(gqa, masking):
         mask = ((i[None, :] <= i[:, None]) & keys[:, None, None, :]) | (i[None, :] == i[:, None])
     half = [t.to(torch.bfloat16).requires_grad_() for t in (q, k, v)]
     full = [t.detach().double().requires_grad_() for t in half]
-    out = ff._attention(*half, mask, masking == "causal", D ** -0.5, gqa)
+    out = ff._attention(*half, mask, masking == "causal", D ** -0.5, gqa, explicit=True)
     want = torch.nn.functional.scaled_dot_product_attention(*full, attn_mask=mask, is_causal=masking == "causal",
                                                             scale=D ** -0.5, enable_gqa=gqa)
     assert out.dtype == torch.bfloat16
