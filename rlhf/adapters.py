@@ -51,6 +51,10 @@ class PeftConfig:
     modules_to_save: list[str] = option([], "modules trained in full and saved with the adapter (reward models "
                                         "and critics add their score head themselves)")
     bias: Literal["none", "all", "lora_only"] = option("none", "which biases are trained")
+    base_dtype: Literal["auto", "fp32", "bf16"] = option(
+        "auto", "dtype the frozen base weights of the adapted linear layers are kept in; auto: bf16 under "
+        "--precision bf16 (whose autocast casts them to bf16 for every matmul anyway: the same products, half "
+        "their memory, no per-step cast; not under FSDP / DeepSpeed, which shard one dtype), else fp32")
 
     def __post_init__(self) -> None:
         check_positive(self, "r", "alpha")
@@ -144,11 +148,44 @@ class AdapterDisabled:
         return self.model.parameters()
 
 
+def base_dtype(cfg: PeftConfig, precision: str, sharded: bool) -> Any:
+    """The torch dtype a LoRA model's frozen adapted weights are kept in (``cfg.base_dtype``), or None to leave
+    them as loaded. ``auto`` is bf16 only where every use of them is a bf16 autocast matmul (``--precision
+    bf16``: the engine runs each forward under ``accelerator.autocast()`` and the prepared model's forward is
+    autocast's) and no sharding needs one dtype per module (FSDP2 all-gathers a module's parameters as one)."""
+    import torch
+
+    if not cfg.enabled or cfg.base_dtype == "fp32" or (cfg.base_dtype == "auto" and (precision != "bf16" or sharded)):
+        return None
+    return torch.bfloat16
+
+
+def store_base_weights(model: Any, dtype: Any) -> int:
+    """Keep the frozen ``base_layer`` weights of ``model``'s LoRA linear layers in ``dtype``; returns the bytes
+    freed. Only those: the embeddings, norms, heads and biases stay as they are (an embedding lookup or a norm
+    is not autocast, so a bf16 copy there would change the numbers), and so do the adapters (trained in fp32).
+    Under bf16 autocast a matmul casts an fp32 weight to bf16 first, so keeping it in bf16 gives the same
+    products: what changes is memory (108M-parameter Llama: 0.4 GB of fp32 base weights to 0.2 GB) and the
+    cast each forward did (a copy of every frozen weight per step)."""
+    freed = 0
+    for module in model.modules():
+        base = getattr(module, "base_layer", None)
+        if base is None or not hasattr(module, "lora_A") or not hasattr(base, "weight"):
+            continue
+        w = base.weight
+        if w.requires_grad or w.dtype == dtype or not w.is_floating_point():
+            continue
+        freed += w.numel() * (w.element_size() - dtype.itemsize)
+        w.data = w.data.to(dtype)
+    return freed
+
+
 def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing: bool = False,
-                         task_type: TaskType = "CAUSAL_LM") -> Any:
+                         task_type: TaskType = "CAUSAL_LM", base_dtype: Any = None) -> Any:
     """The model a stage trains: with activation (gradient) checkpointing when asked (non-reentrant, so the
     frozen embeddings of a LoRA model need no input gradients; the KV cache off, which training never uses),
-    then wrapped with a fresh LoRA adapter when ``cfg.enabled``."""
+    then wrapped with a fresh LoRA adapter when ``cfg.enabled``, its frozen adapted weights kept in
+    ``base_dtype`` when given (:func:`base_dtype`, :func:`store_base_weights`)."""
     if gradient_checkpointing:
         inner = model.get_base_model() if is_peft_model(model) else model
         if not getattr(inner, "supports_gradient_checkpointing", False):
@@ -159,7 +196,12 @@ def prepare_for_training(model: Any, cfg: PeftConfig, *, gradient_checkpointing:
         else:
             inner.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         inner.config.use_cache = False
-    return wrap(model, cfg, task_type) if cfg.enabled else model
+    if not cfg.enabled:
+        return model
+    model = wrap(model, cfg, task_type)
+    if base_dtype is not None:
+        store_base_weights(model, base_dtype)
+    return model
 
 
 @contextlib.contextmanager

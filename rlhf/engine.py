@@ -115,7 +115,8 @@ class TrainConfig:
                                "constant_with_warmup, ...")
     warmup_ratio: float = option(0.0, "fraction of the steps spent warming the learning rate up from 0")
     max_grad_norm: float = option(1.0, "clip the gradient norm to this; 0 = no clipping")
-    precision: Literal["fp32", "bf16"] = option("fp32", "fp32, or bf16 autocast (weights stay fp32)")
+    precision: Literal["fp32", "bf16"] = option("fp32", "fp32, or bf16 autocast (trained weights stay fp32; a LoRA "
+                                                 "model's frozen base is kept in bf16: peft.base_dtype)")
     eval_every: int = option(0, "evaluate every N steps (0 = only at the start and end)")
     save_every: int = option(0, "checkpoint every N steps (0 = only at the end)")
     log_every: int = option(10, "log training metrics every N steps")

@@ -17,11 +17,16 @@ optimisers, checkpoints and saving see an ordinary HF model; only the Python aro
 score head only where it is read) with the default RoPE, SDPA or eager attention, no attention dropout while
 training, no gradient checkpointing, no hooks or patched ``forward`` (accelerate's mixed-precision wrapper,
 offloading) and not inside a DDP / FSDP wrapper (whose forward hooks the gradient sync). A LoRA ``peft`` model
-runs too: its base model through the lean path, every submodule that is not a plain ``nn.Linear`` /
-``nn.Embedding`` (a LoRA layer, a ``modules_to_save`` copy) called as a module, so peft's own layer forward adds
-the scaled low-rank update, applies its dropout and obeys ``disable_adapter()`` (the DPO/PPO reference,
-:class:`rlhf.adapters.AdapterDisabled`) and merging; other peft methods (prompt learning, activated LoRA) change
-the forward itself and run peft's. Anything else runs the HF forward.
+runs too: its base model through the lean path, a LoRA ``Linear`` in its plain state (adapter on or disabled, not
+merged, no DoRA) written out as one ``addmm`` (:func:`_lora_linear`: peft's numbers, its dropout, and
+``disable_adapter()`` for the DPO/PPO reference, :class:`rlhf.adapters.AdapterDisabled`), every other submodule
+that is not a plain ``nn.Linear`` / ``nn.Embedding`` (a merged LoRA layer, a ``modules_to_save`` copy) called
+as a module; other peft methods (prompt learning, activated LoRA) change the forward itself and run peft's.
+Anything else runs the HF forward.
+
+Half-precision training on CPU (``--precision bf16``) keeps less for the backward than autograd of the same ops
+would: each matmul input is cast once however many layers read it (:func:`_matmul_input`), attention recomputes
+its probabilities in the backward (:class:`_RecomputedAttention`) and the MLP its SiLU (:class:`_SiluGate`).
 ``set_fast_forward("off")`` (``fast_forward: off`` in a training config, or ``RLHF_FAST_FORWARD=off``) turns the
 lean path off everywhere.
 ``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, reward scores, gradients and sampled tokens against
@@ -220,10 +225,76 @@ def _rotate_half(x: torch.Tensor) -> torch.Tensor:
     return torch.cat((-x2, x1), dim=-1)
 
 
-def _linear(x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
-    # a plain nn.Linear as a function call (no module-call overhead); anything else -- a peft LoRA layer, which
-    # adds its scaled low-rank update and obeys disable_adapter() / merge -- through its own forward
-    return F.linear(x, layer.weight, layer.bias) if type(layer) is torch.nn.Linear else layer(x)
+def _linear(x: torch.Tensor, layer: torch.nn.Module, raw: torch.Tensor | None = None) -> torch.Tensor:
+    """``layer(x)``. ``x`` may be :func:`_matmul_input`'s cast of ``raw`` (several layers read one input: it is
+    cast once, where autocast would cast it per matmul); ``raw`` is what a layer that is not a plain matmul gets
+    (a LoRA dropout draws its mask on it, a module we do not write out runs on it, as in HF's forward)."""
+    # a plain nn.Linear as a function call (no module-call overhead); a peft LoRA Linear in its plain state as
+    # :func:`_lora_linear`; anything else (another peft layer type, a DoRA variant, a merged layer with its
+    # adapter off) through its own forward
+    raw = x if raw is None else raw
+    if type(layer) is torch.nn.Linear:
+        return F.linear(x, layer.weight, layer.bias)
+    lora = _plain_lora(layer, raw)
+    return layer(raw) if lora is None else _lora_linear(x, raw, *lora)
+
+
+def _matmul_input(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in the dtype autocast gives a matmul's operands (itself without autocast): the same values every
+    matmul reading it would compute with. Cast once and shared, it is also saved for the backward once (q, k
+    and v read one normed input: under autocast each cast and kept its own bf16 copy)."""
+    if _autocast_on(x.device):
+        return x.to(torch.get_autocast_dtype(x.device.type))
+    return x
+
+
+def _plain_lora(layer: torch.nn.Module, x: torch.Tensor
+                ) -> tuple[torch.nn.Linear, list[tuple[torch.nn.Module, torch.Tensor, torch.Tensor, float]]] | None:
+    """``(base, [(dropout, A, B, scaling), ...])`` when ``layer`` is a peft LoRA ``Linear`` whose forward is
+    ``base(x) + sum_a B_a(A_a(dropout_a(x))) * scaling_a`` over its active adapters (none while adapters are
+    disabled): not merged, no variant (DoRA, ...), no LoRA bias, the dtypes peft would not cast between (or
+    autocast on, which casts every matmul's operands). None otherwise: the layer's own forward runs."""
+    lora_mod = sys.modules.get("peft.tuners.lora.layer")
+    if lora_mod is None or type(layer) is not lora_mod.Linear or type(layer.base_layer) is not torch.nn.Linear \
+            or layer.merged or getattr(layer, "fan_in_fan_out", False):
+        return None
+    base = layer.base_layer
+    autocast = _autocast_on(x.device)
+    if not autocast and base.weight.dtype != x.dtype:
+        return None
+    if layer.disable_adapters:
+        return base, []
+    adapters = []
+    for name in layer.active_adapters:
+        if name not in layer.lora_A.keys():
+            continue
+        A, B = layer.lora_A[name], layer.lora_B[name]
+        if name in layer.lora_variant or B.bias is not None or A.bias is not None or \
+                (not autocast and not (A.weight.dtype == B.weight.dtype == x.dtype)):
+            return None
+        dropout = layer.lora_dropout[name]
+        adapters.append((None if type(dropout) is torch.nn.Identity else dropout, A.weight, B.weight,
+                         layer.scaling[name]))
+    return base, adapters
+
+
+def _lora_linear(x: torch.Tensor, raw: torch.Tensor, base: torch.nn.Linear,
+                 adapters: list[tuple[torch.nn.Module | None, torch.Tensor, torch.Tensor, float]]) -> torch.Tensor:
+    """peft's LoRA ``Linear`` forward, ``base(x) + B(A(dropout(x))) * scaling`` (Hu et al. 2022, eq. 3), as
+    functions: the update is one ``addmm(base_out, x A^T, B^T, alpha=scaling)`` instead of a matmul, a scale
+    and an add, and under autocast ``x`` is cast to its dtype once for the base and the adapter (peft's layer
+    casts it per matmul; ``raw`` is the input before that cast, for a dropout). Why: at the 135M shape with LoRA
+    on every linear layer, a bf16 step ran 210 layers' worth of these small ops, casts, scales and adds; written
+    as one ``addmm`` each its training step took 1.10-1.22 s against 1.39-1.64 s (4 x 128 tokens, 1 thread,
+    with ``peft.base_dtype`` bf16). The same values as peft's (to the rounding of one fused add;
+    tests/rlhf/test_fast_forward.py)."""
+    x = _matmul_input(x)
+    out = F.linear(x, base.weight, base.bias)
+    for dropout, A, B, scaling in adapters:
+        xa = x if dropout is None else _matmul_input(dropout(raw))
+        flat = out.reshape(-1, out.shape[-1])
+        out = torch.addmm(flat, F.linear(xa, A).reshape(flat.shape[0], -1), B.t(), alpha=scaling).view(out.shape)
+    return out
 
 
 def _explicit_attention(x: torch.Tensor) -> bool:
@@ -247,16 +318,108 @@ def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Te
     if not explicit:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, scale=scale,
                                               enable_gqa=gqa)
-    if gqa:
-        rep = q.shape[1] // k.shape[1]
-        k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
     if is_causal:
         T, S = q.shape[-2], k.shape[-2]
         mask = torch.ones(T, S, dtype=torch.bool, device=q.device).tril(S - T)
-    if mask is not None:  # the dtype's minimum, as HF's eager attention: a fully masked row stays finite
+    # in the matmuls' dtype (under autocast they would cast them to it: the same values), so that what the
+    # backward keeps is bf16, not the rotary embedding's float32
+    q, k, v = _matmul_input(q), _matmul_input(k), _matmul_input(v)
+    rep = q.shape[1] // k.shape[1]
+    if not torch.is_grad_enabled() or not (q.requires_grad or k.requires_grad or v.requires_grad):
+        return _attention_probs(q, _repeat_kv(k, rep), mask, scale).to(q.dtype) @ _repeat_kv(v, rep)
+    return _RecomputedAttention.apply(q, k, v, mask, scale)
+
+
+def _repeat_kv(t: torch.Tensor, rep: int) -> torch.Tensor:
+    """Grouped-query attention's keys or values ``[B, KV, S, D]`` repeated for each query head: ``[B, KV*rep, S, D]``."""
+    return t if rep == 1 else t.repeat_interleave(rep, dim=1)
+
+
+def _attention_probs(q: torch.Tensor, k: torch.Tensor, mask: torch.Tensor | None, scale: float) -> torch.Tensor:
+    """HF eager attention's probabilities: ``softmax(q k^T * scale)`` in float32, masked keys at the dtype's
+    minimum (so a fully masked row stays finite)."""
+    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
+    if mask is not None:
         scores = scores.masked_fill(~mask, torch.finfo(scores.dtype).min)
-    return torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype), v)
+    return torch.softmax(scores, dim=-1, dtype=torch.float32)
+
+
+class _RecomputedAttention(torch.autograd.Function):
+    """:func:`_attention_probs` ``(q, k) @ v`` whose backward recomputes the probabilities from ``q`` and ``k``
+    instead of keeping them, as FlashAttention does (Dao et al. 2022, sec. 3.1), unblocked.
+
+    Why: autograd of the explicit form keeps the float32 probabilities and their half-precision copy, ``[B, H,
+    T, T]`` each, per layer: on the 135M shape's DPO pair rows (4 x 246 tokens, 9 heads, 30 layers) 390 MB of a
+    LoRA step's peak, where q, k and v are 60 MB. The recomputation costs one more ``q k^T`` and softmax per
+    layer in the backward. The forward is the explicit form's, op for op; the backward is the explicit form's
+    gradient (softmax: ``dS = P * (dP - rowsum(dP * P))``), checked against SDPA in tests/rlhf/test_fast_forward.py.
+    """
+
+    # (custom_fwd/custom_bwd: the backward runs under the forward's autocast state, as autograd's own ops do; this
+    # form runs on CPU only, see _explicit_attention)
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cpu")
+    def forward(ctx, q, k, v, mask, scale):  # type: ignore[override]
+        ctx.save_for_backward(q, k, v, mask)  # k, v: [B, KV, S, D], not repeated per query head
+        ctx.scale = scale
+        rep = q.shape[1] // k.shape[1]
+        return _attention_probs(q, _repeat_kv(k, rep), mask, scale).to(q.dtype) @ _repeat_kv(v, rep)
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cpu")
+    def backward(ctx, grad_out):  # type: ignore[override]
+        q, k, v, mask = ctx.saved_tensors
+        B, KV, S, D = k.shape
+        rep = q.shape[1] // KV
+        k, v = _repeat_kv(k, rep), _repeat_kv(v, rep)
+        probs = _attention_probs(q, k, mask, ctx.scale)  # float32 [B, H, T, S]
+        grad_v = probs.to(q.dtype).transpose(-1, -2) @ grad_out
+        grad_probs = (grad_out @ v.transpose(-1, -2)).float()
+        grad_scores = probs * (grad_probs - (grad_probs * probs).sum(-1, keepdim=True))
+        if mask is not None:  # masked_fill passes no gradient to the filled positions
+            grad_scores = grad_scores.masked_fill(~mask, 0.0)
+        grad_scores = grad_scores.to(q.dtype) * ctx.scale
+        grad_k = grad_scores.transpose(-1, -2) @ q
+        if rep > 1:  # each key/value head served rep query heads: its gradient is their sum
+            grad_k = grad_k.view(B, KV, rep, S, D).sum(2)
+            grad_v = grad_v.view(B, KV, rep, S, D).sum(2)
+        return grad_scores @ k, grad_k, grad_v, None, None
+
+
+def _silu_gate(gate: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    """The SiLU-gated MLP's ``silu(gate) * up``; in half-precision training (``--precision bf16``: the memory
+    that LoRA on a real model is for), :class:`_SiluGate`, which keeps ``gate`` and ``up`` only. (float32
+    training keeps autograd's ops, and their exact numbers.)"""
+    if gate.dtype in (torch.bfloat16, torch.float16) and torch.is_grad_enabled() and (gate.requires_grad or
+                                                                                      up.requires_grad):
+        return _SiluGate.apply(gate, up)
+    return F.silu(gate) * up
+
+
+class _SiluGate(torch.autograd.Function):
+    """``silu(gate) * up`` whose backward recomputes ``silu(gate)`` instead of keeping it.
+
+    Why: autograd of the two ops keeps ``gate`` (for SiLU's gradient), ``silu(gate)`` and ``up`` (for the
+    product's): three ``[B, T, intermediate]`` tensors per layer, the largest activations of a Llama layer.
+    Recomputing the SiLU (one elementwise op) drops one of them: 86 MB of a LoRA DPO step's peak on the 135M
+    shape (4 x 246 tokens, 30 layers, bf16). Gradients: ``d up = g * silu(gate)``, ``d gate = g * up *
+    silu'(gate)`` with ``silu'(x) = s(x) (1 + x (1 - s(x)))`` (``s`` the logistic sigmoid), computed in float32
+    as torch's ``silu_backward`` does for half-precision inputs."""
+
+    @staticmethod
+    def forward(ctx, gate, up):  # type: ignore[override]
+        ctx.save_for_backward(gate, up)
+        return F.silu(gate) * up
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        gate, up = ctx.saved_tensors
+        g = gate.float()
+        sig = torch.sigmoid(g)
+        grad_f = grad.float()
+        grad_gate = grad_f * up.float() * (sig * (1 + g * (1 - sig)))
+        grad_up = grad_f * (g * sig)
+        return grad_gate.to(gate.dtype), grad_up.to(up.dtype)
 
 
 def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
@@ -338,9 +501,10 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
-        q = _linear(h, a.q_proj).view(B, T, H, D).transpose(1, 2)
-        k = _linear(h, a.k_proj).view(B, T, KV, D).transpose(1, 2)
-        v = _linear(h, a.v_proj).view(B, T, KV, D).transpose(1, 2)
+        hc = _matmul_input(h)
+        q = _linear(hc, a.q_proj, h).view(B, T, H, D).transpose(1, 2)
+        k = _linear(hc, a.k_proj, h).view(B, T, KV, D).transpose(1, 2)
+        v = _linear(hc, a.v_proj, h).view(B, T, KV, D).transpose(1, 2)
         q = q * cos + _rotate_half(q) * sin
         k = k * cos + _rotate_half(k) * sin
         if cache is not None:
@@ -349,7 +513,8 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         x = x + _linear(o.transpose(1, 2).reshape(B, T, H * D), a.o_proj)
         m = layer.mlp
         h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
-        x = x + _linear(F.silu(_linear(h, m.gate_proj)) * _linear(h, m.up_proj), m.down_proj)
+        hc = _matmul_input(h)
+        x = x + _linear(_silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj)
     if cache is not None:
         cache.length = S
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)

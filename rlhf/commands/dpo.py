@@ -59,7 +59,7 @@ import torch
 
 from rl_core.infra.config import ConfigError, check, check_positive, option, paired_default
 from rl_core.preference import dpo_loss, orpo_loss, simpo_loss
-from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, prepare_for_training, starting_model
+from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, base_dtype, prepare_for_training, starting_model
 from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
@@ -386,7 +386,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     tokenizer, policy, reference = load_models(cfg, run.accelerator.device, load_reference=not self_reference)
     reference_model_loaded = reference is not None  # a model of its own (not LoRA's, not the policy itself)
     policy = starting_model(policy, cfg.model, cfg.peft, run.out / BASE_MODEL_DIR, tokenizer, write=run.is_main)
-    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
+    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
+                                  base_dtype=base_dtype(cfg.peft, cfg.precision, run.sharded))
     if cfg.peft.enabled and cfg.loss_type not in REFERENCE_FREE:
         # LoRA: the starting model is the policy with its adapter disabled (live: the prepared policy's own modules)
         reference = AdapterDisabled(pre_pass_view(policy, run.accelerator.device) if cfg.precompute_ref else policy)

@@ -100,7 +100,8 @@ from rl_core.kl import AdaptiveKLController, FixedKLController, kl_shaped_reward
 from rl_core.losses import GRPO_LOSS_TYPES
 from rl_core.masked import masked_mean, masked_whiten
 from rl_core.ppo import ppo_update
-from rlhf.adapters import BASE_MODEL_DIR, AdapterDisabled, checkpointing_mode, prepare_for_training, starting_model
+from rlhf.adapters import (BASE_MODEL_DIR, AdapterDisabled, base_dtype, checkpointing_mode, prepare_for_training,
+                           starting_model)
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, load_causal_lm,
@@ -320,7 +321,7 @@ class PolicyAndCritic(torch.nn.Module):
         return out.logits, values
 
 
-def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write: bool = True
+def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write: bool = True, sharded: bool = False
                 ) -> tuple[Any, PolicyAndCritic, torch.nn.Module]:
     """``(tokenizer, model, ref)``: the tokenizer (left padding), the trained :class:`PolicyAndCritic` (the policy
     and, for ppo, its critic; in eval mode: no dropout anywhere in RL, so rollout, old and new log-probs come from
@@ -331,7 +332,9 @@ def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write:
     tokenizer = load_tokenizer(cfg.model, padding_side="left")
     policy = load_causal_lm(cfg.model, tokenizer)
     policy = starting_model(policy, cfg.model, cfg.peft, out / BASE_MODEL_DIR, tokenizer, write=write)
-    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
+    frozen = base_dtype(cfg.peft, cfg.precision, sharded)
+    policy = prepare_for_training(policy, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
+                                  base_dtype=frozen)
     if cfg.peft.enabled and not cfg.ref_model:
         ref = AdapterDisabled(policy)
     else:
@@ -342,7 +345,7 @@ def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write:
         value_model = load_reward_model(critic_init, tokenizer)
         value_model = starting_model(value_model, critic_init, cfg.peft, out / "critic_base", tokenizer, write=write)
         saved = prepare_for_training(value_model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
-                                     task_type="SEQ_CLS")
+                                     task_type="SEQ_CLS", base_dtype=frozen)
         critic = ValueModel(value_model)  # the module tree the adapter (if any) was injected into
         object.__setattr__(critic, "saved", saved)  # what critic/ is saved from: the adapter, or the model
     model = PolicyAndCritic(policy, critic, value_head=cfg.algo == "ppo" and cfg.critic == "value_head")
@@ -550,7 +553,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     scorer = scorers[0][1]  # held-out evaluation reports the reward model's score (eval/score)
     gold = load_function(cfg.gold_judge, "gold_judge") if cfg.gold_judge else None
     grammar = load_function(cfg.grammar_check, "grammar_check") if cfg.grammar_check else None
-    tokenizer, model, ref = load_models(cfg, device, run.out, write=run.is_main)
+    tokenizer, model, ref = load_models(cfg, device, run.out, write=run.is_main, sharded=run.sharded)
     eos_id = stop_token_ids(tokenizer)  # EOS and the chat template's end of turn: a response ends at either
     train_prompts = load_prompts(cfg.train_prompts, tokenizer, split=cfg.train_split, skip_invalid=cfg.skip_invalid)
     test_file = paired_default(cfg, "test_prompts", "train_prompts")  # the task's test prompts only with its train ones
@@ -574,7 +577,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
     def evaluate() -> dict[str, float]:  # held-out prompts: the gold-score-vs-KL curve, step 0 = the SFT model
         if not test_prompts:
             return {}
-        with run.full_weights(model):  # FSDP: gathered once, so each process samples alone
+        with run.full_weights(model), run.accelerator.autocast():  # FSDP: gathered once, so each process samples alone
             metrics = evaluate_policy(trained.policy, ref, tokenizer, test_prompts, cfg, scorer, gold, grammar,
                                       out_file=run.out / "eval" / f"step-{run.step:07d}.jsonl" if run.is_main else None)
         run.extra_state.setdefault("eval_curve", []).append({"step": run.step, **metrics})
@@ -587,14 +590,18 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
         step = run.step + 1
         t_start, cpu_start = time.perf_counter(), time.process_time()
         # 1. generate: KV-cache sampling from the current policy
-        with run.full_weights(model):  # FSDP: gathered once per rollout, so each process samples alone
+        # (every forward of the policy, its reference and critic under the run's autocast: --precision bf16 means
+        # bf16 matmuls in the rollout and these passes too, as in the update, so the sampler's log-probs are
+        # the update's first ratio denominator in the same precision)
+        with run.full_weights(model), run.accelerator.autocast():  # FSDP: gathered once per rollout
             rollout, responses = generate(trained.policy, tokenizer, prompts, cfg,
                                           _step_generator(cfg.seed, step, 0, rank), device)
         t_generated = time.perf_counter()
         # 2. score: reward model / function on the decoded pairs; penalise responses that never ended
         scores, reward_means = score(scorers, prompts, responses, rollout, eos_id, cfg, device)
         # 3. reference logprobs and the critic's old values (old logprobs: the sampler's)
-        ref_logprobs, old_values = reference_logprobs(ref, trained, rollout, cfg.temperature)
+        with run.accelerator.autocast():
+            ref_logprobs, old_values = reference_logprobs(ref, trained, rollout, cfg.temperature)
         # 4. KL-shaped rewards: -kl_coef * KL_t on every response token, + score on the last one
         rewards, shaped = shaped_rewards(scores, rollout, ref_logprobs, kl_ctl.value, cfg, run.sum_over_processes)
         # 5. advantages: GAE (ppo), or the critic-free baselines of rloo / grpo / reinforce

@@ -31,7 +31,7 @@ import torch
 
 from rl_core.infra.config import UserError, check, check_positive, option, paired_default
 from rl_core.preference import bradley_terry_loss
-from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
+from rlhf.adapters import BASE_MODEL_DIR, base_dtype, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.fast_forward import classifier_scores
@@ -216,7 +216,8 @@ def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], 
 
 
 # ----------------------------------------------------------------------------- the phases of train_reward
-def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = True) -> tuple[Any, torch.nn.Module]:
+def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = True, sharded: bool = False
+               ) -> tuple[Any, torch.nn.Module]:
     """``(tokenizer, model)``: the tokenizer (pad != EOS) and the LM's transformer with a new scalar head read at
     the last real token (or a reward model to continue training)."""
     tokenizer = load_tokenizer(cfg.model, padding_side=cfg.padding_side)
@@ -225,7 +226,7 @@ def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = Tru
                            write=write)
     # (with LoRA the new score head is trained in full and saved in the adapter: PEFT's SEQ_CLS modules_to_save)
     model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
-                                 task_type="SEQ_CLS")
+                                 task_type="SEQ_CLS", base_dtype=base_dtype(cfg.peft, cfg.precision, sharded))
     return tokenizer, model
 
 
@@ -296,7 +297,7 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
         run.require_full_weights("gold_eval_data (scored on the main process; set it null)", gathered=True)
 
     # 2. tokenizer and model: the LM's transformer with a new scalar head read at the last real token
-    tokenizer, model = load_model(cfg, run.out, write=run.is_main)
+    tokenizer, model = load_model(cfg, run.out, write=run.is_main, sharded=run.sharded)
     run.print(f"reward: {count_parameters(model):,} parameters, initialised from {cfg.model}")
 
     # 3. data: validated pairs, tokenised (prompt ids + response ids + EOS), truncated explicitly (to the model's

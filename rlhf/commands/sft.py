@@ -24,7 +24,7 @@ import torch
 
 from rl_core.infra.config import check, check_positive, option, paired_default
 from rl_core.masked import masked_mean, masked_sum
-from rlhf.adapters import BASE_MODEL_DIR, prepare_for_training, starting_model
+from rlhf.adapters import BASE_MODEL_DIR, base_dtype, prepare_for_training, starting_model
 from rlhf.data import DataStats, Format, LMCollator, Truncation, build_lm_dataset
 from rlhf.engine import TOKENS_KEY, TrainConfig, data_metrics, start_run
 from rlhf.models import build_tiny_lm, count_parameters, fit_max_length, load_causal_lm, load_tokenizer
@@ -129,8 +129,8 @@ def train_pretrain(cfg: PretrainConfig, resume: bool = False) -> dict[str, Any]:
     return _train_causal_lm(cfg, resume=resume, stage="pretrain")
 
 
-def load_model(cfg: SFTConfig | PretrainConfig, out_dir: Path | None = None, write: bool = True
-               ) -> tuple[Any, torch.nn.Module]:
+def load_model(cfg: SFTConfig | PretrainConfig, out_dir: Path | None = None, write: bool = True,
+               sharded: bool = False) -> tuple[Any, torch.nn.Module]:
     """``(tokenizer, model)``: the tokenizer (pad != EOS, right padding for training) and the model, loaded for
     SFT or built for pretraining; its positions must hold ``max_length`` tokens. With LoRA (``cfg.peft``) a fresh
     adapter is put on it (``out_dir`` holds a merged starting model when ``model`` is an adapter directory)."""
@@ -144,7 +144,8 @@ def load_model(cfg: SFTConfig | PretrainConfig, out_dir: Path | None = None, wri
         model = load_causal_lm(cfg.model, tokenizer)
         model = starting_model(model, cfg.model, cfg.peft, Path(out_dir or cfg.output_dir) / BASE_MODEL_DIR, tokenizer,
                                write=write)
-    model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing)
+    model = prepare_for_training(model, cfg.peft, gradient_checkpointing=cfg.gradient_checkpointing,
+                                 base_dtype=base_dtype(cfg.peft, cfg.precision, sharded))
     return tokenizer, model
 
 
@@ -169,7 +170,7 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     run = start_run(cfg, stage=stage, resume=resume)
 
     # 2. tokenizer and model: loaded for SFT, built for pretraining
-    tokenizer, model = load_model(cfg, run.out, write=run.is_main)
+    tokenizer, model = load_model(cfg, run.out, write=run.is_main, sharded=run.sharded)
     run.print(f"{stage}: {count_parameters(model):,} parameters")
     cfg = fit_max_length(cfg, model, tokenizer)  # sequences longer than the model's positions are cut to them
 

@@ -93,7 +93,10 @@ def test_bf16_autocast_on_cpu(world, tmp_path, cmd):
     data = {"sft": world["sft"], "ppo": world["prompts"]}.get(cmd, world["prefs"])
     argv = [cmd, "--model", str(world["model"]), "--output_dir", str(out), "--precision", "bf16", "--lr", "1e-2",
             "--max_length", "32", *STEPS]
-    argv += (["--train_prompts", str(data), "--reward_model", "rlhf.tasks.sentiment:gold_judge", "--algo", "grpo",
+    # (ppo: a reward that varies between a prompt's samples, so the group advantages are not all 0; the task's
+    # judge gives this untrained model's samples 0 each, and its parameters moved only by the mismatch of an fp32
+    # rollout and a bf16 update, now both bf16)
+    argv += (["--train_prompts", str(data), "--reward_model", "rlhf.rewards:response_chars", "--algo", "grpo",
               "--num_samples_per_prompt", "2", "--minibatch_size", "4", "--max_new_tokens", "6"]
              if cmd == "ppo" else ["--train_data", str(data)])
     if cmd == "ppo":

@@ -336,6 +336,36 @@ def test_lora_model_equal_peft_forward(arch, dropout):
                               model(input_ids=ids, attention_mask=mask).logits[mask.bool()], atol=1e-3)
 
 
+@pytest.mark.parametrize("base", ["fp32", "bf16"])
+def test_lora_under_bf16_autocast_equals_peft(base):
+    """``--precision bf16`` with LoRA: the lean path's LoRA update (one ``addmm`` per layer, its input cast once)
+    gives peft's log-probs and adapter gradients to bf16's precision, with the frozen base weights in fp32 or
+    kept in bf16 (``peft.base_dtype``); and bf16-kept base weights change nothing under autocast: the same
+    numbers as fp32 ones, bit for bit."""
+    from rlhf.adapters import store_base_weights
+
+    ids, mask, response = _batch("left")
+    results = {}
+    for stored in ("fp32", base):
+        model = _lora("llama").train()
+        if stored == "bf16":
+            assert store_base_weights(model, torch.bfloat16) > 0
+        for mode in ("off", "auto"):
+            ff.set_fast_forward(mode)
+            model.zero_grad(set_to_none=True)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                lp, m = sequence_logprobs(model, ids, mask, response)
+            (lp.float() * m).sum().backward()
+            results[stored, mode] = ((lp.float() * m).detach(),
+                                     [p.grad.clone() for p in model.parameters() if p.requires_grad])
+    (hf, hf_g), (lean, lean_g) = results["fp32", "off"], results[base, "auto"]
+    torch.testing.assert_close(lean, hf, rtol=2e-2, atol=3e-2)
+    for a, b in zip(lean_g, hf_g):
+        torch.testing.assert_close(a, b, rtol=5e-2, atol=5e-2 * b.abs().max().item())
+    for mode in ("off", "auto"):  # bf16-kept weights: autocast casts fp32 ones to these very values
+        assert torch.equal(results[base, mode][0], results["fp32", mode][0])
+
+
 def test_lora_adapter_disabled_and_merged_equal_base_and_peft():
     """The reference (``AdapterDisabled``: adapter off, no gradients) through the lean path gives the base
     model's numbers; after ``merge_adapter`` the lean path gives the merged model's (= the adapter model's)."""

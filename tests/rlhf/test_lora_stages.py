@@ -95,3 +95,60 @@ def test_kill_and_resume_with_lora_is_bit_identical(world, tmp_path):
     a, b = harness.tensors(tmp_path / "ref"), harness.tensors(cut)
     assert a and harness.bitwise_equal(a, b), harness.max_abs_diff(a, b)
     assert harness.metric_rows(tmp_path / "ref") == harness.metric_rows(cut)
+
+
+def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
+    """``--precision bf16`` keeps a LoRA model's frozen adapted weights in bf16 (``peft.base_dtype auto``): every
+    use of them is an autocast matmul, which casts an fp32 weight to the same bf16 values, so each stage's
+    metrics are bit-identical to ``--peft.base_dtype fp32``'s (the lean path for Llama, peft's layers and HF's
+    forward for GPT-2), and the weights report shows the bf16 base."""
+    d = world["data"]
+    bf16 = ["--precision", "bf16", "--max_steps", "3", "--eval_data", "null", "--max_length", "48"]
+    runs = {
+        "sft": lambda m: ["sft", "--model", m, "--train_data", str(d["sft_messages"])],
+        "reward": lambda m: ["reward", "--model", m, "--train_data", str(d["prefs_chat"])],
+        "dpo": lambda m: ["dpo", "--model", m, "--train_data", str(d["prefs_chat"])],
+    }
+    cases = [("llama", stage) for stage in runs] + [("gpt2", "sft")]
+    for arch, stage in cases:
+        rows = {}
+        for base in ("fp32", "auto"):
+            out = tmp_path / f"{arch}_{stage}_{base}"
+            assert main([*runs[stage](str(world[arch])), "--output_dir", str(out), *STEPS, *LORA, *bf16,
+                         "--peft.base_dtype", base]) == 0
+            rows[base] = [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
+                           and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
+        assert rows["auto"] == rows["fp32"] and any("train/loss" in r for r in rows["auto"]), (arch, stage)
+    # ppo: rollout, reference, critic and update, with its critic's own adapter on the reward model
+    rows = {}
+    for base in ("fp32", "auto"):
+        out = tmp_path / f"ppo_{base}"
+        assert main(["ppo", "--model", str(world["llama"]), "--reward_model", str(tmp_path / "llama_reward_auto"),
+                     "--output_dir", str(out), "--train_prompts", str(d["prompts_chat"]), "--test_prompts", "null",
+                     "--algo", "ppo", "--minibatch_size", "4", "--ppo_epochs", "1", "--max_new_tokens", "6",
+                     "--max_steps", "2", "--precision", "bf16", "--peft.base_dtype", base, *STEPS, *LORA]) == 0
+        rows[base] = [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
+                       and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows["auto"] == rows["fp32"]
+
+
+def test_base_dtype_resolves_and_casts_only_the_adapted_base_weights(world):
+    import torch
+
+    from rlhf.adapters import PeftConfig, base_dtype, prepare_for_training, store_base_weights
+    from rlhf.models import load_causal_lm, load_tokenizer
+
+    on = PeftConfig(enabled=True, r=4, alpha=8)
+    assert base_dtype(on, "bf16", sharded=False) is torch.bfloat16
+    assert base_dtype(on, "fp32", sharded=False) is None
+    assert base_dtype(on, "bf16", sharded=True) is None  # FSDP / ZeRO-3 shard one dtype per module
+    assert base_dtype(PeftConfig(enabled=True, base_dtype="fp32"), "bf16", sharded=False) is None
+    assert base_dtype(PeftConfig(enabled=True, base_dtype="bf16"), "fp32", sharded=False) is torch.bfloat16
+    assert base_dtype(PeftConfig(enabled=False), "bf16", sharded=False) is None
+    tok = load_tokenizer(str(world["llama"]))
+    model = prepare_for_training(load_causal_lm(str(world["llama"]), tok), on, base_dtype=torch.bfloat16)
+    for name, p in model.named_parameters():
+        half = p.dtype == torch.bfloat16
+        assert half == (name.endswith("base_layer.weight")), name  # embeddings, norms, adapters: fp32
+        assert not (half and p.requires_grad)
+    assert store_base_weights(model, torch.bfloat16) == 0  # already stored
