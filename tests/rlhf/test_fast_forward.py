@@ -233,6 +233,27 @@ def test_half_precision_training_attention_equals_sdpa(gqa, masking):
         torch.testing.assert_close(a.grad.double(), b.grad, rtol=5e-2, atol=5e-2)
 
 
+def test_half_precision_silu_gate_equals_autograd():
+    """The SiLU gate that half-precision training runs (its backward recomputes the SiLU) gives autograd's
+    ``silu(gate) * up`` values and gradients: bf16 inputs against float64 copies, to bf16's precision; float32
+    inputs take autograd's own ops."""
+    g = torch.Generator().manual_seed(4)
+    gate, up = (torch.randn(3, 5, 16, generator=g) * 3 for _ in range(2))
+    half = [t.to(torch.bfloat16).requires_grad_() for t in (gate, up)]
+    full = [t.detach().double().requires_grad_() for t in half]
+    out = ff._silu_gate(*half)
+    assert out.grad_fn is not None and type(out.grad_fn).__name__ == "_SiluGateBackward"
+    want = torch.nn.functional.silu(full[0]) * full[1]
+    torch.testing.assert_close(out.double(), want, rtol=2e-2, atol=2e-2)
+    w = torch.randn(out.shape, generator=g)
+    (out.float() * w).sum().backward()
+    (want * w.double()).sum().backward()
+    for a, b in zip(half, full):
+        torch.testing.assert_close(a.grad.double(), b.grad, rtol=3e-2, atol=3e-2)
+    plain = ff._silu_gate(gate.requires_grad_(), up)
+    assert type(plain.grad_fn).__name__ == "MulBackward0"
+
+
 def test_accelerate_bf16_model_runs_lean_under_autocast():
     """``--precision bf16``: accelerate patches the prepared model's forward (autocast + float32 outputs). Under
     the engine's ``accelerator.autocast()`` the lean forward runs it (HF's values and gradients to bf16's
