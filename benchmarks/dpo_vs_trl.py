@@ -72,7 +72,7 @@ from _pairs import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length + precompute)", "trl (padding_free)",
-       "trl (bf16)", "trl (bf16 + group_by_length + precompute)"]
+       "trl (bf16)", "trl (bf16 + group_by_length + precompute)", "trl (bf16 + eager + group_by_length + precompute)"]
 # The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (DPOConfig.bf16 is True unless
 # fp16 is set, on CPU too); the others are fp32 like ours. On a CPU with AMX its matrix products are several
 # times faster (benchmarks/README.md).
@@ -150,6 +150,8 @@ def _worker(args: argparse.Namespace) -> dict:
                           precompute_ref_log_probs="precompute" in args.worker,
                           padding_free=args.worker == "trl (padding_free)",
                           precompute_ref_batch_size=args.batch_size,
+                          # "+ eager": transformers' eager attention (SDPA's bf16 backward is slow on CPU)
+                          **({"model_init_kwargs": {"attn_implementation": "eager"}} if "eager" in args.worker else {}),
                           **({"train_sampling_strategy": "group_by_length", "remove_unused_columns": False}
                              if grouped else {}))
         trainer = DPOTrainer(model=args.model_dir, args=targs, train_dataset=dataset, processing_class=tok)

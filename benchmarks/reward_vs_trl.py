@@ -63,7 +63,7 @@ from _pairs import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TRL = ["trl", "trl (group_by_length)", "trl (bf16)", "trl (bf16 + group_by_length)"]
+TRL = ["trl", "trl (group_by_length)", "trl (bf16)", "trl (bf16 + group_by_length)", "trl (bf16 + eager + group_by_length)"]
 # The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (RewardConfig.bf16 is True unless
 # fp16 is set, on CPU too); the others are fp32 like ours (benchmarks/README.md).
 CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)", "rlhf (bf16)"]
@@ -102,6 +102,8 @@ def _worker(args: argparse.Namespace) -> dict:
         transformers.logging.set_verbosity_error()
         tok = load_tokenizer(args.model_dir, padding_side="right")
         model = load_reward_model(args.model_dir, tok)
+        if "eager" in args.worker:  # transformers' eager attention (SDPA's bf16 backward is slow on CPU)
+            model.set_attn_implementation("eager")
         examples, _ = build_preference_dataset(args.data_file, tok, max_length=args.max_length, verbose=False)
         dataset = Dataset.from_list([{"chosen_ids": e["prompt_ids"] + e["chosen_ids"],
                                       "rejected_ids": e["prompt_ids"] + e["rejected_ids"],

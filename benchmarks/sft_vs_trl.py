@@ -64,11 +64,14 @@ from _pairs import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRL = ["trl", "trl (group_by_length)", "trl (packing)", "trl (padding_free)", "trl (packing at our tokens per step)",
-       "trl (bf16)", "trl (bf16 + group_by_length)", "trl (bf16 + padding_free)"]
+       "trl (bf16)", "trl (bf16 + group_by_length)", "trl (bf16 + padding_free)", "trl (bf16 + eager)",
+       "trl (bf16 + eager + group_by_length)"]
 BIGGER_BATCH = {"trl (packing)"}  # more tokens per optimizer step than ours: not the same work
 # "rlhf (HF forward)": our loop on transformers' forward. The "(bf16)" contenders train under bf16 autocast,
 # which is TRL's own default (SFTConfig.bf16 is True unless fp16 is set, on CPU too); the others are fp32 like ours.
-# On a CPU with AMX bf16's matrix products are several times faster (benchmarks/README.md).
+# On a CPU with AMX bf16's matrix products are several times faster (benchmarks/README.md). "+ eager": the model
+# with transformers' eager attention instead of its default SDPA, whose bf16 backward is slow on CPU (at the 135M
+# shape the faster of TRL's bf16 settings).
 CONTENDERS = ["rlhf", "rlhf (HF forward)", "rlhf (bf16)", *TRL]
 
 
@@ -112,13 +115,15 @@ def _worker(args: argparse.Namespace) -> dict:
 
     transformers.logging.set_verbosity_error()
     tok = AutoTokenizer.from_pretrained(args.model_dir)
-    model = AutoModelForCausalLM.from_pretrained(args.model_dir)
+    model = AutoModelForCausalLM.from_pretrained(args.model_dir,
+                                                 **({"attn_implementation": "eager"} if "eager" in name else {}))
     ds = datasets.Dataset.from_list([{"prompt": r["prompt"], "completion": " " + r["completion"]} for r in rows])
     variant = {"trl": {}, "trl (group_by_length)": {"train_sampling_strategy": "group_by_length"},
                "trl (packing)": {"packing": True}, "trl (padding_free)": {"padding_free": True},
                "trl (packing at our tokens per step)": {"packing": True}, "trl (bf16)": {},
                "trl (bf16 + group_by_length)": {"train_sampling_strategy": "group_by_length"},
-               "trl (bf16 + padding_free)": {"padding_free": True}}[name]
+               "trl (bf16 + padding_free)": {"padding_free": True}, "trl (bf16 + eager)": {},
+               "trl (bf16 + eager + group_by_length)": {"train_sampling_strategy": "group_by_length"}}[name]
     rows_per_step = args.batch_size
     if name == "trl (packing at our tokens per step)":
         ours, _ = build_lm_dataset(args.data_file, tok, max_length=args.max_length)

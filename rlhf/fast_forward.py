@@ -375,15 +375,16 @@ class _RecomputedAttention(torch.autograd.Function):
         probs = _attention_probs(q, k, mask, ctx.scale)  # float32 [B, H, T, S]
         grad_v = probs.to(q.dtype).transpose(-1, -2) @ grad_out
         grad_probs = (grad_out @ v.transpose(-1, -2)).float()
-        grad_scores = probs * (grad_probs - (grad_probs * probs).sum(-1, keepdim=True))
-        if mask is not None:  # masked_fill passes no gradient to the filled positions
-            grad_scores = grad_scores.masked_fill(~mask, 0.0)
-        grad_scores = grad_scores.to(q.dtype) * ctx.scale
-        grad_k = grad_scores.transpose(-1, -2) @ q
+        # softmax's gradient, P * (dP - rowsum(dP * P)), by autograd's own kernel. A masked key has P = 0 (its
+        # score is the dtype's minimum), so its gradient is 0 without the masked_fill's backward; only a row
+        # with no visible key would differ, and this module builds none (every query sees itself)
+        grad_scores = torch._softmax_backward_data(grad_probs, probs, -1, torch.float32).to(q.dtype)
+        grad_q = (grad_scores @ k) * ctx.scale  # (the scale on the smaller [.., T, D] side)
+        grad_k = (grad_scores.transpose(-1, -2) @ q) * ctx.scale
         if rep > 1:  # each key/value head served rep query heads: its gradient is their sum
             grad_k = grad_k.view(B, KV, rep, S, D).sum(2)
             grad_v = grad_v.view(B, KV, rep, S, D).sum(2)
-        return grad_scores @ k, grad_k, grad_v, None, None
+        return grad_q, grad_k, grad_v, None, None
 
 
 def _silu_gate(gate: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
@@ -402,9 +403,8 @@ class _SiluGate(torch.autograd.Function):
     Why: autograd of the two ops keeps ``gate`` (for SiLU's gradient), ``silu(gate)`` and ``up`` (for the
     product's): three ``[B, T, intermediate]`` tensors per layer, the largest activations of a Llama layer.
     Recomputing the SiLU (one elementwise op) drops one of them: 86 MB of a LoRA DPO step's peak on the 135M
-    shape (4 x 246 tokens, 30 layers, bf16). Gradients: ``d up = g * silu(gate)``, ``d gate = g * up *
-    silu'(gate)`` with ``silu'(x) = s(x) (1 + x (1 - s(x)))`` (``s`` the logistic sigmoid), computed in float32
-    as torch's ``silu_backward`` does for half-precision inputs."""
+    shape (4 x 246 tokens, 30 layers, bf16). Gradients: ``d up = g * silu(gate)``, ``d gate = silu'(gate) * (g *
+    up)`` (torch's ``silu_backward``, the kernel autograd runs for SiLU)."""
 
     @staticmethod
     def forward(ctx, gate, up):  # type: ignore[override]
@@ -414,12 +414,8 @@ class _SiluGate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         gate, up = ctx.saved_tensors
-        g = gate.float()
-        sig = torch.sigmoid(g)
-        grad_f = grad.float()
-        grad_gate = grad_f * up.float() * (sig * (1 + g * (1 - sig)))
-        grad_up = grad_f * (g * sig)
-        return grad_gate.to(gate.dtype), grad_up.to(up.dtype)
+        # autograd's own kernels for the two ops: the product's gradients, then SiLU's (silu_backward)
+        return torch.ops.aten.silu_backward(grad * up, gate), grad * F.silu(gate)
 
 
 def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
