@@ -134,6 +134,11 @@ class TrainConfig:
     fast_forward: Literal["auto", "off"] = option("auto", "auto: Llama/Mistral/Qwen2 models run a lean forward of "
                                                   "their own weights (same numbers, less overhead); off: always "
                                                   "the Hugging Face forward")
+    compile: bool = option(False, "torch.compile the trained model (accelerate's dynamo backend, inductor): the "
+                           "first step of each new batch shape compiles (minutes on a 2-core CPU for a 135M "
+                           "model), later ones run fused kernels; pays only on long runs. The model then runs "
+                           "transformers' forward, compiled, not the lean one; a graph torch cannot compile "
+                           "runs uncompiled")
     release_memory: bool = option(False, "give freed tensor memory back to the OS at once (Linux glibc: a fixed "
                                   "128 KiB mmap threshold): lower peak RSS (135M-shape LoRA DPO: -0.4 GiB) but "
                                   "slower steps (page faults; ~1.6x with 2 threads); false: glibc's default")
@@ -1076,8 +1081,13 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
     # cpu=True on machines without an accelerator, so that `accelerate launch --multi_gpu --num_processes 2`
     # (torchrun env vars) gives a gloo MULTI_CPU group rather than independent single processes.
+    if cfg.compile:
+        import torch._dynamo
+
+        torch._dynamo.config.suppress_errors = True  # the fallback: what inductor cannot compile runs eagerly
     accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no", cpu=use_cpu(),
                               log_with=log_with, step_scheduler_with_optimizer=False,
+                              dynamo_backend="inductor" if cfg.compile else "no",
                               project_config=ProjectConfiguration(project_dir=str(out),
                                                                   logging_dir=str(out / "tensorboard")))
     shard_on_cpu(accelerator)
