@@ -134,11 +134,11 @@ class TrainConfig:
     fast_forward: Literal["auto", "off"] = option("auto", "auto: Llama/Mistral/Qwen2 models run a lean forward of "
                                                   "their own weights (same numbers, less overhead); off: always "
                                                   "the Hugging Face forward")
-    compile: bool = option(False, "torch.compile the trained model (accelerate's dynamo backend, inductor): the "
-                           "first step of each new batch shape compiles (minutes on a 2-core CPU for a 135M "
-                           "model), later ones run fused kernels; pays only on long runs. The model then runs "
-                           "transformers' forward, compiled, not the lean one; a graph torch cannot compile "
-                           "runs uncompiled")
+    compile: bool = option(False, "torch.compile the trained model's decoder layers (accelerate's regional "
+                           "compilation, inductor, dynamic shapes): the first step compiles (36 s on 2 cores "
+                           "for a 135M LoRA model), later ones run fused kernels (there about 1.1x); pays only on "
+                           "long runs. The model then runs transformers' forward, compiled, not the lean one; "
+                           "a graph torch cannot compile runs uncompiled")
     release_memory: bool = option(False, "give freed tensor memory back to the OS at once (Linux glibc: a fixed "
                                   "128 KiB mmap threshold): lower peak RSS (135M-shape LoRA DPO: -0.4 GiB) but "
                                   "slower steps (page faults; ~1.6x with 2 threads); false: glibc's default")
@@ -717,6 +717,11 @@ class Run:
             return acc.clip_grad_norm_
         return lambda _params, max_norm: acc.clip_grad_norm_(list(model.parameters()), max_norm)
 
+    def unwrap(self, model: torch.nn.Module) -> torch.nn.Module:
+        """The module a stage trains, out of accelerate's wrappers (DDP, mixed precision, ``--compile``'s compiled
+        regions): its parameters carry the model's own names (no ``_orig_mod.``), for saving and counting."""
+        return self.accelerator.unwrap_model(model, keep_torch_compile=False)
+
     def full_state_dict(self, model: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor] | None:
         """The full (gathered) state dict of the prepared ``model`` under FSDP / ZeRO-3, the keys under ``prefix``
         with the prefix removed (``"policy."`` for one submodule); None when the weights are not sharded (save the
@@ -727,7 +732,7 @@ class Run:
         # tied parameters (lm_head and embed_tokens) come back as separate gathered copies: one tensor again, as
         # in the model, so that save_pretrained leaves the tied name out as it does on a single process
         aliases: dict[int, list[str]] = {}
-        for name, p in self.accelerator.unwrap_model(model).named_parameters(remove_duplicate=False):
+        for name, p in self.unwrap(model).named_parameters(remove_duplicate=False):
             aliases.setdefault(id(p), []).append(name)
         for names in aliases.values():
             present = [n for n in names if n in state]
@@ -793,7 +798,7 @@ class Run:
         if self._saved_step == self.step:
             return None
         acc = self.accelerator
-        check_finite_parameters(((n, p) for m in self._models for n, p in acc.unwrap_model(m).named_parameters()),
+        check_finite_parameters(((n, p) for m in self._models for n, p in self.unwrap(m).named_parameters()),
                                 self.stage, f"step {self.step}")
         root = self.out / CHECKPOINT_DIR
         final = step_dir(root, self.step)
@@ -878,7 +883,7 @@ class Run:
         if self.is_main:
             try:
                 if model is not None:
-                    models.save_model(acc.unwrap_model(model), tokenizer, self.out, state_dict=state_dict)
+                    models.save_model(self.unwrap(model), tokenizer, self.out, state_dict=state_dict)
                 write_json(self.out / SUMMARY_FILE, full)
             except (*io_errors(), UserError) as e:
                 last = self.latest_checkpoint()
@@ -1081,13 +1086,19 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
     log_with = "tensorboard" if cfg.tensorboard and _has_tensorboard() else None
     # cpu=True on machines without an accelerator, so that `accelerate launch --multi_gpu --num_processes 2`
     # (torchrun env vars) gives a gloo MULTI_CPU group rather than independent single processes.
+    dynamo = None
     if cfg.compile:
         import torch._dynamo
+        from accelerate.utils import TorchDynamoPlugin
 
         torch._dynamo.config.suppress_errors = True  # the fallback: what inductor cannot compile runs eagerly
+        # regional compilation: each repeated decoder layer is compiled in turn, so the compiler's cache serves
+        # the 2nd..Nth (one layer's compile, not the whole model's); dynamic shapes, so a new batch length
+        # does not recompile. The compiled layers are transformers' own, so the lean forward stands aside
+        dynamo = TorchDynamoPlugin(backend="inductor", use_regional_compilation=True, dynamic=True)
+        set_fast_forward("off")
     accelerator = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no", cpu=use_cpu(),
-                              log_with=log_with, step_scheduler_with_optimizer=False,
-                              dynamo_backend="inductor" if cfg.compile else "no",
+                              log_with=log_with, step_scheduler_with_optimizer=False, dynamo_plugin=dynamo,
                               project_config=ProjectConfiguration(project_dir=str(out),
                                                                   logging_dir=str(out / "tensorboard")))
     shard_on_cpu(accelerator)

@@ -365,7 +365,7 @@ def save_policy(run: Run, policy: torch.nn.Module, tokenizer: Any, cfg: DPOConfi
     """The policy as a plain HF directory ``models/step-NNNNNNN`` (``save_models``; main process)."""
     state = run.full_state_dict(policy) if cfg.save_models else None  # FSDP: gathered (every process)
     if cfg.save_models and run.is_main:
-        save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}",
+        save_model_atomic(run.unwrap(policy), tokenizer, run.out / MODELS_DIR / f"step-{run.step:07d}",
                           state_dict=state)
     run.accelerator.wait_for_everyone()
 
@@ -445,7 +445,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         found = sorted((run.out / MODELS_DIR).glob("step-*")) if (run.out / MODELS_DIR).is_dir() else []
         models |= {str(int(p.name.split("-")[1])): str(p) for p in found}
     summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(policy)),
+        "num_parameters": count_parameters(run.unwrap(policy)),
         "loss_type": cfg.loss_type,
         "beta": cfg.beta,
         "precompute_ref": cfg.precompute_ref,

@@ -245,7 +245,7 @@ def train_kto(cfg: KTOConfig, resume: bool = False) -> dict[str, Any]:
 
     def save_policy() -> None:
         if cfg.save_models and run.is_main:
-            save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer,
+            save_model_atomic(run.unwrap(policy), tokenizer,
                               run.out / MODELS_DIR / f"step-{run.step:07d}")
         run.accelerator.wait_for_everyone()
 
@@ -276,7 +276,7 @@ def train_kto(cfg: KTOConfig, resume: bool = False) -> dict[str, Any]:
     if cfg.save_models and (run.out / MODELS_DIR).is_dir():
         models |= {str(int(p.name.split("-")[1])): str(p) for p in sorted((run.out / MODELS_DIR).glob("step-*"))}
     summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(policy)),
+        "num_parameters": count_parameters(run.unwrap(policy)),
         "loss_type": cfg.loss_type, "beta": cfg.beta,
         "train_loss": run.last_train_metrics.get("train/loss"), "train": run.last_train_metrics,
         "initial_eval": initial, "final_eval": final, "models": models,

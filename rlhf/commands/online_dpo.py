@@ -154,7 +154,7 @@ def train_online_dpo(cfg: OnlineDPOConfig, resume: bool = False) -> dict[str, An
 
     def save_policy() -> None:
         if cfg.save_models and run.is_main:
-            save_model_atomic(run.accelerator.unwrap_model(policy), tokenizer,
+            save_model_atomic(run.unwrap(policy), tokenizer,
                               run.out / MODELS_DIR / f"step-{run.step:07d}")
         run.accelerator.wait_for_everyone()
 
@@ -178,7 +178,7 @@ def train_online_dpo(cfg: OnlineDPOConfig, resume: bool = False) -> dict[str, An
         models |= {str(int(p.name.split("-")[1])): str(p) for p in sorted((run.out / MODELS_DIR).glob("step-*"))
                    if int(p.name.split("-")[1]) > 0}
     summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(policy)),
+        "num_parameters": count_parameters(run.unwrap(policy)),
         "loss_type": cfg.loss_type, "beta": cfg.beta, "reward_model": cfg.reward_model,
         "train_loss": run.last_train_metrics.get("train/loss"), "train": run.last_train_metrics, "models": models,
         "layout": {"final_model": ".", "models": f"{MODELS_DIR}/step-NNNNNNN", "checkpoints": "checkpoints/step-NNNNNNN"},

@@ -564,7 +564,7 @@ def train_ppo(cfg: PPOConfig, resume: bool = False) -> dict[str, Any]:
               + f"; {len(train_prompts)} train prompts, {len(test_prompts)} test prompts")
     prompt_dl = run.dataloader(train_prompts, list, shuffle=True)
     model, optimizer, prompt_dl, _, scheduler = run.setup_training(model, prompt_dl)
-    trained = run.accelerator.unwrap_model(model)
+    trained = run.unwrap(model)
     kl_ctl = (AdaptiveKLController(cfg.kl_coef, cfg.kl_target, cfg.kl_horizon) if cfg.adaptive_kl
               else FixedKLController(cfg.kl_coef))
     kl_ctl.value = float(run.extra_state.get("kl_coef", kl_ctl.value))

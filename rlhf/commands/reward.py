@@ -263,7 +263,7 @@ def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: An
     if gold:
         with run.full_weights(model):  # FSDP: gathered, so the main process can score alone
             if run.is_main:
-                out["eval/gold_pearson"] = gold_pearson(run.accelerator.unwrap_model(model), tokenizer, gold_seqs,
+                out["eval/gold_pearson"] = gold_pearson(run.unwrap(model), tokenizer, gold_seqs,
                                                         gold, cfg.eval_batch_size)
     return out
 
@@ -273,7 +273,7 @@ def summarize(run: Run, model: torch.nn.Module, initial: dict[str, float], final
               pairs_per_second: float | None) -> dict[str, Any]:
     """The stage's part of summary.json: training and held-out figures, before (``initial_eval_*``) and after."""
     summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
+        "num_parameters": count_parameters(run.unwrap(model)),
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train_accuracy": run.last_train_metrics.get("train/accuracy"),
         "train_pairs_per_second": pairs_per_second,

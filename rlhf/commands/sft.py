@@ -205,7 +205,7 @@ def _train_causal_lm(cfg: SFTConfig | PretrainConfig, *, resume: bool, stage: st
     # 7. the stage epilogue (final checkpoint, held-out evaluation), the plain HF model directory and summary.json
     final = run.final_evaluation(evaluate)
     summary: dict[str, Any] = {
-        "num_parameters": count_parameters(run.accelerator.unwrap_model(model)),
+        "num_parameters": count_parameters(run.unwrap(model)),
         "train_loss": run.last_train_metrics.get("train/loss"),
         "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
     }
