@@ -261,7 +261,10 @@ def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: An
     if eval_dl is not None:
         out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
     if gold:
-        with run.full_weights(model):  # FSDP: gathered, so the main process can score alone
+        # FSDP: gathered, so the main process can score alone. Under the run's autocast, as training: the lean
+        # forward then runs a --precision bf16 model (outside autocast its mixed-precision-patched forward is
+        # transformers', which casts inside)
+        with run.full_weights(model), run.accelerator.autocast():
             if run.is_main:
                 out["eval/gold_pearson"] = gold_pearson(run.unwrap(model), tokenizer, gold_seqs,
                                                         gold, cfg.eval_batch_size)

@@ -104,9 +104,13 @@ def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
     forward for GPT-2), and the weights report shows the bf16 base."""
     d = world["data"]
     bf16 = ["--precision", "bf16", "--max_steps", "3", "--eval_data", "null", "--max_length", "48"]
+    gold = tmp_path / "gold.jsonl"  # fresh samples with gold scores: the reward stage's gold Pearson pass
+    gold.write_text("".join(json.dumps({"prompt": f"the movie was {i}", "response": " good" * (i % 4 + 1),
+                                        "score": float(i % 4)}) + "\n" for i in range(8)))
     runs = {
         "sft": lambda m: ["sft", "--model", m, "--train_data", str(d["sft_messages"])],
-        "reward": lambda m: ["reward", "--model", m, "--train_data", str(d["prefs_chat"])],
+        "reward": lambda m: ["reward", "--model", m, "--train_data", str(d["prefs_chat"]), "--gold_eval_data",
+                             str(gold)],
         "dpo": lambda m: ["dpo", "--model", m, "--train_data", str(d["prefs_chat"])],
     }
     cases = [("llama", stage) for stage in runs] + [("gpt2", "sft")]
@@ -119,6 +123,8 @@ def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
             rows[base] = [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
                            and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
         assert rows["auto"] == rows["fp32"] and any("train/loss" in r for r in rows["auto"]), (arch, stage)
+        if stage == "reward":
+            assert any("eval/gold_pearson" in r for r in rows["auto"])
     # ppo: rollout, reference, critic and update, with its critic's own adapter on the reward model
     rows = {}
     for base in ("fp32", "auto"):
