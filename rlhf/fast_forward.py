@@ -61,6 +61,7 @@ _HEADS = {f"{family}For{kind}": head for family in _FAMILIES
 _mode = os.environ.get("RLHF_FAST_FORWARD", "auto")
 _plans: "weakref.WeakKeyDictionary[torch.nn.Module, LeanPlan | None]" = weakref.WeakKeyDictionary()
 _reported: set[str] = set()
+_HALF = (torch.bfloat16, torch.float16)  # the half-precision dtypes (a forward's own, or autocast's)
 
 
 def set_fast_forward(mode: str) -> None:
@@ -300,9 +301,8 @@ def _lora_linear(x: torch.Tensor, raw: torch.Tensor, base: torch.nn.Linear,
 def _explicit_attention(x: torch.Tensor) -> bool:
     """Whether a forward on ``x`` (the embeddings) runs :func:`_attention`'s explicit form: a half-precision
     (dtype or autocast) CPU forward that will be differentiated. Decided once per forward."""
-    half = (torch.bfloat16, torch.float16)
     return x.device.type == "cpu" and torch.is_grad_enabled() and (
-        x.dtype in half or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") in half))
+        x.dtype in _HALF or (_autocast_on(x.device) and torch.get_autocast_dtype("cpu") in _HALF))
 
 
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, is_causal: bool,
@@ -324,9 +324,8 @@ def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Te
     # in the matmuls' dtype (under autocast they would cast them to it: the same values), so that what the
     # backward keeps is bf16, not the rotary embedding's float32
     q, k, v = _matmul_input(q), _matmul_input(k), _matmul_input(v)
-    rep = q.shape[1] // k.shape[1]
     if not torch.is_grad_enabled() or not (q.requires_grad or k.requires_grad or v.requires_grad):
-        return _attention_probs(q, _repeat_kv(k, rep), mask, scale).to(q.dtype) @ _repeat_kv(v, rep)
+        return _explicit_forward(q, k, v, mask, scale)
     return _RecomputedAttention.apply(q, k, v, mask, scale)
 
 
@@ -342,6 +341,13 @@ def _attention_probs(q: torch.Tensor, k: torch.Tensor, mask: torch.Tensor | None
     if mask is not None:
         scores = scores.masked_fill(~mask, torch.finfo(scores.dtype).min)
     return torch.softmax(scores, dim=-1, dtype=torch.float32)
+
+
+def _explicit_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None,
+                      scale: float) -> torch.Tensor:
+    """The explicit form's output, ``probs @ v``, for ``k``/``v`` with ``KV`` heads (repeated here per query head)."""
+    rep = q.shape[1] // k.shape[1]
+    return _attention_probs(q, _repeat_kv(k, rep), mask, scale).to(q.dtype) @ _repeat_kv(v, rep)
 
 
 class _RecomputedAttention(torch.autograd.Function):
@@ -362,8 +368,7 @@ class _RecomputedAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, mask, scale):  # type: ignore[override]
         ctx.save_for_backward(q, k, v, mask)  # k, v: [B, KV, S, D], not repeated per query head
         ctx.scale = scale
-        rep = q.shape[1] // k.shape[1]
-        return _attention_probs(q, _repeat_kv(k, rep), mask, scale).to(q.dtype) @ _repeat_kv(v, rep)
+        return _explicit_forward(q, k, v, mask, scale)
 
     @staticmethod
     @torch.amp.custom_bwd(device_type="cpu")
@@ -391,8 +396,7 @@ def _silu_gate(gate: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
     """The SiLU-gated MLP's ``silu(gate) * up``; in half-precision training (``--precision bf16``: the memory
     that LoRA on a real model is for), :class:`_SiluGate`, which keeps ``gate`` and ``up`` only. (float32
     training keeps autograd's ops, and their exact numbers.)"""
-    if gate.dtype in (torch.bfloat16, torch.float16) and torch.is_grad_enabled() and (gate.requires_grad or
-                                                                                      up.requires_grad):
+    if gate.dtype in _HALF and torch.is_grad_enabled() and (gate.requires_grad or up.requires_grad):
         return _SiluGate.apply(gate, up)
     return F.silu(gate) * up
 

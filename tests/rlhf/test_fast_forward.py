@@ -225,12 +225,18 @@ def test_half_precision_training_attention_equals_sdpa(gqa, masking):
     want = torch.nn.functional.scaled_dot_product_attention(*full, attn_mask=mask, is_causal=masking == "causal",
                                                             scale=D ** -0.5, enable_gqa=gqa)
     assert out.dtype == torch.bfloat16
+    _half_matches_float64(out, want, half, full, g, grad_tol=5e-2)
+
+
+def _half_matches_float64(out, want, half, full, g, grad_tol):
+    """bf16 ``out`` (of the bf16 inputs ``half``) against float64 ``want`` (of their float64 copies ``full``),
+    to bf16's precision; then the inputs' gradients of one random projection of each, to ``grad_tol``."""
     torch.testing.assert_close(out.double(), want, rtol=2e-2, atol=2e-2)
     w = torch.randn(out.shape, generator=g)
     (out.float() * w).sum().backward()
     (want * w.double()).sum().backward()
     for a, b in zip(half, full):
-        torch.testing.assert_close(a.grad.double(), b.grad, rtol=5e-2, atol=5e-2)
+        torch.testing.assert_close(a.grad.double(), b.grad, rtol=grad_tol, atol=grad_tol)
 
 
 def test_half_precision_silu_gate_equals_autograd():
@@ -244,12 +250,7 @@ def test_half_precision_silu_gate_equals_autograd():
     out = ff._silu_gate(*half)
     assert out.grad_fn is not None and type(out.grad_fn).__name__ == "_SiluGateBackward"
     want = torch.nn.functional.silu(full[0]) * full[1]
-    torch.testing.assert_close(out.double(), want, rtol=2e-2, atol=2e-2)
-    w = torch.randn(out.shape, generator=g)
-    (out.float() * w).sum().backward()
-    (want * w.double()).sum().backward()
-    for a, b in zip(half, full):
-        torch.testing.assert_close(a.grad.double(), b.grad, rtol=3e-2, atol=3e-2)
+    _half_matches_float64(out, want, half, full, g, grad_tol=3e-2)
     plain = ff._silu_gate(gate.requires_grad_(), up)
     assert type(plain.grad_fn).__name__ == "MulBackward0"
 

@@ -97,6 +97,12 @@ def test_kill_and_resume_with_lora_is_bit_identical(world, tmp_path):
     assert harness.metric_rows(tmp_path / "ref") == harness.metric_rows(cut)
 
 
+def _metrics_without_timings(out: Path) -> list[dict]:
+    """A run's metrics rows less what the clock decides (times, rates)."""
+    return [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
+             and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
+
+
 def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
     """``--precision bf16`` keeps a LoRA model's frozen adapted weights in bf16 (``peft.base_dtype auto``): every
     use of them is an autocast matmul, which casts an fp32 weight to the same bf16 values, so each stage's
@@ -120,8 +126,7 @@ def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
             out = tmp_path / f"{arch}_{stage}_{base}"
             assert main([*runs[stage](str(world[arch])), "--output_dir", str(out), *STEPS, *LORA, *bf16,
                          "--peft.base_dtype", base]) == 0
-            rows[base] = [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
-                           and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
+            rows[base] = _metrics_without_timings(out)
         assert rows["auto"] == rows["fp32"] and any("train/loss" in r for r in rows["auto"]), (arch, stage)
         if stage == "reward":
             assert any("eval/gold_pearson" in r for r in rows["auto"])
@@ -133,8 +138,7 @@ def test_bf16_base_weights_give_the_same_run_as_fp32_ones(world, tmp_path):
                      "--output_dir", str(out), "--train_prompts", str(d["prompts_chat"]), "--test_prompts", "null",
                      "--algo", "ppo", "--minibatch_size", "4", "--ppo_epochs", "1", "--max_new_tokens", "6",
                      "--max_steps", "2", "--precision", "bf16", "--peft.base_dtype", base, *STEPS, *LORA]) == 0
-        rows[base] = [{k: v for k, v in json.loads(x).items() if not k.startswith("time/") and "per_s" not in k
-                       and "per_second" not in k} for x in (out / "metrics.jsonl").read_text().splitlines()]
+        rows[base] = _metrics_without_timings(out)
     assert rows["auto"] == rows["fp32"]
 
 
