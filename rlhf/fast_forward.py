@@ -25,8 +25,9 @@ as a module; other peft methods (prompt learning, activated LoRA) change the for
 Anything else runs the HF forward.
 
 Half-precision training on CPU (``--precision bf16``) keeps less for the backward than autograd of the same ops
-would: each matmul input is cast once however many layers read it (:func:`_matmul_input`), attention recomputes
-its probabilities in the backward (:class:`_RecomputedAttention`) and the MLP its SiLU (:class:`_SiluGate`).
+would: each matmul input is cast once however many layers read it (:func:`_matmul_input`) and attention recomputes
+its probabilities in the backward (:class:`_RecomputedAttention`). Training in any precision recomputes the MLP's
+SiLU (:class:`_SiluGate`, autograd's exact numbers).
 ``set_fast_forward("off")`` (``fast_forward: off`` in a training config, or ``RLHF_FAST_FORWARD=off``) turns the
 lean path off everywhere.
 ``tests/rlhf/test_fast_forward.py`` checks logits, log-probs, reward scores, gradients and sampled tokens against
@@ -393,10 +394,10 @@ class _RecomputedAttention(torch.autograd.Function):
 
 
 def _silu_gate(gate: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
-    """The SiLU-gated MLP's ``silu(gate) * up``; in half-precision training (``--precision bf16``: the memory
-    that LoRA on a real model is for), :class:`_SiluGate`, which keeps ``gate`` and ``up`` only. (float32
-    training keeps autograd's ops, and their exact numbers.)"""
-    if gate.dtype in _HALF and torch.is_grad_enabled() and (gate.requires_grad or up.requires_grad):
+    """The SiLU-gated MLP's ``silu(gate) * up``; in training, :class:`_SiluGate`, which keeps ``gate`` and
+    ``up`` only. Its backward runs autograd's own two kernels on the same inputs, so float32 training gets
+    autograd's exact numbers (tests/rlhf/test_fast_forward.py checks equality) with one tensor fewer kept."""
+    if torch.is_grad_enabled() and (gate.requires_grad or up.requires_grad):
         return _SiluGate.apply(gate, up)
     return F.silu(gate) * up
 
@@ -407,7 +408,7 @@ class _SiluGate(torch.autograd.Function):
     Why: autograd of the two ops keeps ``gate`` (for SiLU's gradient), ``silu(gate)`` and ``up`` (for the
     product's): three ``[B, T, intermediate]`` tensors per layer, the largest activations of a Llama layer.
     Recomputing the SiLU (one elementwise op) drops one of them: 86 MB of a LoRA DPO step's peak on the 135M
-    shape (4 x 246 tokens, 30 layers, bf16). Gradients: ``d up = g * silu(gate)``, ``d gate = silu'(gate) * (g *
+    shape (4 x 246 tokens, 30 layers, bf16), twice that in float32. Gradients: ``d up = g * silu(gate)``, ``d gate = silu'(gate) * (g *
     up)`` (torch's ``silu_backward``, the kernel autograd runs for SiLU)."""
 
     @staticmethod

@@ -239,10 +239,10 @@ def _half_matches_float64(out, want, half, full, g, grad_tol):
         torch.testing.assert_close(a.grad.double(), b.grad, rtol=grad_tol, atol=grad_tol)
 
 
-def test_half_precision_silu_gate_equals_autograd():
-    """The SiLU gate that half-precision training runs (its backward recomputes the SiLU) gives autograd's
-    ``silu(gate) * up`` values and gradients: bf16 inputs against float64 copies, to bf16's precision; float32
-    inputs take autograd's own ops."""
+def test_silu_gate_equals_autograd():
+    """The SiLU gate that training runs (its backward recomputes the SiLU) gives autograd's ``silu(gate) * up``
+    values and gradients: bf16 inputs against float64 copies, to bf16's precision; float32 inputs exactly
+    autograd's (the same kernels on the same inputs)."""
     g = torch.Generator().manual_seed(4)
     gate, up = (torch.randn(3, 5, 16, generator=g) * 3 for _ in range(2))
     half = [t.to(torch.bfloat16).requires_grad_() for t in (gate, up)]
@@ -251,8 +251,15 @@ def test_half_precision_silu_gate_equals_autograd():
     assert out.grad_fn is not None and type(out.grad_fn).__name__ == "_SiluGateBackward"
     want = torch.nn.functional.silu(full[0]) * full[1]
     _half_matches_float64(out, want, half, full, g, grad_tol=3e-2)
-    plain = ff._silu_gate(gate.requires_grad_(), up)
-    assert type(plain.grad_fn).__name__ == "MulBackward0"
+    ours = [t.clone().requires_grad_() for t in (gate, up)]
+    plain = [t.clone().requires_grad_() for t in (gate, up)]
+    out, ref = ff._silu_gate(*ours), torch.nn.functional.silu(plain[0]) * plain[1]
+    assert type(out.grad_fn).__name__ == "_SiluGateBackward" and torch.equal(out, ref)
+    w = torch.randn(out.shape, generator=g)
+    (out * w).sum().backward()
+    (ref * w).sum().backward()
+    for a, b in zip(ours, plain):
+        assert torch.equal(a.grad, b.grad)
 
 
 def test_accelerate_bf16_model_runs_lean_under_autocast():
