@@ -6,6 +6,14 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# This file on a 2-core AMD EPYC without AVX-512/AMX (2026-12-22, fresh clone of e7a40c1, idle, 2 threads, the
+# Makefile's new default): pipeline 4:36 (base 129, sft 39, prefs 11, reward 28, ppo 37, dpo 15, eval 10 s; 5:09
+# with 1 thread). Other floats, other figures: SFT 89% grammatical; PPO +0.621 at KL 1.47 with 85%; DPO +0.378 at
+# KL 0.59 with 87%; reward model 0.793 / 0.893, Pearson 0.907. Tried there and not kept: sft 1500 steps (SFT 84%,
+# PPO +0.562 at KL 1.32 with 83%, DPO +0.374 at 0.88 with 80%, RM 0.809 / 0.907, Pearson 0.907); reward model 2
+# epochs 0.810 / 0.893 (Pearson 0.894), lr 2e-3 0.799 (0.925): train accuracy 0.80-0.83 on the noisy labels, so
+# it underfits rather than overfits; on held-out pairs that differ in grammaticality it reaches 0.665 against a
+# ceiling of 0.936 (0.832 / 0.880 where both are grammatical).
 # This file, a fresh clone on an idle machine, 1 thread (2026-12-15 16:41 UTC, commit 522ec86; make demo 221 s
 # with installation, pipeline 2:49): SFT 1000 steps (was 500) and DPO lr 3e-4 (was 4e-4). Pipeline CPU s base
 # 67, sft 26, prefs 6, reward 23, ppo 29, dpo 8, eval 7 (167 in all). At T=1: SFT 90% grammatical (was 88%); PPO +0.697 gold over SFT at KL 1.72
