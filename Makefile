@@ -28,10 +28,11 @@ install: $(STAMP)
 test: install
 	$(BIN)/python -m pytest -q -n auto
 
-# Threads: every core by default (set_threads). Measured on a fresh clone, idle 2-core AMD EPYC without AVX-512
-# (fp32 matmul peak 67 GFLOP/s, 2026-12-22): pipeline 5:09 with 1 thread, 4:04 with 2 (base 127 -> 115 s, sft
-# 48 -> 35, reward 39 -> 26, ppo 50 -> 33). On the earlier AMX machine 1 thread was as fast; on a machine shared
-# with other jobs, `make demo RLHF_THREADS=1` keeps intra-op threads from spinning against each other.
+# Threads: every core by default (set_threads). Measured on an idle 2-core AMD EPYC without AVX-512 (fp32 matmul
+# peak 67 GFLOP/s, 2026-12-22), one checkout: pipeline 5:09 with 1 thread, 4:04 with 2 (base 127 -> 115 s, sft
+# 48 -> 35, reward 39 -> 26, ppo 50 -> 33); a fresh clone with 2: 4:36. On the earlier AMX machine 1 thread was
+# as fast; on a machine shared with other jobs, `make demo RLHF_THREADS=1` keeps intra-op threads from spinning
+# against each other.
 demo: install
 	$(BIN)/rlhf pipeline --config configs/sentiment/pipeline.yaml --output_dir runs/demo --resume
 

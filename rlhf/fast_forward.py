@@ -407,9 +407,9 @@ class _SiluGate(torch.autograd.Function):
 
     Why: autograd of the two ops keeps ``gate`` (for SiLU's gradient), ``silu(gate)`` and ``up`` (for the
     product's): three ``[B, T, intermediate]`` tensors per layer, the largest activations of a Llama layer.
-    Recomputing the SiLU (one elementwise op) drops one of them: 86 MB of a LoRA DPO step's peak on the 135M
-    shape (4 x 246 tokens, 30 layers, bf16), twice that in float32. Gradients: ``d up = g * silu(gate)``, ``d gate = silu'(gate) * (g *
-    up)`` (torch's ``silu_backward``, the kernel autograd runs for SiLU)."""
+    Recomputing the SiLU (one elementwise op) drops one of them: 86 MB of a LoRA DPO step's saved tensors on the
+    135M shape (4 x 246 tokens, 30 layers, bf16), twice that in float32. Gradients: ``d up = g * silu(gate)``,
+    ``d gate = silu'(gate) * (g * up)`` (torch's ``silu_backward``, the kernel autograd runs for SiLU)."""
 
     @staticmethod
     def forward(ctx, gate, up):  # type: ignore[override]
