@@ -112,11 +112,13 @@ def ensure_pad_token(tokenizer: Any) -> bool:
 
 
 @contextlib.contextmanager
-def quiet_loading(local_only: bool) -> Iterator[None]:
-    """Silence transformers' per-model "Loading weights" progress bar while a LOCAL directory loads.
+def quiet_progress(local_only: bool) -> Iterator[None]:
+    """Silence transformers' per-model progress bars ("Loading weights" while a LOCAL directory loads, "Writing
+    model shards" while a model saves: ``local_only=True``).
 
-    A pipeline or an evaluation loads a dozen small local models, and a bar for each buries the command's own
-    progress display. A hub download keeps its bars (they report a real wait)."""
+    A pipeline or an evaluation loads a dozen small local models and saves as many, and a bar for each buries
+    the command's own progress display (the demo's log had 15 "Writing model shards" bars, each for one shard
+    written in milliseconds). A hub download keeps its bars (they report a real wait)."""
     from transformers.utils import logging as hf_logging
 
     was_enabled = hf_logging.is_progress_bar_enabled()
@@ -188,7 +190,7 @@ def load_causal_lm(name: str, tokenizer: Any | None = None, *, dtype: Any = None
         return _merged_adapter(name, load_causal_lm(adapter_base(name), tokenizer, dtype=dtype))
     source, local_only = resolve_model_source(name)
     try:
-        with quiet_loading(local_only):
+        with quiet_progress(local_only):
             model = AutoModelForCausalLM.from_pretrained(source, local_files_only=local_only,
                                                          dtype=dtype or torch.float32)
     except load_errors() as e:
@@ -318,13 +320,14 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict
     if hasattr(model, "peft_config"):  # a LoRA model: PEFT writes the adapter (and resized embedding rows)
         import warnings
 
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), quiet_progress(True):
             warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
             model.save_pretrained(out, state_dict=state_dict)
         if gen is not None:
             gen.save_pretrained(out)  # the stop tokens, for generate() on the adapter or the merged model
     else:
-        model.save_pretrained(out, state_dict=state_dict)
+        with quiet_progress(True):
+            model.save_pretrained(out, state_dict=state_dict)
     tokenizer.save_pretrained(out)
     return out
 
@@ -425,7 +428,7 @@ def load_reward_model(name: str, tokenizer: Any | None = None, *, dtype: Any = N
     quiet = HeadSwapReport()
     log.addFilter(quiet)
     try:
-        with quiet_loading(local_only):
+        with quiet_progress(local_only):
             model = AutoModelForSequenceClassification.from_pretrained(
                 source, num_labels=1, local_files_only=local_only, dtype=dtype or torch.float32)
     except (*load_errors(), KeyError) as e:

@@ -95,3 +95,22 @@ def test_saved_dir_is_plain_hf(tmp_path, tokenizer):
     ids = torch.tensor([[5, 9, 11, 2]])
     model.eval()
     assert torch.equal(plain(input_ids=ids).logits, model(input_ids=ids).logits)
+
+
+def test_local_saving_and_loading_print_no_transformers_bars(tmp_path, tokenizer, capsys):
+    """A pipeline saves and loads a dozen local models: transformers' per-model "Writing model shards" and
+    "Loading weights" bars are silenced there (and only there: its global setting is left as it was)."""
+    from transformers import AutoModelForCausalLM
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.enable_progress_bar()
+    model = build_tiny_lm(tokenizer, hidden_size=16, num_layers=1, num_heads=2, intermediate_size=32, seed=0)
+    model.save_pretrained(tmp_path / "plain")  # the control: transformers' own call does print its bar
+    AutoModelForCausalLM.from_pretrained(tmp_path / "plain")
+    shown = capsys.readouterr().err
+    assert "Writing model shards" in shown and "Loading weights" in shown
+    save_model(model, tokenizer, tmp_path / "ours")
+    load_causal_lm(str(tmp_path / "ours"), tokenizer)
+    shown = capsys.readouterr()
+    assert "Writing model shards" not in shown.err + shown.out and "Loading weights" not in shown.err + shown.out
+    assert hf_logging.is_progress_bar_enabled()
