@@ -20,7 +20,8 @@ Runs (``--runs``): ``trl``; ``grpo_trl_settings`` (our GRPO with TRL's exact upd
 batch, k3 KL in the loss with beta = kl_coef); ``ppo`` and ``grpo`` (our sentiment configs' updates: KL in the
 reward, 2 epochs of minibatches of 32), ``rloo`` (configs/sentiment/rloo.yaml's update: one step per batch, kl_coef
 0.02); ``--overrides`` changes
-any of their PPOConfig fields (e.g. ``'{"rloo": {"kl_coef": 0.05}}'``).
+any of their PPOConfig fields (e.g. ``'{"rloo": {"kl_coef": 0.05}}'``), and for ``trl`` / ``trl_fast`` GRPOConfig
+fields (e.g. ``'{"trl": {"lr_scheduler_type": "constant_with_warmup", "warmup_steps": 10}}'``).
 
     nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 50 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
 
@@ -129,7 +130,7 @@ def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[st
     eval_cfg = PPOConfig(max_new_tokens=args.max_new_tokens, seed=args.seed, eval_batch_size=100,
                          temperature=args.temperature)
     gold, grammar = load_function(GOLD), load_function(GRAMMAR)
-    config = GRPOConfig(
+    kw: dict[str, Any] = dict(
         output_dir=str(out), per_device_train_batch_size=args.completions_per_step, num_generations=args.k,
         max_completion_length=args.max_new_tokens, learning_rate=FAST_LR if fast else args.lr,
         beta=FAST_KL if fast else args.kl_coef,
@@ -137,6 +138,9 @@ def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[st
         top_k=0, top_p=1.0, max_steps=args.steps, logging_steps=1, save_strategy="no", report_to="none", use_cpu=True,
         bf16=False, fp16=False, gradient_checkpointing=False, lr_scheduler_type="constant", warmup_steps=0,
         seed=args.seed, dataloader_num_workers=0, max_grad_norm=1.0, disable_tqdm=True)
+    # --overrides '{"trl": {...}}': GRPOConfig fields, so that a setting tried on ours (a warmup) is tried on TRL too
+    kw.update(json.loads(args.overrides).get("trl_fast" if fast else "trl", {}))
+    config = GRPOConfig(**kw)
 
     curve: list[dict[str, float]] = []
     clock = {"train": 0.0, "cpu": 0.0, "t": 0.0, "c": 0.0}
@@ -305,7 +309,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--kl_coef", type=float, default=0.15, help="our kl_coef and TRL's beta")
     ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
-    ap.add_argument("--overrides", default="{}", help='JSON {variant: {PPOConfig field: value}} for our runs')
+    ap.add_argument("--overrides", default="{}", help='JSON {variant: {field: value}}: PPOConfig fields for our variants, GRPOConfig fields for '
+                    '"trl" / "trl_fast"')
     ap.add_argument("--runs", default="trl,grpo_trl_settings,ppo,grpo",
                     help=f"which runs, in order: trl, trl_fast and any of {', '.join(VARIANTS)}")
     ap.add_argument("--seed", type=int, default=0)
