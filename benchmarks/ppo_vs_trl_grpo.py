@@ -106,7 +106,8 @@ def _point(step: int, wall: float, cpu: float, m: dict[str, float]) -> dict[str,
             "reward": m["eval/score"], "grammatical": m.get("eval/grammatical", float("nan"))}
 
 
-def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[str, Any]:
+def trl_grpo(args: argparse.Namespace, out: Path, overrides: dict[str, Any], fast: bool = False
+             ) -> dict[str, Any]:
     import datasets
     from transformers import TrainerCallback
     from trl import GRPOConfig, GRPOTrainer
@@ -139,7 +140,7 @@ def trl_grpo(args: argparse.Namespace, out: Path, fast: bool = False) -> dict[st
         bf16=False, fp16=False, gradient_checkpointing=False, lr_scheduler_type="constant", warmup_steps=0,
         seed=args.seed, dataloader_num_workers=0, max_grad_norm=1.0, disable_tqdm=True)
     # --overrides '{"trl": {...}}': GRPOConfig fields, so that a setting tried on ours (a warmup) is tried on TRL too
-    kw.update(json.loads(args.overrides).get("trl_fast" if fast else "trl", {}))
+    kw.update(overrides)
     config = GRPOConfig(**kw)
 
     curve: list[dict[str, float]] = []
@@ -309,8 +310,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--kl_coef", type=float, default=0.15, help="our kl_coef and TRL's beta")
     ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
-    ap.add_argument("--overrides", default="{}", help='JSON {variant: {field: value}}: PPOConfig fields for our variants, GRPOConfig fields for '
-                    '"trl" / "trl_fast"')
+    ap.add_argument("--overrides", default="{}", help='JSON {variant: {field: value}}: PPOConfig fields for our '
+                    'variants, GRPOConfig fields for "trl" / "trl_fast"')
     ap.add_argument("--runs", default="trl,grpo_trl_settings,ppo,grpo",
                     help=f"which runs, in order: trl, trl_fast and any of {', '.join(VARIANTS)}")
     ap.add_argument("--seed", type=int, default=0)
@@ -326,14 +327,15 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
+    overrides = json.loads(args.overrides)
     for which in args.runs.split(","):
         d = out / which
         shutil.rmtree(d, ignore_errors=True)
         print(f"== {which}", flush=True)
         if which in ("trl", "trl_fast"):
-            results.append(trl_grpo(args, d, fast=which == "trl_fast"))
+            results.append(trl_grpo(args, d, overrides.get(which, {}), fast=which == "trl_fast"))
         else:
-            results.append(ours(args, which, d, json.loads(args.overrides).get(which, {})))
+            results.append(ours(args, which, d, overrides.get(which, {})))
         (out / "results.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=2))
     if any(r["name"] == "TRL GRPOTrainer" for r in results):
         text = report(results, args)

@@ -112,22 +112,22 @@ def ensure_pad_token(tokenizer: Any) -> bool:
 
 
 @contextlib.contextmanager
-def quiet_progress(local_only: bool) -> Iterator[None]:
-    """Silence transformers' per-model progress bars ("Loading weights" while a LOCAL directory loads, "Writing
-    model shards" while a model saves: ``local_only=True``).
+def quiet_progress(enabled: bool) -> Iterator[None]:
+    """With ``enabled``, silence transformers' per-model progress bars: "Loading weights" (callers enable it for a
+    LOCAL directory only: a hub download keeps its bars, they report a real wait) and "Writing model shards".
 
     A pipeline or an evaluation loads a dozen small local models and saves as many, and a bar for each buries
     the command's own progress display (the demo's log had 15 "Writing model shards" bars, each for one shard
-    written in milliseconds). A hub download keeps its bars (they report a real wait)."""
+    written in milliseconds). transformers' global setting is restored on exit."""
     from transformers.utils import logging as hf_logging
 
     was_enabled = hf_logging.is_progress_bar_enabled()
-    if local_only and was_enabled:
+    if enabled and was_enabled:
         hf_logging.disable_progress_bar()
     try:
         yield
     finally:
-        if local_only and was_enabled:
+        if enabled and was_enabled:
             hf_logging.enable_progress_bar()
 
 
@@ -317,16 +317,16 @@ def save_model(model: Any, tokenizer: Any, out_dir: str | Path, state_dict: dict
     out.mkdir(parents=True, exist_ok=True)
     match_tokenizer(model, tokenizer)
     gen = getattr(model, "generation_config", None)  # its token ids were set by match_tokenizer
-    if hasattr(model, "peft_config"):  # a LoRA model: PEFT writes the adapter (and resized embedding rows)
-        import warnings
+    with quiet_progress(True):
+        if hasattr(model, "peft_config"):  # a LoRA model: PEFT writes the adapter (and resized embedding rows)
+            import warnings
 
-        with warnings.catch_warnings(), quiet_progress(True):
-            warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
-            model.save_pretrained(out, state_dict=state_dict)
-        if gen is not None:
-            gen.save_pretrained(out)  # the stop tokens, for generate() on the adapter or the merged model
-    else:
-        with quiet_progress(True):
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*save_embedding_layers.*")
+                model.save_pretrained(out, state_dict=state_dict)
+            if gen is not None:
+                gen.save_pretrained(out)  # the stop tokens, for generate() on the adapter or the merged model
+        else:
             model.save_pretrained(out, state_dict=state_dict)
     tokenizer.save_pretrained(out)
     return out
