@@ -2,8 +2,8 @@
 
 Both sample the same prompts with the same settings (temperature, top-k, top-p, max_new_tokens, stop at EOS) from
 the same model; throughput is response tokens (up to and including each row's first EOS) per second of wall
-time, the median of ``--repeats`` timed runs after one warm-up. Also checks that greedy decoding agrees token
-for token.
+time, the median of ``--repeats`` timed runs after one warm-up, the contenders' runs interleaved. Also checks
+that greedy decoding agrees token for token.
 
     .venv/bin/python benchmarks/rollout_speed.py                       # runs/demo/sft if it exists
     .venv/bin/python benchmarks/rollout_speed.py --model DIR --batch_sizes 16,64,256 --max_new_tokens 24
@@ -56,14 +56,20 @@ def prompts_for(n: int, path: str) -> list[str]:
     return [rows[i % len(rows)] for i in range(n)]
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    fn()  # warm-up
-    times, out = [], None
+def timed(fns: dict, repeats: int) -> dict[str, tuple[float, object]]:
+    """``name -> (median seconds, last output)`` of each function: one warm-up call each, then ``repeats``
+    rounds calling every function once in turn, so that a slow spell of a shared machine falls on all of them
+    alike rather than on whichever ran then."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    out: dict[str, object] = {}
     for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), out
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            out[name] = fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: (statistics.median(times[name]), out[name]) for name in fns}
 
 
 def main() -> None:
@@ -112,11 +118,11 @@ def main() -> None:
                                      pad_token_id=pad, **kw, **extra)
             return int(response_mask_after_eos(out[:, P:], eos).sum())
 
-        t_ours, n_ours = timed(ours, args.repeats)
-        t_nocompact, n_nocompact = timed(lambda: ours(False), args.repeats)
-        t_hfwd, n_hfwd = timed(lambda: ours(fast_forward="off"), args.repeats)  # our loop on HF's forward
-        t_hf, n_hf = timed(hf, args.repeats)
-        t_static, n_static = timed(lambda: hf(cache_implementation="static"), args.repeats)
+        runs = timed({"ours": ours, "no compaction": lambda: ours(False),
+                      "HF forward": lambda: ours(fast_forward="off"),  # our loop on HF's forward
+                      "generate": hf, "static": lambda: hf(cache_implementation="static")}, args.repeats)
+        (t_ours, n_ours), (t_nocompact, n_nocompact), (t_hfwd, n_hfwd), (t_hf, n_hf), (t_static, n_static) = \
+            runs["ours"], runs["no compaction"], runs["HF forward"], runs["generate"], runs["static"]
         # Greedy agreement on this batch (the same tokens, not just the same speed).
         r = sample(model, ids, attn, eos_token_id=eos, pad_token_id=pad, do_sample=False,
                    max_new_tokens=args.max_new_tokens)

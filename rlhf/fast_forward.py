@@ -24,6 +24,13 @@ that is not a plain ``nn.Linear`` / ``nn.Embedding`` (a merged LoRA layer, a ``m
 as a module; other peft methods (prompt learning, activated LoRA) change the forward itself and run peft's.
 Anything else runs the HF forward.
 
+The sampler's forward (with a :class:`StaticCache`, no gradients) does less besides: the prefill runs the real
+prompt tokens only (``packed``: left padding was over half the rows of the demo's prompts), a decode step's
+attention is two small matrix products (:func:`_decode_attention`), residual adds are fused into the matmul
+(:func:`_add_linear`), a small model's q/k/v and gate/up projections run as one matmul each (:func:`_fused_weights`),
+the rotary table is computed once per rollout, and the cache's memory is kept between rollouts. Together with the
+sampler's own loop, about 1.2x a batch-64 rollout of the demo's model (benchmarks/README.md, rollout_speed).
+
 Half-precision training on CPU (``--precision bf16``) keeps less for the backward than autograd of the same ops
 would: each matmul input is cast once however many layers read it (:func:`_matmul_input`) and attention recomputes
 its probabilities in the backward (:class:`_RecomputedAttention`). Training in any precision recomputes the MLP's
@@ -399,6 +406,8 @@ def _silu_gate(gate: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
     autograd's exact numbers (tests/rlhf/test_fast_forward.py checks equality) with one tensor fewer kept."""
     if torch.is_grad_enabled() and (gate.requires_grad or up.requires_grad):
         return _SiluGate.apply(gate, up)
+    if not torch.is_grad_enabled():  # in place: the two are this call's own fresh outputs, and nothing keeps them
+        return F.silu(gate, inplace=True).mul_(up)
     return F.silu(gate) * up
 
 
@@ -427,55 +436,219 @@ def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
     return F.embedding(ids, layer.weight, layer.padding_idx) if type(layer) is torch.nn.Embedding else layer(ids)
 
 
+# A rollout's KV store of at most this many bytes stays allocated for the model's next rollout (see StaticCache).
+_KEPT_STORE_BYTES = 64 << 20
+_stores: "weakref.WeakKeyDictionary[torch.nn.Module, list[torch.Tensor]]" = weakref.WeakKeyDictionary()
+
+
 class StaticCache:
     """Pre-allocated keys and values ``[B, kv_heads, capacity, head_dim]`` per layer; ``length`` slots filled.
-    Decoding writes one slot per step instead of concatenating (no reallocation, no cache-object bookkeeping)."""
+    Decoding writes one slot per step instead of concatenating (no reallocation, no cache-object bookkeeping).
+
+    The keys and values of every layer are views of one flat store, and dropping finished rows
+    (:meth:`select_rows`) copies them into a second store of the same size, so a rollout allocates its memory once.
+    A small store (at most 64 MiB, the demo's is 4) is kept for the model's next rollout. Why: on a CPU, memory
+    freshly taken from the OS is paid for on first touch, page by page; a batch-64 rollout of the demo's model
+    allocated about 4 MiB of cache per call (and again at every compaction) and spent some 3,000 page faults on
+    it, over a tenth of its time. One rollout at a time uses a model's kept store (the sampler runs to the end
+    before it returns)."""
 
     def __init__(self, plan: LeanPlan, capacity: int):
         self.capacity = capacity
+        self._plan = plan
         n = len(plan.base.layers)
-        # allocated at the first write, with the keys' own dtype (bf16 under autocast) and batch size
+        # bound at the first write, with the keys' own dtype (bf16 under autocast) and batch size
         self.keys: list[torch.Tensor | None] = [None] * n
         self.values: list[torch.Tensor | None] = [None] * n
         self.length = 0
+        self._stores: list[torch.Tensor] = []
+        self._side = 0  # which of the two stores holds the current rows
+        self._block = 0  # elements per layer's keys (or values) in a store
+        self._rotary: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._fused: _Fused | None | bool = False  # not yet made
+
+    def _allocate(self, like: torch.Tensor) -> None:
+        B, KV, _, D = like.shape
+        self._block = B * KV * self.capacity * D
+        need = 2 * len(self.keys) * self._block  # keys and values of every layer
+        model = self._plan.model
+        kept = _stores.get(model) if model is not None else None
+        if kept and kept[0].numel() >= need and kept[0].dtype == like.dtype and kept[0].device == like.device:
+            self._stores = kept
+        else:
+            self._stores = [like.new_empty(need) for _ in range(2)]
+            if model is not None:
+                if 2 * need * like.element_size() <= _KEPT_STORE_BYTES:
+                    _stores[model] = self._stores
+                else:
+                    _stores.pop(model, None)
+        self._bind(B, KV, D)
+
+    def _bind(self, B: int, KV: int, D: int) -> None:
+        store, block, n = self._stores[self._side], self._block, len(self.keys)
+        size = B * KV * self.capacity * D
+        for i in range(n):
+            self.keys[i] = store[2 * i * block: 2 * i * block + size].view(B, KV, self.capacity, D)
+            self.values[i] = store[(2 * i + 1) * block: (2 * i + 1) * block + size].view(B, KV, self.capacity, D)
 
     def write(self, i: int, k: torch.Tensor, v: torch.Tensor, start: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Store layer ``i``'s new keys/values at slots ``start..``; return every filled slot's."""
         if self.keys[i] is None:
-            B, KV, _, D = k.shape
-            self.keys[i] = k.new_empty((B, KV, self.capacity, D))
-            self.values[i] = v.new_empty((B, KV, self.capacity, D))
+            self._allocate(k)
         end = start + k.shape[2]
         self.keys[i][:, :, start:end] = k
         self.values[i][:, :, start:end] = v
         return self.keys[i][:, :, :end], self.values[i][:, :, :end]
 
     def select_rows(self, rows: torch.Tensor) -> None:
-        """Keep only ``rows`` of the batch (finished rows dropped): one copy of the filled slots."""
-        L = self.length
-        for store in (self.keys, self.values):
-            for i, t in enumerate(store):
-                if t is None:
-                    continue
-                new = t.new_empty((rows.numel(), *t.shape[1:]))
-                new[:, :, :L] = t[rows, :, :L]
-                store[i] = new
+        """Keep only ``rows`` of the batch (finished rows dropped): one copy into the other store."""
+        if self.keys[0] is None:
+            return
+        _, KV, _, D = self.keys[0].shape
+        n = rows.numel()
+        self._side = 1 - self._side
+        old_keys, old_values = self.keys, self.values
+        self.keys, self.values = list(old_keys), list(old_values)
+        self._bind(n, KV, D)
+        for old, new in ((old_keys, self.keys), (old_values, self.values)):
+            for a, b in zip(old, new):
+                torch.index_select(a, 0, rows, out=b)
+
+    def fused_weights(self) -> _Fused | None:
+        """:func:`_fused_weights` of the model, made at the first call of this rollout (its weights do not change
+        while it samples)."""
+        if self._fused is False:
+            self._fused = _fused_weights(self._plan)
+        return self._fused
+
+    def rotary(self, rot: torch.nn.Module, position_ids: torch.Tensor, dtype: torch.dtype
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cos, sin`` ``[*position_ids.shape, head_dim]`` of the rotary embedding: rows of a table of every
+        position below ``capacity`` (computed once per rollout, each row the value HF's module computes for that
+        position), instead of the products, concatenation and cos/sin of a fresh computation every step."""
+        if self._rotary is None or self._rotary[0].dtype != dtype:
+            positions = torch.arange(self.capacity, device=position_ids.device)
+            self._rotary = _rotary_cos_sin(rot, positions, dtype)
+        return self._rotary[0][position_ids], self._rotary[1][position_ids]
+
+
+def _rotary_cos_sin(rot: torch.nn.Module, position_ids: torch.Tensor, dtype: torch.dtype
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """HF's Llama rotary embedding at ``position_ids``: ``cos, sin`` ``[*position_ids.shape, head_dim]``."""
+    freqs = position_ids[..., None].float() * rot.inv_freq.to(device=position_ids.device, dtype=torch.float)
+    emb = torch.cat((freqs, freqs), dim=-1)
+    scale = rot.attention_scaling
+    cos = emb.cos() * scale if scale != 1.0 else emb.cos()
+    sin = emb.sin() * scale if scale != 1.0 else emb.sin()
+    return cos.to(dtype), sin.to(dtype)
+
+
+# Below this many bytes of q/k/v and gate/up weights, rollouts run each pair of projections as one matmul.
+_FUSED_MAX_BYTES = 16 << 20
+_fused: "weakref.WeakKeyDictionary[torch.nn.Module, _Fused | None]" = weakref.WeakKeyDictionary()
+
+
+@dataclass
+class _Fused:
+    """Each layer's q, k, v projections as one ``[(H + 2 KV) D, hidden]`` weight, and gate and up as one
+    ``[2 I, hidden]``: copies of the model's weights, made afresh for each rollout into buffers kept between them."""
+
+    qkv: list[torch.Tensor]
+    qkv_bias: list[torch.Tensor | None]
+    gate_up: list[torch.Tensor]
+
+
+def _fused_weights(plan: LeanPlan) -> _Fused | None:
+    """A small model's fused projections, copied from its current weights, for one rollout (a
+    :class:`StaticCache`'s lifetime); None where a layer is not plain ``nn.Linear`` (LoRA, another module) or the
+    weights are over ``_FUSED_MAX_BYTES``. Why: a batch-64 decode step of the demo's 2-layer model is over half
+    small-op overhead; one matmul for q/k/v (and one rotary embedding for q and k together) and one for gate/up
+    instead of five matmuls and two rotaries per layer. A large model's step is its matmuls' arithmetic, and a
+    copy of its weights would cost memory. The copy is made per rollout, not on a change of the weights' version
+    counters: a fused AdamW step (``fused=True``, our default) updates parameters without bumping them."""
+    model = plan.model
+    groups = []
+    for layer in plan.base.layers:
+        a, m = layer.self_attn, layer.mlp
+        if any(type(x) is not torch.nn.Linear for x in (a.q_proj, a.k_proj, a.v_proj, m.gate_proj, m.up_proj)) \
+                or m.gate_proj.bias is not None or m.up_proj.bias is not None \
+                or not ((a.q_proj.bias is None) == (a.k_proj.bias is None) == (a.v_proj.bias is None)):
+            return None
+        groups.append(((a.q_proj.weight, a.k_proj.weight, a.v_proj.weight),
+                       None if a.q_proj.bias is None else (a.q_proj.bias, a.k_proj.bias, a.v_proj.bias),
+                       (m.gate_proj.weight, m.up_proj.weight)))
+    kept = _fused.get(model, False)
+    if kept is None:
+        return None
+    with torch.no_grad():
+        if kept is False or any(buf.dtype != qkv[0].dtype or buf.device != qkv[0].device
+                                for buf, (qkv, _, _) in zip(kept.qkv, groups)):
+            size = sum(t.numel() * t.element_size() for qkv, _, gu in groups for t in qkv + gu)
+            if size > _FUSED_MAX_BYTES:
+                _fused[model] = None
+                return None
+            kept = _Fused(qkv=[torch.cat(qkv) for qkv, _, _ in groups],
+                          qkv_bias=[None if bias is None else torch.cat(bias) for _, bias, _ in groups],
+                          gate_up=[torch.cat(gu) for _, _, gu in groups])
+            _fused[model] = kept
+        else:
+            for (qkv, bias, gu), qkv_buf, bias_buf, gu_buf in zip(groups, kept.qkv, kept.qkv_bias, kept.gate_up):
+                torch.cat(qkv, out=qkv_buf)
+                if bias is not None:
+                    torch.cat(bias, out=bias_buf)
+                torch.cat(gu, out=gu_buf)
+    return kept
+
+
+def _decode_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor, scale: float
+                      ) -> torch.Tensor:
+    """One query position per row, without gradients: ``q`` ``[B, H, 1, D]``, ``k, v`` ``[B, KV, S, D]``, ``bias``
+    ``[B * KV, 1, S]`` additive (0 or -inf) -> ``[B, H, 1, D]``. The query heads of a KV group are the rows of one
+    small matrix product (grouped-query attention with no repeated keys). Why: SDPA's CPU kernel costs about
+    130 us a call at a batch-64 decode step of the demo's model, this 95."""
+    B, H, _, D = q.shape
+    KV, S = k.shape[1], k.shape[2]
+    bias = bias if bias.dtype == q.dtype else bias.to(q.dtype)
+    scores = torch.baddbmm(bias, q.reshape(B * KV, H // KV, D), k.reshape(B * KV, S, D).transpose(1, 2), alpha=scale)
+    return torch.bmm(scores.softmax(-1), v.reshape(B * KV, S, D)).view(B, H, 1, D)
+
+
+def _add_linear(x: torch.Tensor, inp: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+    """``x + layer(inp)``: without gradients, in float32 and for a plain ``nn.Linear`` one ``addmm`` (no separate
+    add and its temporary). Not in half precision, where HF's two roundings (the product, then the sum) differ
+    from addmm's one by more than a float32 tolerance."""
+    if torch.is_grad_enabled() or type(layer) is not torch.nn.Linear or _autocast_on(x.device) \
+            or not (x.dtype == inp.dtype == layer.weight.dtype == torch.float32):
+        return x + _linear(inp, layer)
+    flat = x.reshape(-1, x.shape[-1])
+    out = torch.addmm(flat, inp.reshape(-1, inp.shape[-1]), layer.weight.t())
+    if layer.bias is not None:
+        out += layer.bias
+    return out.view(x.shape)
 
 
 def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Tensor,
-                attention_mask: torch.Tensor | None = None, cache: StaticCache | None = None) -> torch.Tensor:
+                attention_mask: torch.Tensor | None = None, cache: StaticCache | None = None,
+                packed: torch.Tensor | None = None) -> torch.Tensor:
     """Final-norm hidden states ``[B, T, H]`` of the decoder. With ``cache``, the new keys/values are written at
     slots ``cache.length ..`` and attention runs over every filled slot; ``attention_mask`` is then the ``[B,
-    cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1)."""
+    cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1).
+
+    ``packed`` (``[N]`` long, the flat indices ``b * T + t`` of the real tokens, ascending): every layer but
+    attention runs on those N rows only, and the result is their hidden states ``[N, H]``; attention scatters
+    them into the ``[B, T]`` grid (zeros at padding, which the mask hides). Why: a rollout's left-padded prompts
+    are over half padding in the demo (prefill ran 576 rows for 254 tokens)."""
     base = plan.base
     B, T = input_ids.shape
+    grid = packed is None
+    if not grid:
+        input_ids, position_ids = input_ids.reshape(-1)[packed], position_ids.reshape(-1)[packed]
     x = _embed(input_ids, base.embed_tokens)
-    rot = base.rotary_emb
-    freqs = position_ids[..., None].float() * rot.inv_freq.to(device=x.device, dtype=torch.float)
-    emb = torch.cat((freqs, freqs), dim=-1)
-    scale = rot.attention_scaling
-    cos = (emb.cos() * scale if scale != 1.0 else emb.cos()).to(x.dtype)[:, None]  # [B, 1, T, D]
-    sin = (emb.sin() * scale if scale != 1.0 else emb.sin()).to(x.dtype)[:, None]
+    if cache is not None:
+        cos, sin = cache.rotary(base.rotary_emb, position_ids, x.dtype)
+    else:
+        cos, sin = _rotary_cos_sin(base.rotary_emb, position_ids, x.dtype)
+    cos, sin = cos.unsqueeze(-2), sin.unsqueeze(-2)  # [B, T, 1, D] (or [N, 1, D]): broadcast over heads
     start = cache.length if cache is not None else 0
     S = start + T  # keys attended to
     is_causal, mask = False, None
@@ -499,23 +672,57 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
     gqa = H != KV
     explicit = _explicit_attention(x)
+    bias = None
+    if T == 1 and cache is not None and mask is not None and not torch.is_grad_enabled():
+        # a decode step: the padding mask as an additive bias, made once for every layer
+        bias = x.new_zeros((B, 1, S)).masked_fill_(~mask.view(B, 1, S), float("-inf")).repeat_interleave(KV, dim=0)
+
+    def heads(t: torch.Tensor, n: int) -> torch.Tensor:  # rows -> [B, n, T, D], attention's layout
+        if grid:
+            return t.view(B, T, n, D).transpose(1, 2)
+        full = t.new_zeros((B * T, n * D))
+        full[packed] = t
+        return full.view(B, T, n, D).transpose(1, 2)
+
+    def rows(o: torch.Tensor) -> torch.Tensor:  # [B, H, T, D] -> rows of H * D
+        o = o.transpose(1, 2).reshape(B, T, H * D)
+        return o if grid else o.reshape(B * T, H * D)[packed]
+
+    fused = cache.fused_weights() if cache is not None and not torch.is_grad_enabled() \
+        and not _autocast_on(x.device) else None
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
         hc = _matmul_input(h)
-        q = _linear(hc, a.q_proj, h).view(B, T, H, D).transpose(1, 2)
-        k = _linear(hc, a.k_proj, h).view(B, T, KV, D).transpose(1, 2)
-        v = _linear(hc, a.v_proj, h).view(B, T, KV, D).transpose(1, 2)
-        q = q * cos + _rotate_half(q) * sin
-        k = k * cos + _rotate_half(k) * sin
+        if fused is not None:
+            qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
+            qk = qkv[..., :(H + KV) * D].unflatten(-1, (H + KV, D))
+            qk = qk * cos + _rotate_half(qk) * sin
+            q, k, v = qk[..., :H, :].flatten(-2), qk[..., H:, :].flatten(-2), qkv[..., (H + KV) * D:]
+        else:
+            q = _linear(hc, a.q_proj, h).unflatten(-1, (H, D))
+            k = _linear(hc, a.k_proj, h).unflatten(-1, (KV, D))
+            q = (q * cos + _rotate_half(q) * sin).flatten(-2)
+            k = (k * cos + _rotate_half(k) * sin).flatten(-2)
+            v = _linear(hc, a.v_proj, h)
+        q, k, v = heads(q, H), heads(k, KV), heads(v, KV)
         if cache is not None:
             k, v = cache.write(i, k, v, start)
-        o = _attention(q, k, v, mask, is_causal, a.scaling, gqa, explicit)
-        x = x + _linear(o.transpose(1, 2).reshape(B, T, H * D), a.o_proj)
+        if bias is not None:
+            o = _decode_attention(q, k, v, bias, a.scaling)
+        else:
+            o = _attention(q, k, v, mask, is_causal, a.scaling, gqa, explicit)
+        x = _add_linear(x, rows(o), a.o_proj)
         m = layer.mlp
         h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
         hc = _matmul_input(h)
-        x = x + _linear(_silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj)
+        if fused is not None:
+            gate_up = F.linear(hc, fused.gate_up[i])
+            inner = gate_up.shape[-1] // 2
+            gated = _silu_gate(gate_up[..., :inner], gate_up[..., inner:])
+        else:
+            gated = _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h))
+        x = _add_linear(x, gated, m.down_proj)
     if cache is not None:
         cache.length = S
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)

@@ -21,7 +21,8 @@ Why our own sampler rather than ``model.generate``:
 * position ids are explicit (``cumsum(attention_mask) - 1``, as :func:`rlhf.sequence.position_ids_from_mask`),
   so a left-padded row generates exactly what it would alone;
 * it is faster on the small batches RLHF uses: one forward per step with no logits-processor or
-  stopping-criteria machinery, only the last position's logits in the prefill, and rows that have finished are
+  stopping-criteria machinery, a prefill of the real prompt tokens only (not the left padding) that computes
+  the last position's logits alone, and rows that have finished are
   dropped from the batch and from the KV cache (``Cache.batch_select_indices``), so the tail of the loop runs
   on the long responses only.
 
@@ -233,7 +234,14 @@ def sample(
                      **extra).logits[:, -1].float()
 
     position_ids = position_ids_from_mask(attention_mask)
-    logits = last_logits(input_ids, position_ids, attention_mask)
+    if plan is not None and not bool(attention_mask.all()):
+        # the lean prefill on the real prompt tokens only (left padding was over half the rows in the demo); each
+        # row's last token is its last real one, the last of its run in the packed order
+        real = attention_mask.reshape(-1).nonzero().squeeze(-1)
+        h = lean_hidden(plan, input_ids, position_ids, attention_mask, cache, packed=real)
+        logits = lean_logits(plan, h[attention_mask.sum(-1).cumsum(0) - 1]).float()
+    else:
+        logits = last_logits(input_ids, position_ids, attention_mask)
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
@@ -253,10 +261,10 @@ def sample(
             next_tokens = draw_tokens(probs, generator, method=draw)
         else:
             next_tokens = torch.argmax(scores, dim=-1)
-        next_tokens = torch.where(done, torch.full_like(next_tokens, pad_token_id), next_tokens)
-        live = ~done
-        tokens[rows[live], t] = next_tokens[live]
-        token_logprobs[rows[live], t] = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1)[live]
+        # finished rows still in the batch write what their slots already hold: padding, log-prob 0
+        next_tokens = next_tokens.masked_fill(done, pad_token_id)
+        tokens[rows, t] = next_tokens
+        token_logprobs[rows, t] = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1).masked_fill(done, 0.0)
         steps = t + 1
         done = done | is_stop_token(next_tokens, eos_token_id)
         n_done = int(done.sum())  # the step's one host sync (on an accelerator it waits for the step's kernels)

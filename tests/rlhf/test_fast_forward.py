@@ -148,6 +148,80 @@ def test_static_cache_select_rows_keeps_the_rows():
     torch.testing.assert_close(cache.keys[0][:, :, :6], before[[1, 3]])
 
 
+@pytest.mark.parametrize("arch", ["llama", "qwen2"])
+def test_packed_prefill_equals_the_padded_grid(arch):
+    """The sampler's prefill on the real tokens only (``packed``) gives the padded forward's hidden states at
+    those positions and writes the same keys and values at the real slots."""
+    model = _model(arch).eval()
+    plan = ff.lean_plan(model)
+    ids, mask, _ = _batch("left")
+    positions = position_ids_from_mask(mask)
+    real = mask.reshape(-1).nonzero().squeeze(-1)
+    grid_cache, packed_cache = ff.StaticCache(plan, 16), ff.StaticCache(plan, 16)
+    with torch.no_grad():
+        grid = ff.lean_hidden(plan, ids, positions, mask, grid_cache)
+        packed = ff.lean_hidden(plan, ids, positions, mask, packed_cache, packed=real)
+    assert packed.shape == (int(mask.sum()), grid.shape[-1])
+    torch.testing.assert_close(packed, grid.reshape(-1, grid.shape[-1])[real], **TOL)
+    keep = mask.bool()[:, None, :, None]
+    for a, b in zip(grid_cache.keys + grid_cache.values, packed_cache.keys + packed_cache.values):
+        torch.testing.assert_close(b[:, :, :12] * keep, a[:, :, :12] * keep, **TOL)
+
+
+def test_rollouts_reuse_the_kept_store_and_fused_weights_follow_updates():
+    """A second rollout of the same model runs on the first one's kept KV store (no new memory) and gives the same
+    tokens; after an optimiser step changes the weights in place, the fused q/k/v and gate/up copies are refreshed:
+    the sampler's tokens and log-probs are still HF's. The step is a fused AdamW's, which does not bump the
+    parameters' version counters."""
+    model = _model("llama").eval()
+    ids, mask, _ = _batch("left", B=4, T=7)
+    ids, mask = ids.repeat(2, 1), mask.repeat(2, 1)
+
+    def both() -> list:
+        out = []
+        for mode in ("off", "auto"):
+            ff.set_fast_forward(mode)
+            out.append(sample(model, ids, mask, max_new_tokens=8, eos_token_id=list(range(1, V // 4)), pad_token_id=0,
+                              generator=torch.Generator().manual_seed(3)))
+        ff.set_fast_forward("auto")
+        return out
+
+    hf, lean = both()
+    assert torch.equal(lean.input_ids, hf.input_ids)
+    store = ff._stores[model]
+    again = sample(model, ids, mask, max_new_tokens=8, eos_token_id=list(range(1, V // 4)), pad_token_id=0,
+                   generator=torch.Generator().manual_seed(3))
+    assert ff._stores[model] is store and torch.equal(again.input_ids, lean.input_ids)
+    cache = ff.StaticCache(ff.lean_plan(model), 15)
+    with torch.no_grad():
+        ff.lean_hidden(ff.lean_plan(model), ids, position_ids_from_mask(mask), mask, cache)
+    assert cache._stores[0] is store[0] and cache.keys[0].data_ptr() == store[0].data_ptr()
+    assert ff._fused[model] is not None
+    opt = torch.optim.AdamW(model.parameters(), lr=0.05, fused=True)
+    ids_, mask_, response = _batch("left")
+    model.zero_grad()
+    sequence_logprobs(model, ids_, mask_, response)[0].sum().backward()
+    opt.step()
+    hf2, lean2 = both()
+    assert not torch.equal(hf2.logprobs, hf.logprobs)  # the step changed the model's samples
+    assert torch.equal(lean2.input_ids, hf2.input_ids)
+    torch.testing.assert_close(lean2.logprobs, hf2.logprobs, **TOL)
+
+
+def test_a_large_store_is_not_kept(monkeypatch):
+    monkeypatch.setattr(ff, "_KEPT_STORE_BYTES", 1)
+    monkeypatch.setattr(ff, "_FUSED_MAX_BYTES", 1)
+    model = _model("llama").eval()
+    ids, mask, _ = _batch("left", B=4, T=7)
+    hf_tokens = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        hf_tokens.append(sample(model, ids, mask, max_new_tokens=6, eos_token_id=[1], pad_token_id=0,
+                                generator=torch.Generator().manual_seed(3)).input_ids)
+    assert model not in ff._stores and ff._fused[model] is None  # separate projections, a store per rollout
+    assert torch.equal(hf_tokens[1], hf_tokens[0])
+
+
 def test_fallbacks():
     import transformers
 
