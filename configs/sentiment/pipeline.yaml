@@ -6,6 +6,10 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# This file on the AMD EPYC below with the faster sampler of commit 1225078 (2026-12-22 11:51 UTC, idle, checkout):
+# pipeline 3:41 (base 98, sft 35, prefs 8, reward 25, ppo 30, dpo 11, eval 10 s); SFT 89% grammatical; PPO +0.649 at
+# KL 1.63 with 83%; DPO +0.345 at KL 0.66 with 88%; reward model 0.800 / 0.893, Pearson 0.927 (its rounding changes
+# a few draws, so the pairs and what follows them differ from the figures below).
 # This file on a 2-core AMD EPYC without AVX-512/AMX (2026-12-22, fresh clone of e7a40c1, idle, 2 threads, the
 # Makefile's new default): pipeline 4:36 (base 129, sft 39, prefs 11, reward 28, ppo 37, dpo 15, eval 10 s; 5:09
 # with 1 thread). Other floats, other figures: SFT 89% grammatical; PPO +0.621 at KL 1.47 with 85%; DPO +0.378 at
