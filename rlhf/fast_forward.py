@@ -50,6 +50,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import threading
 import weakref
 from collections.abc import Callable
 from contextlib import AbstractContextManager as ContextManager
@@ -439,6 +440,9 @@ def _embed(ids: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
 # A rollout's KV store of at most this many bytes stays allocated for the model's next rollout (see StaticCache).
 _KEPT_STORE_BYTES = 64 << 20
 _stores: "weakref.WeakKeyDictionary[torch.nn.Module, list[torch.Tensor]]" = weakref.WeakKeyDictionary()
+# One rollout at a time owns a model's kept store and fused weights; a concurrent one (another thread) makes its own.
+_owners: "weakref.WeakKeyDictionary[torch.nn.Module, threading.Lock]" = weakref.WeakKeyDictionary()
+_owners_lock = threading.Lock()
 
 
 class StaticCache:
@@ -450,8 +454,9 @@ class StaticCache:
     A small store (at most 64 MiB, the demo's is 4) is kept for the model's next rollout. Why: on a CPU, memory
     freshly taken from the OS is paid for on first touch, page by page; a batch-64 rollout of the demo's model
     allocated about 4 MiB of cache per call (and again at every compaction) and spent some 3,000 page faults on
-    it, over a tenth of its time. One rollout at a time uses a model's kept store (the sampler runs to the end
-    before it returns)."""
+    it, over a tenth of its time. One cache at a time owns a model's kept store (and its fused weights, see
+    :func:`_fused_weights`), from its creation to :meth:`release` (or its garbage collection); a cache made
+    meanwhile, by a rollout in another thread, allocates its own."""
 
     def __init__(self, plan: LeanPlan, capacity: int):
         self.capacity = capacity
@@ -466,12 +471,27 @@ class StaticCache:
         self._block = 0  # elements per layer's keys (or values) in a store
         self._rotary: tuple[torch.Tensor, torch.Tensor] | None = None
         self._fused: _Fused | None | bool = False  # not yet made
+        model = plan.model
+        self._owned: threading.Lock | None = None
+        if model is not None:
+            with _owners_lock:
+                lock = _owners.setdefault(model, threading.Lock())
+            self._owned = lock if lock.acquire(blocking=False) else None
+
+    def release(self) -> None:
+        """Hand the model's kept store and fused weights to the next rollout (the sampler calls it when done)."""
+        if self._owned is not None:
+            self._owned, lock = None, self._owned
+            lock.release()
+
+    def __del__(self) -> None:
+        self.release()
 
     def _allocate(self, like: torch.Tensor) -> None:
         B, KV, _, D = like.shape
         self._block = B * KV * self.capacity * D
         need = 2 * len(self.keys) * self._block  # keys and values of every layer
-        model = self._plan.model
+        model = self._plan.model if self._owned is not None else None
         kept = _stores.get(model) if model is not None else None
         if kept and kept[0].numel() >= need and kept[0].dtype == like.dtype and kept[0].device == like.device:
             self._stores = kept
@@ -518,7 +538,7 @@ class StaticCache:
         """:func:`_fused_weights` of the model, made at the first call of this rollout (its weights do not change
         while it samples)."""
         if self._fused is False:
-            self._fused = _fused_weights(self._plan)
+            self._fused = _fused_weights(self._plan) if self._owned is not None else None
         return self._fused
 
     def rotary(self, rot: torch.nn.Module, position_ids: torch.Tensor, dtype: torch.dtype

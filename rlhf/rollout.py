@@ -283,6 +283,9 @@ def sample(
             step_mask = step_mask.bool()[:, None, None]
         logits = last_logits(next_tokens.unsqueeze(-1), next_position.unsqueeze(-1), step_mask)
         next_position = next_position + 1
+    if plan is not None:
+        # the kept KV store is free for the next rollout (after an exception the cache's collection frees it)
+        cache.release()
 
     response_ids = tokens[:, :steps]
     response_mask = response_mask_after_eos(response_ids, eos_token_id)  # ends at the first EOS

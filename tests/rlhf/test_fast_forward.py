@@ -208,6 +208,52 @@ def test_rollouts_reuse_the_kept_store_and_fused_weights_follow_updates():
     torch.testing.assert_close(lean2.logprobs, hf2.logprobs, **TOL)
 
 
+def test_one_rollout_at_a_time_owns_the_kept_store():
+    """While a cache holds a model's kept store, another (a rollout in a second thread) gets its own memory and no
+    fused weights; released, the store goes to the next. Threads sampling one model at once get what each would
+    alone."""
+    import threading
+
+    model = _model("llama").eval()
+    plan = ff.lean_plan(model)
+    ids, mask, _ = _batch("left", B=4, T=7)
+    kw = dict(max_new_tokens=8, eos_token_id=list(range(1, V // 4)), pad_token_id=0)
+    alone = sample(model, ids, mask, generator=torch.Generator().manual_seed(3), **kw)
+    store = ff._stores[model]
+    held = ff.StaticCache(plan, 15)
+    other = ff.StaticCache(plan, 15)
+    with torch.no_grad():
+        for cache in (held, other):
+            ff.lean_hidden(plan, ids, position_ids_from_mask(mask), mask, cache)
+    assert held._stores is store and other._stores is not store and other.fused_weights() is None
+    assert held.fused_weights() is not None
+    other.release()  # not the owner: nothing to hand on
+    again = ff.StaticCache(plan, 15)
+    assert again._owned is None  # still held
+    held.release()
+    assert ff.StaticCache(plan, 15)._owned is not None
+    # big enough that the threads' steps interleave (two rollouts sharing one store gave other tokens here)
+    ids, mask = ids.repeat(32, 1), mask.repeat(32, 1)
+    kw["max_new_tokens"] = 30
+    alone = sample(model, ids, mask, generator=torch.Generator().manual_seed(3), **kw)
+    results, errors = {}, []
+
+    def run(i: int) -> None:
+        try:
+            results[i] = [sample(model, ids, mask, generator=torch.Generator().manual_seed(3), **kw).input_ids
+                          for _ in range(5)]
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert all(torch.equal(r, alone.input_ids) for rs in results.values() for r in rs)
+
+
 def test_a_large_store_is_not_kept(monkeypatch):
     monkeypatch.setattr(ff, "_KEPT_STORE_BYTES", 1)
     monkeypatch.setattr(ff, "_FUSED_MAX_BYTES", 1)
