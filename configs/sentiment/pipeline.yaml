@@ -6,6 +6,18 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# This file, 2026-12-22 12:30-12:45 UTC, the AMD EPYC below, idle, checkout: 48k SFT demonstrations (the task's
+# default is 4k) and 1500 SFT steps, one pass, so SFT no longer memorises its 4k examples over 8 epochs (its
+# held-out loss rose from 1.357 to 1.389 during SFT; now it falls to 1.311), and PPO kl_coef 0.2 for 40 steps.
+# Pipeline 3:36 with the old PPO settings (task 3, base 90, sft 49, prefs 7, reward 22, ppo 25, dpo 9, eval 7 s).
+# At T=1 (report.md, 200 x 2 samples): SFT 92% grammatical (was 89%); PPO +0.780 gold at KL 1.44 with 92%
+# (old PPO settings on this SFT model: +0.700 at 1.41 with 88%); DPO +0.351 at KL 0.44 with 89%; reward model
+# 0.838 / 0.894 (was 0.800 / 0.893), Pearson 0.933. With 200 x 8 samples at seeds 1-3: SFT 0.90 / 0.91 / 0.91,
+# PPO 0.89 / 0.90 / 0.89 at +0.70-0.72, DPO 0.91 / 0.92 / 0.92 at +0.29-0.34. Tried and not kept: a 96k-document
+# pretraining corpus (SFT 0.89 / 0.89 at 1600 samples, same as 20k); 32k demonstrations and 1000 steps (0.89 /
+# 0.89); PPO kl_coef 0.1 x 35 steps (+0.726 at KL 1.65, 87%), 0.3 x 40 (+0.749 at 1.38, 92%), 0.2 x 50 (+0.810
+# at 1.64, 89%); DPO 128 steps (+0.545 at KL 1.38 with 78% at step 64), cDPO label smoothing 0.1 x 128 steps
+# (+0.569 at 1.30 with 78% at step 64), lr 1e-4 x 192 steps (+0.344 at 0.34 with 91%).
 # This file on the AMD EPYC below with the faster sampler of commit 1225078 (2026-12-22 11:51 UTC, idle, checkout):
 # pipeline 3:41 (base 98, sft 35, prefs 8, reward 25, ppo 30, dpo 11, eval 10 s); SFT 89% grammatical; PPO +0.649 at
 # KL 1.63 with 83%; DPO +0.345 at KL 0.66 with 88%; reward model 0.800 / 0.893, Pearson 0.927 (its rounding changes
@@ -91,6 +103,10 @@ run_grpo: false
 eval_intermediate: true
 task:
   seed: 0
+  # 48k demonstrations, so that SFT sees each once: with the task's default 4k, 1000 steps were 8 epochs and the
+  # held-out SFT loss rose (1.357 -> 1.389); 48k and 1500 steps: 0.90 / 0.91 grammatical at T=1 (2 seeds x 1600
+  # samples) against 0.87 / 0.88, held-out loss 1.311 (see the header)
+  n_sft_train: 48000
 pretrain:
   num_layers: 2  # was 4 (see the header): more fluent at T=1 for the same steps, ~0.6x the cost of a step
   max_length: 64
@@ -105,7 +121,7 @@ pretrain:
 sft:
   max_length: 64
   batch_size: 32
-  max_steps: 1000  # 500: 88% grammatical at T=1; 1000: 90% (and PPO/DPO no less fluent), +14 CPU s
+  max_steps: 1500  # one pass over the 48k demonstrations (500: 88% grammatical at T=1; 1000: 90% on 4k, 8 epochs)
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.05
@@ -131,7 +147,11 @@ reward:
   eval_every: 100  # was 25: the 7 extra passes over the 1,200 held-out pairs were ~10 of the stage's 35 CPU s
   log_every: 5
 ppo:
-  max_steps: 30  # 25: +0.585 gold at KL 1.25 (87% grammatical); 30: +0.678 at KL 1.95 (85%); 40: 83%
+  # kl_coef 0.2 for 40 steps on the 48k-demonstration SFT model (a 1-thread trial, 200 x 2 samples at T=1): +0.780
+  # gold at KL 1.44 with 92% grammatical; the default 0.05 for 30 steps: +0.700 at KL 1.41 with 88%; 0.1 for 35:
+  # +0.726 at 1.65 with 87%
+  max_steps: 40
+  kl_coef: 0.2
   batch_size: 64
   lr: 7.0e-5
   max_new_tokens: 24
