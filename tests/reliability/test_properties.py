@@ -13,9 +13,11 @@ two toy-config properties these extend.
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import json
 import math
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -25,6 +27,15 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from cli.config import build_config, load_yaml, resolve_config
 from cli.main import COMMANDS, _import, build_parser, error_line
 from rl_core.infra.config import ConfigError, UserError
+
+# Every example's files go under one directory per test process, removed when it exits (the suite left 760
+# directories in /tmp per run before).
+_SCRATCH = Path(tempfile.mkdtemp(prefix="rlhf-prop-"))
+atexit.register(shutil.rmtree, _SCRATCH, True)
+
+
+def _scratch_dir() -> Path:
+    return Path(tempfile.mkdtemp(dir=_SCRATCH))
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 WORDS = ["the", "movie", "was", "great", "bad", ".", "i", "loved", "plot", "acting", "not", "zzz", ""]
@@ -58,7 +69,7 @@ def lines_of(good) -> st.SearchStrategy[list]:
 
 
 def _write(lines: list, suffix: str = ".jsonl") -> Path:
-    d = Path(tempfile.mkdtemp(prefix="rlhf-prop-"))
+    d = _scratch_dir()
     p = d / f"data{suffix}"
     p.write_text("".join(_line(x).replace("\n", " ").replace("\r", " ") + "\n" for x in lines), encoding="utf-8")
     return p
@@ -144,7 +155,7 @@ def test_prompt_loader_gives_prompts_or_a_data_error(tok, lines, skip):
 def test_json_file_of_any_shape_loads_rows_or_a_data_error(value, fields):
     from rlhf.data import load_rows
 
-    d = Path(tempfile.mkdtemp(prefix="rlhf-prop-"))
+    d = _scratch_dir()
     p = d / "data.json"
     p.write_text(json.dumps(value, allow_nan=True))
     try:
@@ -160,7 +171,7 @@ def test_json_file_of_any_shape_loads_rows_or_a_data_error(value, fields):
 def test_arbitrary_bytes_are_a_data_error_or_rows(raw):
     from rlhf.data import load_rows
 
-    d = Path(tempfile.mkdtemp(prefix="rlhf-prop-"))
+    d = _scratch_dir()
     p = d / "data.jsonl"
     p.write_bytes(raw)
     try:
@@ -233,7 +244,7 @@ def test_pipeline_sections_build_or_raise_config_error(data):
                                         st.sampled_from([": 1", ": [", ": {a: 1}", ":", " 1", ": 'x", ": 1e-3", "\t"])),
                               max_size=4).map(lambda kv: "\n".join(k + v for k, v in kv))))
 def test_yaml_text_loads_a_mapping_or_a_user_error(raw):
-    d = Path(tempfile.mkdtemp(prefix="rlhf-prop-"))
+    d = _scratch_dir()
     p = d / "c.yaml"
     p.write_bytes(raw if isinstance(raw, bytes) else raw.encode("utf-8", "surrogatepass"))
     try:
