@@ -9,7 +9,8 @@
 # This file, 2026-12-22 12:30-12:45 UTC, the AMD EPYC below, idle, checkout: 48k SFT demonstrations (the task's
 # default is 4k) and 1500 SFT steps, one pass, so SFT no longer memorises its 4k examples over 8 epochs (its
 # held-out loss rose from 1.357 to 1.389 during SFT; now it falls to 1.311), and PPO kl_coef 0.2 for 40 steps.
-# Pipeline 3:36 with the old PPO settings (task 3, base 90, sft 49, prefs 7, reward 22, ppo 25, dpo 9, eval 7 s).
+# A fresh clone of e8b16e2 (13:01 UTC): make demo 3:53 after installation, pipeline 3:47 (task 3, base 85, sft 53,
+# prefs 7, reward 23, ppo 35, dpo 9, eval 8 s), the same figures as the checkout.
 # At T=1 (report.md, 200 x 2 samples): SFT 92% grammatical (was 89%); PPO +0.780 gold at KL 1.44 with 92%
 # (old PPO settings on this SFT model: +0.700 at 1.41 with 88%); DPO +0.351 at KL 0.44 with 89%; reward model
 # 0.838 / 0.894 (was 0.800 / 0.893), Pearson 0.933. With 200 x 8 samples at seeds 1-3: SFT 0.90 / 0.91 / 0.91,
