@@ -235,6 +235,11 @@ def _rotate_half(x: torch.Tensor) -> torch.Tensor:
     return torch.cat((-x2, x1), dim=-1)
 
 
+def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """The rotary embedding applied to ``x`` ``[..., heads, D]`` (Su et al. 2021), as HF's ``apply_rotary_pos_emb``."""
+    return x * cos + _rotate_half(x) * sin
+
+
 def _linear(x: torch.Tensor, layer: torch.nn.Module, raw: torch.Tensor | None = None) -> torch.Tensor:
     """``layer(x)``. ``x`` may be :func:`_matmul_input`'s cast of ``raw`` (several layers read one input: it is
     cast once, where autocast would cast it per matmul); ``raw`` is what a layer that is not a plain matmul gets
@@ -491,25 +496,26 @@ class StaticCache:
         B, KV, _, D = like.shape
         self._block = B * KV * self.capacity * D
         need = 2 * len(self.keys) * self._block  # keys and values of every layer
-        model = self._plan.model if self._owned is not None else None
-        kept = _stores.get(model) if model is not None else None
+        owner = self._plan.model if self._owned is not None else None  # only the owner reads or keeps the store
+        kept = _stores.get(owner) if owner is not None else None
         if kept and kept[0].numel() >= need and kept[0].dtype == like.dtype and kept[0].device == like.device:
             self._stores = kept
         else:
             self._stores = [like.new_empty(need) for _ in range(2)]
-            if model is not None:
+            if owner is not None:
                 if 2 * need * like.element_size() <= _KEPT_STORE_BYTES:
-                    _stores[model] = self._stores
+                    _stores[owner] = self._stores
                 else:
-                    _stores.pop(model, None)
-        self._bind(B, KV, D)
+                    _stores.pop(owner, None)
+        self.keys, self.values = self._views(B, KV, D)
 
-    def _bind(self, B: int, KV: int, D: int) -> None:
-        store, block, n = self._stores[self._side], self._block, len(self.keys)
+    def _views(self, B: int, KV: int, D: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Every layer's keys and values for ``B`` rows, as views of the current store (layer i's keys in block
+        2i, its values in block 2i + 1)."""
+        store, block, shape = self._stores[self._side], self._block, (B, KV, self.capacity, D)
         size = B * KV * self.capacity * D
-        for i in range(n):
-            self.keys[i] = store[2 * i * block: 2 * i * block + size].view(B, KV, self.capacity, D)
-            self.values[i] = store[(2 * i + 1) * block: (2 * i + 1) * block + size].view(B, KV, self.capacity, D)
+        blocks = [store[j * block: j * block + size].view(shape) for j in range(2 * len(self.keys))]
+        return blocks[0::2], blocks[1::2]
 
     def write(self, i: int, k: torch.Tensor, v: torch.Tensor, start: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Store layer ``i``'s new keys/values at slots ``start..``; return every filled slot's."""
@@ -525,14 +531,11 @@ class StaticCache:
         if self.keys[0] is None:
             return
         _, KV, _, D = self.keys[0].shape
-        n = rows.numel()
+        old = self.keys + self.values
         self._side = 1 - self._side
-        old_keys, old_values = self.keys, self.values
-        self.keys, self.values = list(old_keys), list(old_values)
-        self._bind(n, KV, D)
-        for old, new in ((old_keys, self.keys), (old_values, self.values)):
-            for a, b in zip(old, new):
-                torch.index_select(a, 0, rows, out=b)
+        self.keys, self.values = self._views(rows.numel(), KV, D)
+        for a, b in zip(old, self.keys + self.values):
+            torch.index_select(a, 0, rows, out=b)
 
     def fused_weights(self) -> _Fused | None:
         """:func:`_fused_weights` of the model, made at the first call of this rollout (its weights do not change
@@ -600,23 +603,26 @@ def _fused_weights(plan: LeanPlan) -> _Fused | None:
     kept = _fused.get(model, False)
     if kept is None:
         return None
+    if kept is False or any(buf.dtype != qkv[0].dtype or buf.device != qkv[0].device
+                            for buf, (qkv, _, _) in zip(kept.qkv, groups)):
+        size = sum(t.numel() * t.element_size() for qkv, _, gu in groups for t in qkv + gu)
+        if size > _FUSED_MAX_BYTES:
+            _fused[model] = None
+            return None
+
+        def buffer(parts: tuple[torch.Tensor, ...]) -> torch.Tensor:
+            return parts[0].new_empty((sum(t.shape[0] for t in parts), *parts[0].shape[1:]))
+
+        kept = _Fused(qkv=[buffer(qkv) for qkv, _, _ in groups],
+                      qkv_bias=[None if bias is None else buffer(bias) for _, bias, _ in groups],
+                      gate_up=[buffer(gu) for _, _, gu in groups])
+        _fused[model] = kept
     with torch.no_grad():
-        if kept is False or any(buf.dtype != qkv[0].dtype or buf.device != qkv[0].device
-                                for buf, (qkv, _, _) in zip(kept.qkv, groups)):
-            size = sum(t.numel() * t.element_size() for qkv, _, gu in groups for t in qkv + gu)
-            if size > _FUSED_MAX_BYTES:
-                _fused[model] = None
-                return None
-            kept = _Fused(qkv=[torch.cat(qkv) for qkv, _, _ in groups],
-                          qkv_bias=[None if bias is None else torch.cat(bias) for _, bias, _ in groups],
-                          gate_up=[torch.cat(gu) for _, _, gu in groups])
-            _fused[model] = kept
-        else:
-            for (qkv, bias, gu), qkv_buf, bias_buf, gu_buf in zip(groups, kept.qkv, kept.qkv_bias, kept.gate_up):
-                torch.cat(qkv, out=qkv_buf)
-                if bias is not None:
-                    torch.cat(bias, out=bias_buf)
-                torch.cat(gu, out=gu_buf)
+        for (qkv, bias, gu), qkv_buf, bias_buf, gu_buf in zip(groups, kept.qkv, kept.qkv_bias, kept.gate_up):
+            torch.cat(qkv, out=qkv_buf)
+            if bias is not None:
+                torch.cat(bias, out=bias_buf)
+            torch.cat(gu, out=gu_buf)
     return kept
 
 
@@ -717,13 +723,11 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         if fused is not None:
             qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
             qk = qkv[..., :(H + KV) * D].unflatten(-1, (H + KV, D))
-            qk = qk * cos + _rotate_half(qk) * sin
+            qk = _rope(qk, cos, sin)
             q, k, v = qk[..., :H, :].flatten(-2), qk[..., H:, :].flatten(-2), qkv[..., (H + KV) * D:]
         else:
-            q = _linear(hc, a.q_proj, h).unflatten(-1, (H, D))
-            k = _linear(hc, a.k_proj, h).unflatten(-1, (KV, D))
-            q = (q * cos + _rotate_half(q) * sin).flatten(-2)
-            k = (k * cos + _rotate_half(k) * sin).flatten(-2)
+            q = _rope(_linear(hc, a.q_proj, h).unflatten(-1, (H, D)), cos, sin).flatten(-2)
+            k = _rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2)
             v = _linear(hc, a.v_proj, h)
         q, k, v = heads(q, H), heads(k, KV), heads(v, KV)
         if cache is not None:
