@@ -83,7 +83,14 @@ from rl_core.infra.checkpoint import (
 from rl_core.infra.checkpoint import latest_checkpoint as _latest_in
 from rl_core.infra.config import UserError, check, check_positive, check_range, option
 from rl_core.infra.guard import MAX_CONSECUTIVE_NONFINITE, NonFiniteError, NonFiniteGuard, check_finite_parameters
-from rl_core.infra.runs import SUMMARY_FILE, MetricsLogger, StopRequested, StopSignals, write_json
+from rl_core.infra.runs import (
+    SUMMARY_FILE,
+    MetricsLogger,
+    StopRequested,
+    StopSignals,
+    discard_partial_writes,
+    write_json,
+)
 from rlhf.adapters import PeftConfig, parameter_report
 from rlhf.fast_forward import set_fast_forward
 from rlhf import models
@@ -1115,8 +1122,9 @@ def start_run(cfg: TrainConfig, *, stage: str, resume: bool = False) -> Run:
             resume_state = json.loads((resume_dir / TRAINER_STATE).read_text())
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
-        # Half-written checkpoints of a killed run are never resumed from; a fresh run drops old ones.
+        # Half-written checkpoints and files of a killed run are never resumed from; a fresh run drops old ones.
         discard_partial(root)
+        discard_partial_writes(out)
         if not resume and root.is_dir():
             shutil.rmtree(root)
     accelerator.wait_for_everyone()

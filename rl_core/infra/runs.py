@@ -26,6 +26,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -541,6 +542,21 @@ def atomic_write_text(path: Path, text: str) -> None:
             Path(tmp).unlink(missing_ok=True)
         e.filename = e.filename or str(path)
         raise UserError(f"could not write {path}: {os_error_text(e)}") from None
+
+
+# atomic_write_text's temporary files: ".NAME." + mkstemp's 8 random characters + ".tmp"
+_PARTIAL_WRITE = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def discard_partial_writes(root: str | Path) -> None:
+    """Remove the temporary files :func:`atomic_write_text` leaves under ``root`` when the process is killed
+    between writing and renaming (a SIGKILL while a PPO evaluation wrote its samples left
+    ``eval/.step-0000002.jsonl.squsacos.tmp``). Call it at a run's start, while nothing else writes there; the
+    files they would have replaced are whole, or absent."""
+    root = Path(root)
+    for p in root.rglob("*.tmp") if root.is_dir() else []:
+        if _PARTIAL_WRITE.match(p.name) and p.is_file():
+            p.unlink(missing_ok=True)
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -29,7 +29,7 @@ from rl_core.infra.guard import (
     clip_grad_norm_,
     guarded_clip_grad_norm,
 )
-from rl_core.infra.runs import MANIFEST_FILE
+from rl_core.infra.runs import MANIFEST_FILE, discard_partial_writes
 
 
 def _write(text: str):
@@ -89,6 +89,25 @@ def test_partial_directories_are_discarded_and_never_listed(tmp_path):
     final = seal_checkpoint(tmp, step_dir(root, 5))
     prune_checkpoints(root, 1)
     assert usable_checkpoint(root) == final and not tmp.exists()
+
+
+def test_partial_atomic_writes_are_discarded_and_nothing_else(tmp_path):
+    """A kill between atomic_write_text's write and rename leaves its mkstemp file; a run's start removes exactly
+    those (the file named as mkstemp names it), not the files they were replacing or other ``.tmp`` names."""
+    import os
+    import tempfile
+
+    (tmp_path / "eval").mkdir()
+    fd, left = tempfile.mkstemp(dir=tmp_path / "eval", prefix=".step-0000002.jsonl.", suffix=".tmp")
+    os.close(fd)
+    kept = [tmp_path / "eval" / "step-0000001.jsonl", tmp_path / "notes.tmp", tmp_path / ".short.ab.tmp"]
+    for p in kept:
+        p.write_text("x")
+    (tmp_path / ".tmp-step-0000003").mkdir()  # a partial checkpoint: discard_partial's, not this function's
+    discard_partial_writes(tmp_path)
+    assert not os.path.exists(left)
+    assert all(p.exists() for p in kept) and (tmp_path / ".tmp-step-0000003").is_dir()
+    discard_partial_writes(tmp_path / "missing")  # no directory yet: nothing to do
 
 
 def test_guard_skips_counts_and_stops():
