@@ -11,7 +11,8 @@ as TRL's preference formats):
   For text, a split inside a word (``"... was g" + "reat ."`` vs ``"ood ."``, as TRL's character-level
   prefix gives) is moved back to the last whitespace, so prompt and responses tokenise on their own.
 
-An optional numeric ``margin`` column is kept (the Bradley-Terry margin of that pair, as in TRL). Rows are
+:func:`best_vs_worst` keeps one pair per prompt of a set that labels several pairs of each prompt's responses
+(``pair_selection: best_vs_worst`` in ``rlhf dpo``). An optional numeric ``margin`` column is kept (the Bradley-Terry margin of that pair, as in TRL). Rows are
 validated with :func:`rlhf.data.load_rows` (the SFT rules: a missing, empty or wrongly typed field or a
 malformed JSON line is an error naming file, line and field; ``skip_invalid`` drops and counts), plus:
 ``chosen`` and ``rejected`` must be of the same kind (both text or both messages), and a pair whose
@@ -41,6 +42,7 @@ The `rlhf preferences` command (:mod:`rlhf.commands.preferences`) builds such pa
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from collections.abc import Iterable, Mapping, Sequence
@@ -169,6 +171,60 @@ def load_preference_rows(source: str | Path, *, split: str = "train", skip_inval
         pairs.append(pair)
     return PreferenceRows(str(source), pairs, rows.where, rows.n_read, rows.n_invalid, n_implicit,
                           conversational=kinds == {True}, invalid_examples=rows.invalid_examples)
+
+
+# ----------------------------------------------------------------------------- selection
+PairSelection = Literal["all", "best_vs_worst"]
+GROUP_FIELD = "prompt_id"  # optional column naming the prompt a pair belongs to (rlhf preferences writes it)
+
+
+def best_vs_worst(rows: PreferenceRows) -> tuple[PreferenceRows, int]:
+    """One pair per prompt out of the several labelled pairs of its responses: ``(rows, n_tied)``.
+
+    Each response's score is the share of its comparisons it won (a Borda count over the pairs it appears in);
+    the pair kept for a prompt is its top-scoring response as chosen and its bottom-scoring one as rejected,
+    the binarisation UltraFeedback's DPO sets use for rated responses (Cui et al. 2023; Tunstall et al. 2023,
+    Zephyr). With k responses compared in all k(k-1)/2 pairs by noisy annotators, the winner of most comparisons
+    against the loser of most is a far more certain preference than one random pair, and every prompt still
+    gives one pair. Pairs group by their ``prompt_id`` column where the rows have one (prompts can repeat in a
+    set: the same opening sampled twice is two prompts) and by the prompt itself otherwise. Ties go to the
+    response seen first; a prompt whose responses all have the same share (one 3-cycle) gives no pair and is
+    counted in ``n_tied``. Per-pair columns (``margin``, ``p_chosen``) describe the original pairs and are dropped.
+    """
+    groups: dict[str, dict[str, Any]] = {}
+    for pair, where in zip(rows.pairs, rows.where):
+        key = json.dumps(pair[GROUP_FIELD] if GROUP_FIELD in pair else pair["prompt"], sort_keys=True)
+        g = groups.setdefault(key, {"prompt": pair["prompt"], "where": where, "wins": {}, "seen": {}, "value": {}})
+        for side, won in (("chosen", 1), ("rejected", 0)):
+            r = json.dumps(pair[side], sort_keys=True)
+            g["value"].setdefault(r, pair[side])
+            g["wins"][r] = g["wins"].get(r, 0) + won
+            g["seen"][r] = g["seen"].get(r, 0) + 1
+    pairs, where, n_tied = [], [], 0
+    for g in groups.values():
+        share = {r: g["wins"][r] / g["seen"][r] for r in g["value"]}  # dicts keep first-seen order: the tie rule
+        best, worst = max(share, key=share.get), min(share, key=share.get)
+        if share[best] == share[worst]:
+            n_tied += 1
+            continue
+        pairs.append({"prompt": g["prompt"], "chosen": g["value"][best], "rejected": g["value"][worst]})
+        where.append(g["where"])
+    selected = PreferenceRows(rows.source, pairs, where, rows.n_read, rows.n_invalid, rows.n_implicit_prompt,
+                              rows.conversational, rows.invalid_examples)
+    return selected, n_tied
+
+
+def select_pairs(rows: PreferenceRows, selection: PairSelection, verbose: bool = True) -> PreferenceRows:
+    """``rows`` as they are (``all``) or :func:`best_vs_worst` (with a note of what it kept)."""
+    if selection == "all":
+        return rows
+    selected, n_tied = best_vs_worst(rows)
+    if not selected.pairs:
+        raise DataError(f"{rows.source}: pair_selection best_vs_worst left no pairs (every prompt's responses tie)")
+    if verbose:
+        print(f"note: {rows.source}: pair_selection best_vs_worst kept {len(selected)} pairs, one per prompt, of "
+              f"{len(rows)} ({n_tied} prompts whose responses all tie dropped)", file=sys.stderr, flush=True)
+    return selected
 
 
 # ----------------------------------------------------------------------------- tokenisation

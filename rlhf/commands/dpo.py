@@ -64,7 +64,8 @@ from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
-from rlhf.pairs import PreferenceCollator, PreferenceStats, build_preference_dataset, concat_pairs, pair_length
+from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
+                         concat_pairs, load_preference_rows, pair_length, select_pairs)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -91,6 +92,10 @@ class DPOConfig(TrainConfig):
     max_length: int = option(128, "maximum tokens per sequence (prompt + response + EOS)")
     truncation: Truncation = option("truncate", "over-long pairs: error, drop, or truncate (prompt from the left, "
                                     "then the responses' tails)")
+    pair_selection: PairSelection = option("all", "all: train on every pair; best_vs_worst: where the data labels "
+                                           "several pairs of each prompt's responses, one pair per prompt, the "
+                                           "response that won the largest share of its comparisons over the one "
+                                           "that won the smallest (grouped by a prompt_id column, else the prompt)")
     beta: float = option(0.1, "DPO inverse temperature (IPO: the regulariser tau); higher stays closer to the reference")
     loss_type: LossType = option("sigmoid", "sigmoid (DPO), ipo (length-averaged, as TRL), cdpo (conservative DPO: "
                                  "sigmoid with label_smoothing), hinge (SLiC); reference-free: orpo (NLL + beta * "
@@ -293,7 +298,10 @@ def load_pairs(cfg: DPOConfig, tokenizer: Any, verbose: bool
     """``(train_set, eval_set, train_stats, eval_stats)``: validated pairs tokenised as prompt ids + response ids
     + EOS, truncated explicitly (``eval_set`` None without ``eval_data``; at most ``max_eval_pairs``)."""
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid, verbose=verbose)
-    train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
+    train_rows = load_preference_rows(cfg.train_data, split=cfg.train_split, skip_invalid=cfg.skip_invalid,
+                                      keep={GROUP_FIELD: "any"})
+    train_rows = select_pairs(train_rows, cfg.pair_selection, verbose=verbose)
+    train_set, train_stats = build_preference_dataset(train_rows, tokenizer, **data_kw)
     eval_data = paired_default(cfg, "eval_data", "train_data")  # the task's held-out file only with its train file
     eval_set, eval_stats = (build_preference_dataset(eval_data, tokenizer, split=cfg.eval_split, **data_kw)
                             if eval_data else (None, None))

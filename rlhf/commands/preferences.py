@@ -93,11 +93,14 @@ def label_pairs(prompts: Sequence[str], completions: Sequence[Sequence[str]], sc
 
     Each pair (a, b) is labelled by one draw of a simulated annotator: a is chosen with probability
     :func:`annotator_probability` of the annotators' ``utilities[i]`` (None: the gold scores); ``p_chosen`` is
-    the probability of the label that was drawn, ``chosen_score`` / ``rejected_score`` the gold scores. Pairs
-    with identical or empty responses are skipped and counted.
+    the probability of the label that was drawn, ``chosen_score`` / ``rejected_score`` the gold scores, and
+    ``prompt_id`` the prompt's index in ``prompts``: the task's prompts repeat, so it is what tells the pairs of
+    one prompt's completions apart (``rlhf dpo --pair_selection best_vs_worst`` groups by it). Pairs with
+    identical or empty responses are skipped and counted.
     """
     rows, counts = [], {"identical_skipped": 0, "empty_skipped": 0}
-    for prompt, comps, gs, us in zip(prompts, completions, scores, scores if utilities is None else utilities):
+    for prompt_id, (prompt, comps, gs, us) in enumerate(zip(prompts, completions, scores,
+                                                            scores if utilities is None else utilities)):
         k = len(comps)
         idx = [(i, i + 1) for i in range(0, k - 1, 2)] if pairing == "disjoint" else \
             [(i, j) for i in range(k) for j in range(i + 1, k)]
@@ -113,7 +116,7 @@ def label_pairs(prompts: Sequence[str], completions: Sequence[Sequence[str]], sc
             if rng.random() >= p:  # the annotator preferred b
                 a, b, ga, gb, p = b, a, gb, ga, 1.0 - p
             rows.append({"prompt": prompt, "chosen": a, "rejected": b, "chosen_score": ga, "rejected_score": gb,
-                         "p_chosen": p})
+                         "p_chosen": p, "prompt_id": prompt_id})
     return rows, counts
 
 

@@ -439,3 +439,75 @@ def test_reference_pre_pass_leaves_the_policy_unplanned(tiny, tmp_path, monkeypa
     train_dpo(_cfg(tiny, tmp_path / "run", max_steps=1, eval_data=None, save_models=False,
                    peft=PeftConfig(enabled=lora)))
     assert seen["planned"] is False
+
+
+# ----------------------------------------------------------------------------- pair_selection: best_vs_worst
+def _all_pairs(prompt_id, prompt, responses, beats):
+    """Every pair of ``responses`` labelled by ``beats(a, b)`` (True: a preferred), as rlhf preferences writes them."""
+    rows = []
+    for i in range(len(responses)):
+        for j in range(i + 1, len(responses)):
+            a, b = responses[i], responses[j]
+            c, r = (a, b) if beats(a, b) else (b, a)
+            rows.append({"prompt": prompt, "chosen": c, "rejected": r, "prompt_id": prompt_id})
+    return rows
+
+
+def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path):
+    from rlhf.pairs import load_preference_rows, select_pairs
+
+    order = {" great .": 3, " good .": 2, " fine .": 1, " bad .": 0}
+    # prompt 0: a consistent ranking except one upset (fine beats good); shares: great 1, fine 2/3, good 1/3, bad 0
+    upset = lambda a, b: (a, b) == (" fine .", " good .") or ((a, b) != (" good .", " fine .") and order[a] > order[b])
+    rows = _all_pairs(0, "the film was", list(order), upset)
+    # prompt 1 has the SAME text as prompt 0 (a repeated opening) and the reverse ranking: grouped by prompt_id
+    rows += _all_pairs(1, "the film was", list(order), lambda a, b: order[a] < order[b])
+    # prompt 2: a 3-cycle, every response wins half of its comparisons: no pair
+    cyc = [" a .", " b .", " c ."]
+    rows += [{"prompt": "p", "chosen": " a .", "rejected": " b .", "prompt_id": 2},
+             {"prompt": "p", "chosen": " b .", "rejected": " c .", "prompt_id": 2},
+             {"prompt": "p", "chosen": " c .", "rejected": " a .", "prompt_id": 2}]
+    path = _write_jsonl(tmp_path / "pairs.jsonl", rows)
+    selected = select_pairs(load_preference_rows(path, keep={"prompt_id": "any"}), "best_vs_worst", verbose=False)
+    assert [(p["chosen"], p["rejected"]) for p in selected.pairs] == [(" great .", " bad ."), (" bad .", " great .")]
+    assert all(set(p) == {"prompt", "chosen", "rejected"} for p in selected.pairs)
+
+    # the naive rule on the same rows: win share per (prompt_id, response), argmax over argmin, cycles dropped
+    wins, seen = {}, {}
+    for r in rows:
+        for side, w in (("chosen", 1), ("rejected", 0)):
+            k = (r["prompt_id"], r[side])
+            wins[k], seen[k] = wins.get(k, 0) + w, seen.get(k, 0) + 1
+    naive = []
+    for pid in (0, 1, 2):
+        share = {resp: wins[(q, resp)] / seen[(q, resp)] for (q, resp) in wins if q == pid}
+        if max(share.values()) > min(share.values()):
+            naive.append((max(share, key=share.get), min(share, key=share.get)))
+    assert naive == [(p["chosen"], p["rejected"]) for p in selected.pairs]
+
+    # without prompt_id the prompt text groups: prompts 0 and 1 merge, great and bad tie at 1/2 and the upset
+    # decides (fine 4/6 over good 2/6)
+    plain = _write_jsonl(tmp_path / "plain.jsonl", [{k: v for k, v in r.items() if k != "prompt_id"} for r in rows])
+    merged = select_pairs(load_preference_rows(plain), "best_vs_worst", verbose=False)
+    assert [(p["chosen"], p["rejected"]) for p in merged.pairs] == [(" fine .", " good .")]
+    assert select_pairs(load_preference_rows(path), "all", verbose=False).pairs[0]["chosen"] == rows[0]["chosen"]
+
+
+def test_dpo_trains_on_the_selected_pairs(tiny, tmp_path, capsys):
+    from rlhf.tasks.sentiment import gold_score, sample_review
+
+    rng, rows = random.Random(5), []
+    for pid in range(8):  # 8 prompts x 3 responses, all 3 pairs each, the more positive one chosen
+        prompt = sample_review(rng)[0]
+        resps = []
+        while len(resps) < 3:
+            p2, b = sample_review(rng)
+            if " " + b not in resps:
+                resps.append(" " + b)
+        g = dict(zip(resps, gold_score(resps)))
+        rows += _all_pairs(pid, prompt, resps, lambda a, b: (g[a], a) > (g[b], b))
+    data = _write_jsonl(tmp_path / "train.jsonl", rows)
+    summary = train_dpo(_cfg(tiny, tmp_path / "run", train_data=str(data), pair_selection="best_vs_worst",
+                             max_steps=2, eval_every=0, save_every=0))
+    assert summary["data"]["train"]["pairs"] == 8 and summary["data"]["train"]["rows_read"] == 24
+    assert "pair_selection best_vs_worst kept 8 pairs, one per prompt, of 24" in capsys.readouterr().err

@@ -288,8 +288,11 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
     train = [json.loads(x) for x in (out / "train.jsonl").read_text().splitlines()]
     test = [json.loads(x) for x in (out / "test.jsonl").read_text().splitlines()]
     assert {r["prompt"] for r in train} <= set(train_p) and {r["prompt"] for r in test} <= set(test_p)
+    # prompt_id is the prompt's index in its split: the pairs of one prompt's 4 completions share it
+    assert all(train_p[r["prompt_id"]] == r["prompt"] for r in train)
+    assert all(test_p[r["prompt_id"]] == r["prompt"] for r in test)
     for r in train + test:
-        assert set(r) == {"prompt", "chosen", "rejected", "chosen_score", "rejected_score", "p_chosen"}
+        assert set(r) == {"prompt", "chosen", "rejected", "chosen_score", "rejected_score", "p_chosen", "prompt_id"}
         assert r["chosen"] != r["rejected"]
         assert gold_score([r["chosen"], r["rejected"]]) == [r["chosen_score"], r["rejected_score"]]
         assert r["p_chosen"] == pytest.approx(annotator_probability(r["chosen_score"], r["rejected_score"], 0.2))
