@@ -28,6 +28,7 @@ import torch
 from rl_core.infra.config import check, check_positive, option
 from rl_core.infra.runs import atomic_write_text, write_json
 from rlhf.data import DataError
+from rlhf.commands.reward import pearson
 from rlhf.models import load_causal_lm, load_tokenizer
 # build_preference_dataset, tokenize_pair, pair_length: the names earlier code imported from here
 from rlhf.pairs import build_preference_dataset, pair_length, tokenize_pair  # noqa: F401
@@ -151,6 +152,11 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
     stats_path = out / "stats.json"
     stats: dict[str, Any] = json.loads(stats_path.read_text()) if resume and stats_path.is_file() else {}
     utility = load_function(cfg.annotator_utility, "annotator_utility") if cfg.annotator_utility else None
+
+    def utilities(prompts: list[str], texts: list[str], gold: Sequence[float]) -> list[float]:
+        return call_scorer(lambda p, r: utility(p, r, list(gold), cfg.fluency_weight), prompts, texts,
+                           name=f"annotator_utility {cfg.annotator_utility}")
+
     stats.update(tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
                  pairing=cfg.pairing, annotator_utility=cfg.annotator_utility,
                  fluency_weight=cfg.fluency_weight if utility else None)
@@ -178,8 +184,7 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
         gs = [gold[i * k:(i + 1) * k] for i in range(len(prompts))]
         us = None
         if utility is not None:
-            u = call_scorer(lambda p, r: utility(p, r, list(gold), cfg.fluency_weight), expanded, texts,
-                            name=f"annotator_utility {cfg.annotator_utility}")
+            u = utilities(expanded, texts, gold)
             us = [u[i * k:(i + 1) * k] for i in range(len(prompts))]
         rng = random.Random(_split_seed(cfg.seed, f"{split}/annotators"))
         rows, counts = label_pairs(prompts, comps, gs, tau=cfg.tau, rng=rng, pairing=cfg.pairing, utilities=us)
@@ -212,9 +217,18 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
                        for _ in range(cfg.gold_eval_samples_per_prompt)]
             texts = sample_texts(prompts, "gold_eval")
             keep = [(p, t) for p, t in zip(prompts, texts) if t.strip()]
-            gold = call_scorer(judge, [p for p, _ in keep], [t for _, t in keep], name=f"judge {cfg.judge}")
-            _write_jsonl(path, [{"prompt": p, "response": t, "score": g} for (p, t), g in zip(keep, gold)])
+            ps, ts = [p for p, _ in keep], [t for _, t in keep]
+            gold = call_scorer(judge, ps, ts, name=f"judge {cfg.judge}")
+            rows = [{"prompt": p, "response": t, "score": g} for p, t, g in zip(ps, ts, gold)]
             stats["gold_eval"] = {"prompts": len(prompts), "samples": len(keep),
                                   "empty_skipped": len(prompts) - len(keep)}
+            if utility is not None:
+                # the annotators' utility beside the gold score: a reward model that learned the annotators
+                # exactly would correlate with gold only as well as this utility does (utility_gold_pearson)
+                u = utilities(ps, ts, gold)
+                for row, value in zip(rows, u):
+                    row["utility"] = value
+                stats["gold_eval"]["utility_gold_pearson"] = pearson(list(u), list(gold))
+            _write_jsonl(path, rows)
     write_json(stats_path, stats)
     return stats

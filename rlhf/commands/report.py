@@ -280,6 +280,23 @@ def reward_accuracy(run_dir: Path) -> tuple[list[int], list[float], float | None
     return [p[0] for p in pts], [p[1] for p in pts], (float(final) if final is not None else None)
 
 
+def gold_correlation_lines(run_dir: Path) -> list[str]:
+    """The reward model's Pearson correlations on the fresh gold-eval samples, and the annotators' own: when
+    they compare a utility other than gold, a perfect model of them reaches only the utility's gold Pearson."""
+    summary = _read_json(run_dir / "reward" / SUMMARY_FILE) or {}
+    r_gold, r_utility = summary.get("eval_gold_pearson"), summary.get("eval_utility_pearson")
+    if r_gold is None:
+        return []
+    stats = (_read_json(run_dir / "prefs" / "stats.json") or {}).get("gold_eval", {})
+    line = f"Pearson with gold on {stats.get('samples', 'the')} fresh samples: {_fmt(r_gold)}"
+    if r_utility is not None:
+        line += f"; with the annotators' utility: {_fmt(r_utility)}"
+    if stats.get("utility_gold_pearson") is not None:
+        line += (f" (the annotators' utility itself has {_fmt(stats['utility_gold_pearson'])} with gold on these "
+                 "samples: a reward model that learned them exactly would reach that)")
+    return [line + ".", ""]
+
+
 def plot_reward_accuracy(steps: list[int], acc: list[float], ceiling: float | None, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
@@ -450,6 +467,7 @@ def write_report(run_dir: str | Path, *, num_samples: int = 6) -> Path:
         md += [f"Held-out preference accuracy {_fmt(final_acc)}; Bayes-optimal ceiling of the simulated annotators "
                f"{_fmt(ceiling)}" + (f" (the model reaches {final_acc / ceiling:.0%} of it)."
                                      if final_acc is not None and ceiling else "."), ""]
+        md += gold_correlation_lines(root)
 
     # 3. training curves per stage
     curves = []

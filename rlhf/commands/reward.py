@@ -12,7 +12,9 @@ Each micro-batch is ONE forward pass over ``[chosen; rejected]`` stacked to ``[2
 ``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
 held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
-``eval/gold_pearson`` is the Pearson correlation of the reward model's scores with the gold scores. When the
+``eval/gold_pearson`` is the Pearson correlation of the reward model's scores with the gold scores (and
+``eval/utility_pearson`` with the annotators' utility, where the rows carry it: when annotators prefer more than
+the gold score, a perfect model of them correlates with gold only as well as their utility does). When the
 held-out pairs carry ``p_chosen`` (simulated annotators), ``eval/bayes_accuracy`` = mean(max(p, 1 - p)) is the
 accuracy ceiling of any reward model on them (in expectation over the annotators' draws), and
 ``eval/expected_accuracy`` = mean(p if the model prefers the chosen response else 1 - p) is the model's accuracy in
@@ -188,11 +190,13 @@ def pearson(x: list[float], y: list[float]) -> float:
 
 
 def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
-                   ) -> tuple[list[list[int]], list[float]]:
-    """Encoded ``prompt + response`` sequences and gold scores of ``{prompt, response, score}`` rows."""
+                   ) -> tuple[list[list[int]], dict[str, list[float]]]:
+    """Encoded ``prompt + response`` sequences of ``{prompt, response, score}`` rows and their targets:
+    ``{"gold": scores}``, plus ``"utility"`` when every row carries the annotators' ``utility`` (``rlhf
+    preferences`` writes it when its annotators compare another utility than the gold score)."""
     rows = load_rows(source, fields={"prompt": "text_or_messages", "response": "any", "score": "float"},
-                     skip_invalid=skip_invalid)
-    seqs, gold = [], []
+                     optional={"utility": "float"}, skip_invalid=skip_invalid)
+    seqs, gold, utility = [], [], []
     for row in rows.rows:
         if not isinstance(row["response"], (str, list)):
             raise UserError(f"{source}: field 'response' must be a string or a message list")
@@ -200,19 +204,25 @@ def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: b
         p, (r,) = fit_to_length(p, [r], max_length)
         seqs.append(p + r)
         gold.append(float(row["score"]))
-    return seqs, gold
+        if row.get("utility") is not None:
+            utility.append(float(row["utility"]))
+    targets = {"gold": gold}
+    if utility and len(utility) == len(gold):
+        targets["utility"] = utility
+    return seqs, targets
 
 
-def gold_pearson(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], gold: list[float],
-                 batch_size: int) -> float:
-    """Pearson correlation of the model's rewards on ``seqs`` with ``gold`` (model mode restored)."""
+def target_pearsons(model: torch.nn.Module, tokenizer: Any, seqs: list[list[int]], targets: dict[str, list[float]],
+                    batch_size: int) -> dict[str, float]:
+    """``{"<target>_pearson": r}``: the Pearson correlation of the model's rewards on ``seqs`` with each target
+    (model mode restored)."""
     was_training = model.training
     model.eval()
     try:
         scores = score_sequences(model, seqs, pad_token_id=tokenizer.pad_token_id, batch_size=batch_size)
     finally:
         model.train(was_training)
-    return pearson(scores, gold)
+    return {f"{name}_pearson": pearson(scores, values) for name, values in targets.items()}
 
 
 # ----------------------------------------------------------------------------- the phases of train_reward
@@ -232,10 +242,10 @@ def load_model(cfg: RewardConfig, out_dir: Path | None = None, write: bool = Tru
 
 def load_data(cfg: RewardConfig, tokenizer: Any) -> tuple[list[dict[str, Any]], list[dict[str, Any]] | None,
                                                          PreferenceStats, PreferenceStats | None,
-                                                         list[list[int]], list[float]]:
+                                                         list[list[int]], dict[str, list[float]]]:
     """``(train_set, eval_set, train_stats, eval_stats, gold_seqs, gold)``: validated pairs tokenised as prompt
     ids + response ids + EOS and truncated explicitly (held-out pairs keep the annotators' ``p_chosen``), and the
-    encoded gold-eval samples with their gold scores (empty without ``gold_eval_data``)."""
+    encoded gold-eval samples with their targets (:func:`load_gold_eval`; empty without ``gold_eval_data``)."""
     data_kw = dict(max_length=cfg.max_length, truncation=cfg.truncation, skip_invalid=cfg.skip_invalid)
     train_set, train_stats = build_preference_dataset(cfg.train_data, tokenizer, split=cfg.train_split, **data_kw)
     eval_set, eval_stats = None, None
@@ -248,15 +258,16 @@ def load_data(cfg: RewardConfig, tokenizer: Any) -> tuple[list[dict[str, Any]], 
             eval_rows.pairs, eval_rows.where = eval_rows.pairs[:n], eval_rows.where[:n]
         eval_set, eval_stats = build_preference_dataset(eval_rows, tokenizer, **data_kw)
     gold_seqs, gold = (load_gold_eval(cfg.gold_eval_data, tokenizer, cfg.max_length, cfg.skip_invalid)
-                       if cfg.gold_eval_data else ([], []))
-    if cfg.gold_eval_data and len(gold) < 3:
-        raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold)}")
+                       if cfg.gold_eval_data else ([], {}))
+    if cfg.gold_eval_data and len(gold_seqs) < 3:
+        raise DataError(f"{cfg.gold_eval_data}: need at least 3 rows for a correlation, got {len(gold_seqs)}")
     return train_set, eval_set, train_stats, eval_stats, gold_seqs, gold
 
 
 def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: Any, cfg: RewardConfig,
-                   gold_seqs: list[list[int]], gold: list[float]) -> dict[str, float]:
-    """Held-out pair metrics (:func:`eval_metrics`) and, on the main process, ``eval/gold_pearson``."""
+                   gold_seqs: list[list[int]], gold: dict[str, list[float]]) -> dict[str, float]:
+    """Held-out pair metrics (:func:`eval_metrics`) and, on the main process, ``eval/gold_pearson`` (and
+    ``eval/utility_pearson`` where the gold-eval rows carry the annotators' utility)."""
     out = {}
     if eval_dl is not None:
         out = eval_metrics(run.evaluate(model, eval_dl, lambda m, b: reward_eval_sums(m, b, cfg.margin)))
@@ -266,8 +277,8 @@ def evaluate_model(run: Run, model: torch.nn.Module, tokenizer: Any, eval_dl: An
         # transformers', which casts inside)
         with run.full_weights(model), run.accelerator.autocast():
             if run.is_main:
-                out["eval/gold_pearson"] = gold_pearson(run.unwrap(model), tokenizer, gold_seqs,
-                                                        gold, cfg.eval_batch_size)
+                out |= {f"eval/{k}": v for k, v in target_pearsons(run.unwrap(model), tokenizer, gold_seqs, gold,
+                                                                   cfg.eval_batch_size).items()}
     return out
 
 
@@ -283,7 +294,7 @@ def summarize(run: Run, model: torch.nn.Module, initial: dict[str, float], final
         "data": {"train": train_stats.as_dict(), "eval": eval_stats.as_dict() if eval_stats else None},
     }
     for key in ("loss", "accuracy", "expected_accuracy", "bayes_accuracy", "margin", "mean_reward", "reward_std",
-                "gold_pearson"):
+                "gold_pearson", "utility_pearson"):
         if f"eval/{key}" in final:
             summary[f"eval_{key}"] = final[f"eval/{key}"]
             if f"eval/{key}" in initial:

@@ -332,8 +332,8 @@ def test_make_preferences_with_the_fluency_utility_labels_and_bounds_with_it(tmp
     w, tau = 0.7, 0.2
     cfg = PreferencesConfig(output_dir=str(tmp_path / "prefs"), model=str(tmp_path / "lm"),
                             train_prompts=str(tmp_path / "prompts.jsonl"), test_prompts=str(tmp_path / "prompts.jsonl"),
-                            gold_eval_prompts=None, completions_per_prompt=2, tau=tau, seed=1,
-                            annotator_utility="rlhf.tasks.sentiment:annotator_utility", fluency_weight=w)
+                            gold_eval_prompts=str(tmp_path / "prompts.jsonl"), completions_per_prompt=2, tau=tau,
+                            seed=1, annotator_utility="rlhf.tasks.sentiment:annotator_utility", fluency_weight=w)
     stats = make_preferences(cfg)
     test = [json.loads(x) for x in (tmp_path / "prefs" / "test.jsonl").read_text().splitlines()]
     assert len(test) == 8 and sum(is_grammatical(r["prompt"], r["chosen"]) for r in test) >= 4
@@ -346,6 +346,16 @@ def test_make_preferences_with_the_fluency_utility_labels_and_bounds_with_it(tmp
     ps = [r["p_chosen"] for r in test]
     assert stats["test"]["bayes_optimal_accuracy"] == pytest.approx(sum(max(p, 1 - p) for p in ps) / len(ps))
     assert stats["annotator_utility"] == cfg.annotator_utility and stats["fluency_weight"] == w
+    # the gold-eval samples carry the annotators' utility, and stats its Pearson with gold (a naive one here)
+    gold_rows = [json.loads(x) for x in (tmp_path / "prefs" / "gold_eval.jsonl").read_text().splitlines()]
+    assert len(gold_rows) == 8 and len({is_grammatical(r["prompt"], r["response"]) for r in gold_rows}) == 2
+    for r in gold_rows:
+        assert r["utility"] == pytest.approx(r["score"] + w * is_grammatical(r["prompt"], r["response"]))
+    u, g = [r["utility"] for r in gold_rows], [r["score"] for r in gold_rows]
+    mu, mg = sum(u) / len(u), sum(g) / len(g)
+    naive = sum((a - mu) * (b - mg) for a, b in zip(u, g)) / math.sqrt(
+        sum((a - mu) ** 2 for a in u) * sum((b - mg) ** 2 for b in g))
+    assert stats["gold_eval"]["utility_gold_pearson"] == pytest.approx(naive)
 
 
 def test_length_grouped_sampler_is_a_seeded_permutation_with_less_padding():

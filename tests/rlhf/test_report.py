@@ -78,6 +78,17 @@ def test_report_renders_with_figures_that_exist(run_dir):
     assert "| ppo |" in evaluation and "ppo@10" not in evaluation
     assert "Bayes-optimal ceiling of the simulated annotators 0.900" in text and "89%" in text
     assert "| the movie was | sft completion . (+0.00) | ppo completion . (+0.50) | dpo completion . (+0.35) |" in text
+    assert "Pearson with gold" not in text  # the fixture's reward summary has no correlations
+
+
+def test_reward_section_gives_the_gold_and_utility_correlations(run_dir):
+    (run_dir / "reward" / "summary.json").write_text(json.dumps(
+        {"eval_accuracy": 0.8, "eval_gold_pearson": 0.93, "eval_utility_pearson": 0.97}))
+    (run_dir / "prefs" / "stats.json").write_text(json.dumps(
+        {"test": {"bayes_optimal_accuracy": 0.9}, "gold_eval": {"samples": 200, "utility_gold_pearson": 0.917}}))
+    text = run_report(ReportConfig(run_dir=str(run_dir))).read_text()
+    assert ("Pearson with gold on 200 fresh samples: 0.930; with the annotators' utility: 0.970 (the annotators' "
+            "utility itself has 0.917 with gold on these samples") in text
 
 
 def test_report_of_a_partial_run_still_renders(tmp_path):

@@ -2,6 +2,7 @@
 reload identical, resume exact; plus the one-forward contract and the loss wiring."""
 
 import json
+import math
 import random
 
 import pytest
@@ -151,3 +152,35 @@ def test_pearson_and_config_checks():
         RewardConfig(center_coef=-1.0)
     with pytest.raises(ConfigError, match="model"):
         RewardConfig(model=" ")
+
+
+def test_utility_pearson_is_reported_where_the_gold_rows_carry_a_utility(setup, tmp_path):
+    from rlhf.commands.reward import load_gold_eval, target_pearsons
+
+    root, tok = setup
+    rows = [json.loads(x) for x in (root / "gold.jsonl").read_text().splitlines()]
+    utility = [r["score"] + (i % 3 == 0) for i, r in enumerate(rows)]  # gold plus a term gold cannot see
+    path = tmp_path / "gold_u.jsonl"
+    path.write_text("".join(json.dumps({**r, "utility": u}) + "\n" for r, u in zip(rows, utility)))
+    summary = train_reward(_cfg(root, "run_u", gold_eval_data=str(path), max_steps=2, eval_every=0))
+    assert {"eval_gold_pearson", "eval_utility_pearson"} <= set(summary)
+    # against a naive Pearson of the saved model's scores with each target
+    from rlhf.models import load_reward_model
+    from rlhf.reward_model import score_sequences
+
+    model = load_reward_model(str(root / "run_u"), tok).eval()
+    seqs, targets = load_gold_eval(str(path), tok, max_length=64)
+    assert targets["utility"] == pytest.approx(utility)
+    scores = score_sequences(model, seqs, pad_token_id=tok.pad_token_id, batch_size=8)
+
+    def naive(x, y):
+        mx, my = sum(x) / len(x), sum(y) / len(y)
+        return sum((a - mx) * (b - my) for a, b in zip(x, y)) / math.sqrt(
+            sum((a - mx) ** 2 for a in x) * sum((b - my) ** 2 for b in y))
+
+    assert summary["eval_utility_pearson"] == pytest.approx(naive(scores, utility), abs=1e-5)
+    assert summary["eval_gold_pearson"] == pytest.approx(naive(scores, targets["gold"]), abs=1e-5)
+    assert target_pearsons(model, tok, seqs, targets, 8) == pytest.approx(
+        {"gold_pearson": summary["eval_gold_pearson"], "utility_pearson": summary["eval_utility_pearson"]}, abs=1e-5)
+    # rows without a utility: gold only
+    assert "eval_utility_pearson" not in train_reward(_cfg(root, "run_g", max_steps=1, eval_every=0))
