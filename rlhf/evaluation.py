@@ -41,6 +41,16 @@ def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
     return m, se
 
 
+def pearson(x: Sequence[float], y: Sequence[float]) -> float:
+    """Pearson correlation of two equal-length sequences (0.0 when either is constant)."""
+    n = len(x)
+    mx, my = sum(x) / n, sum(y) / n
+    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y))
+    sxx = sum((a - mx) ** 2 for a in x)
+    syy = sum((b - my) ** 2 for b in y)
+    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else 0.0
+
+
 def distinct_n(texts: Sequence[str], n: int) -> float:
     """Distinct n-grams / total n-grams over all texts (whitespace tokens); 0 when there are none.
 

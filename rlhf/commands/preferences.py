@@ -28,7 +28,7 @@ import torch
 from rl_core.infra.config import check, check_positive, option
 from rl_core.infra.runs import atomic_write_text, write_json
 from rlhf.data import DataError
-from rlhf.commands.reward import pearson
+from rlhf.evaluation import pearson
 from rlhf.models import load_causal_lm, load_tokenizer
 # build_preference_dataset, tokenize_pair, pair_length: the names earlier code imported from here
 from rlhf.pairs import build_preference_dataset, pair_length, tokenize_pair  # noqa: F401

@@ -36,6 +36,7 @@ from rl_core.preference import bradley_terry_loss
 from rlhf.adapters import BASE_MODEL_DIR, base_dtype, prepare_for_training, starting_model
 from rlhf.data import DataError, Truncation, load_rows
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
+from rlhf.evaluation import pearson
 from rlhf.fast_forward import classifier_scores
 from rlhf.models import count_parameters, fit_max_length, load_reward_model, load_tokenizer
 from rlhf.pairs import (
@@ -177,16 +178,6 @@ def eval_metrics(totals: dict[str, float]) -> dict[str, float]:
         out["eval/bayes_accuracy"] = totals["bayes"] / n
         out["eval/expected_accuracy"] = totals["expected_correct"] / n
     return out
-
-
-def pearson(x: list[float], y: list[float]) -> float:
-    """Pearson correlation of two equal-length lists (0.0 when either is constant)."""
-    n = len(x)
-    mx, my = sum(x) / n, sum(y) / n
-    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y))
-    sxx = sum((a - mx) ** 2 for a in x)
-    syy = sum((b - my) ** 2 for b in y)
-    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else 0.0
 
 
 def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
