@@ -165,15 +165,16 @@ dpo:
   max_length: 96
   beta: 0.25  # was 0.1: on the 2-layer chain 0.1 ran to KL 5-6 at 48% grammatical
   # One pair per prompt, its 4 completions' Borda winner over their loser (of the 6 labelled pairs), instead of
-  # 2k random pairs of the 12k: on this file's SFT model (200 x 2 samples at T=1, seed 0) +0.603 gold at KL 1.33
-  # but 83% grammatical, against +0.284 at 0.44 with 89% for random pairs; with the RPO term below (sft_weight 2,
-  # lr 4e-4) +0.608 at KL 0.96 with 90%, and at 200 x 8 samples, seeds 1 / 2: +0.550 / +0.510 at 89% / 90%
-  # (random pairs, seeds 1-3: +0.29-0.34 at 91-92%)
+  # 2k random pairs of the 12k, with an RPO term (sft_weight 2): on this file's SFT model (200 x 2 samples at T=1,
+  # seed 0; two DPO seeds, 0 / 1) +0.503 / +0.456 gold at KL 0.51 / 0.47 with 91% / 92% grammatical, against
+  # +0.351 at 0.44 with 89% for 2k random pairs without it. lr 4e-4: +0.586 / +0.540 at KL 0.99 / 0.70 with 85% /
+  # 90%; sft_weight 3 at 4e-4: +0.563 / +0.522 with 86% / 89%; sft_weight 4 at 5e-4: +0.584 with 88%; best-vs-
+  # worst without the RPO term: +0.603 at KL 1.33 with 83%
   pair_selection: best_vs_worst
-  sft_weight: 2.0  # 1.0 at lr 3e-4: +0.50 / +0.46 (seeds 1 / 2), 3.0 at 5e-4: +0.53 / +0.49, 2.0 at 5e-4: +0.55 / +0.54 at 88-89%
+  sft_weight: 2.0
   batch_size: 32
-  max_steps: 64  # one pass over the 2,000 selected pairs (2 passes: 82% grammatical)
-  lr: 4.0e-4
+  max_steps: 64  # one pass over the 2,000 selected pairs (2 passes at sft_weight 1, lr 3e-4: 82% grammatical)
+  lr: 3.0e-4
   warmup_ratio: 0.1
   eval_every: 32  # was 10: the held-out-pair evaluations (policy + reference) took over half of its wall time
   save_every: 16
