@@ -5,7 +5,7 @@
 # (positive 0.24, negative 0.24, where the corpus has positive 0.5, negative 0), so half of its samples join
 # clauses of opposite sentiment with "and" and the grammar rejects them. Trained this long, the model picks the
 # dependency up (between steps 1500 and 2000, in two seeds; positive 0.57, negative 0.01 after "great"), and 90%
-# of its samples at temperature 1 are grammatical. With 4,000 demonstrations the same schedule overfits (24
+# of its samples at temperature 1 are grammatical (92% when re-measured on 2026-12-22). With 4,000 demonstrations the same schedule overfits (24
 # epochs), hence the larger demonstration set. DPO starts from this model (dpo_long.yaml).
 #   rlhf task --config configs/sentiment/task.yaml --n_sft_train 20000 --output_dir runs/sentiment/task_20k
 #   rlhf sft --config configs/sentiment/sft_long.yaml
