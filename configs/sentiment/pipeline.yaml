@@ -8,6 +8,8 @@
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
 # DPO since 2026-12-22 14:40 UTC: one pair per prompt (pair_selection best_vs_worst) with an RPO term (sft_weight 2):
 # +0.503 gold at KL 0.51 with 91% grammatical on the SFT model below (was +0.351 at 0.44 with 89%; see the dpo section).
+# A fresh clone of de6b4a7 (15:05 UTC, idle): make demo 4:14 after installation, pipeline 4:07 (task 3, base 98,
+# sft 54, prefs 9, reward 24, ppo 35, dpo 9, eval 10 s); SFT, PPO and the reward model as below.
 # This file, 2026-12-22 12:30-12:45 UTC, the AMD EPYC below, idle, checkout: 48k SFT demonstrations (the task's
 # default is 4k) and 1500 SFT steps, one pass, so SFT no longer memorises its 4k examples over 8 epochs (its
 # held-out loss rose from 1.357 to 1.389 during SFT; now it falls to 1.311), and PPO kl_coef 0.2 for 40 steps.
