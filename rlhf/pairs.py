@@ -222,8 +222,10 @@ def select_pairs(rows: PreferenceRows, selection: PairSelection, verbose: bool =
     if not selected.pairs:
         raise DataError(f"{rows.source}: pair_selection best_vs_worst left no pairs (every prompt's responses tie)")
     if verbose:
+        by = (f"grouped by {GROUP_FIELD}" if any(GROUP_FIELD in p for p in rows.pairs) else
+              f"grouped by the prompt text: the rows have no {GROUP_FIELD} column, so a repeated prompt is one group")
         print(f"note: {rows.source}: pair_selection best_vs_worst kept {len(selected)} pairs, one per prompt, of "
-              f"{len(rows)} ({n_tied} prompts whose responses all tie dropped)", file=sys.stderr, flush=True)
+              f"{len(rows)} ({n_tied} prompts whose responses all tie dropped; {by})", file=sys.stderr, flush=True)
     return selected
 
 

@@ -453,7 +453,7 @@ def _all_pairs(prompt_id, prompt, responses, beats):
     return rows
 
 
-def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path):
+def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path, capsys):
     from rlhf.pairs import load_preference_rows, select_pairs
 
     order = {" great .": 3, " good .": 2, " fine .": 1, " bad .": 0}
@@ -467,9 +467,11 @@ def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path
     rows += [{"prompt": "p", "chosen": " a .", "rejected": " b .", "prompt_id": 2},
              {"prompt": "p", "chosen": " b .", "rejected": " c .", "prompt_id": 2},
              {"prompt": "p", "chosen": " c .", "rejected": " a .", "prompt_id": 2}]
+    rows += [{"prompt": "q", "chosen": " d .", "rejected": " e .", "prompt_id": 3}]  # one pair: kept as it is
     path = _write_jsonl(tmp_path / "pairs.jsonl", rows)
     selected = select_pairs(load_preference_rows(path, keep={"prompt_id": "any"}), "best_vs_worst", verbose=False)
-    assert [(p["chosen"], p["rejected"]) for p in selected.pairs] == [(" great .", " bad ."), (" bad .", " great .")]
+    assert [(p["chosen"], p["rejected"]) for p in selected.pairs] == [(" great .", " bad ."), (" bad .", " great ."),
+                                                                    (" d .", " e .")]
     assert all(set(p) == {"prompt", "chosen", "rejected"} for p in selected.pairs)
 
     # the naive rule on the same rows: win share per (prompt_id, response), argmax over argmin, cycles dropped
@@ -479,7 +481,7 @@ def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path
             k = (r["prompt_id"], r[side])
             wins[k], seen[k] = wins.get(k, 0) + w, seen.get(k, 0) + 1
     naive = []
-    for pid in (0, 1, 2):
+    for pid in (0, 1, 2, 3):
         share = {resp: wins[(q, resp)] / seen[(q, resp)] for (q, resp) in wins if q == pid}
         if max(share.values()) > min(share.values()):
             naive.append((max(share, key=share.get), min(share, key=share.get)))
@@ -488,8 +490,9 @@ def test_best_vs_worst_keeps_the_top_and_bottom_response_of_each_prompt(tmp_path
     # without prompt_id the prompt text groups: prompts 0 and 1 merge, great and bad tie at 1/2 and the upset
     # decides (fine 4/6 over good 2/6)
     plain = _write_jsonl(tmp_path / "plain.jsonl", [{k: v for k, v in r.items() if k != "prompt_id"} for r in rows])
-    merged = select_pairs(load_preference_rows(plain), "best_vs_worst", verbose=False)
-    assert [(p["chosen"], p["rejected"]) for p in merged.pairs] == [(" fine .", " good .")]
+    merged = select_pairs(load_preference_rows(plain), "best_vs_worst")
+    assert "grouped by the prompt text: the rows have no prompt_id column" in capsys.readouterr().err
+    assert [(p["chosen"], p["rejected"]) for p in merged.pairs] == [(" fine .", " good ."), (" d .", " e .")]
     assert select_pairs(load_preference_rows(path), "all", verbose=False).pairs[0]["chosen"] == rows[0]["chosen"]
 
 
@@ -510,4 +513,5 @@ def test_dpo_trains_on_the_selected_pairs(tiny, tmp_path, capsys):
     summary = train_dpo(_cfg(tiny, tmp_path / "run", train_data=str(data), pair_selection="best_vs_worst",
                              max_steps=2, eval_every=0, save_every=0))
     assert summary["data"]["train"]["pairs"] == 8 and summary["data"]["train"]["rows_read"] == 24
-    assert "pair_selection best_vs_worst kept 8 pairs, one per prompt, of 24" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "pair_selection best_vs_worst kept 8 pairs, one per prompt, of 24" in err and "grouped by prompt_id" in err
