@@ -191,24 +191,24 @@ def best_vs_worst(rows: PreferenceRows) -> tuple[PreferenceRows, int]:
     response seen first; a prompt whose responses all have the same share (one 3-cycle) gives no pair and is
     counted in ``n_tied``. Per-pair columns (``margin``, ``p_chosen``) describe the original pairs and are dropped.
     """
-    groups: dict[str, dict[str, Any]] = {}
+    # group key -> (its prompt, where its first pair is, {response key: [response, wins, comparisons]})
+    groups: dict[str, tuple[Any, str, dict[str, list[Any]]]] = {}
     for pair, where in zip(rows.pairs, rows.where):
-        key = json.dumps(pair[GROUP_FIELD] if GROUP_FIELD in pair else pair["prompt"], sort_keys=True)
-        g = groups.setdefault(key, {"prompt": pair["prompt"], "where": where, "wins": {}, "seen": {}, "value": {}})
+        key = json.dumps(pair.get(GROUP_FIELD, pair["prompt"]), sort_keys=True)
+        _, _, tallies = groups.setdefault(key, (pair["prompt"], where, {}))
         for side, won in (("chosen", 1), ("rejected", 0)):
-            r = json.dumps(pair[side], sort_keys=True)
-            g["value"].setdefault(r, pair[side])
-            g["wins"][r] = g["wins"].get(r, 0) + won
-            g["seen"][r] = g["seen"].get(r, 0) + 1
+            tally = tallies.setdefault(json.dumps(pair[side], sort_keys=True), [pair[side], 0, 0])
+            tally[1] += won
+            tally[2] += 1
     pairs, where, n_tied = [], [], 0
-    for g in groups.values():
-        share = {r: g["wins"][r] / g["seen"][r] for r in g["value"]}  # dicts keep first-seen order: the tie rule
+    for prompt, first, tallies in groups.values():
+        share = {r: wins / seen for r, (_, wins, seen) in tallies.items()}  # first-seen order: the tie rule
         best, worst = max(share, key=share.get), min(share, key=share.get)
         if share[best] == share[worst]:
             n_tied += 1
             continue
-        pairs.append({"prompt": g["prompt"], "chosen": g["value"][best], "rejected": g["value"][worst]})
-        where.append(g["where"])
+        pairs.append({"prompt": prompt, "chosen": tallies[best][0], "rejected": tallies[worst][0]})
+        where.append(first)
     selected = PreferenceRows(rows.source, pairs, where, rows.n_read, rows.n_invalid, rows.n_implicit_prompt,
                               rows.conversational, rows.invalid_examples)
     return selected, n_tied

@@ -228,7 +228,7 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
                 u = utilities(ps, ts, gold)
                 for row, value in zip(rows, u):
                     row["utility"] = value
-                stats["gold_eval"]["utility_gold_pearson"] = pearson(list(u), list(gold))
+                stats["gold_eval"]["utility_gold_pearson"] = pearson(u, gold)
             _write_jsonl(path, rows)
     write_json(stats_path, stats)
     return stats

@@ -187,19 +187,16 @@ def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: b
     preferences`` writes it when its annotators compare another utility than the gold score)."""
     rows = load_rows(source, fields={"prompt": "text_or_messages", "response": "any", "score": "float"},
                      optional={"utility": "float"}, skip_invalid=skip_invalid)
-    seqs, gold, utility = [], [], []
+    seqs = []
     for row in rows.rows:
         if not isinstance(row["response"], (str, list)):
             raise UserError(f"{source}: field 'response' must be a string or a message list")
         p, r = encode_prompt_response(tokenizer, row["prompt"], row["response"])
         p, (r,) = fit_to_length(p, [r], max_length)
         seqs.append(p + r)
-        gold.append(float(row["score"]))
-        if row.get("utility") is not None:
-            utility.append(float(row["utility"]))
-    targets = {"gold": gold}
-    if utility and len(utility) == len(gold):
-        targets["utility"] = utility
+    targets = {"gold": [float(row["score"]) for row in rows.rows]}
+    if rows.rows and all(row.get("utility") is not None for row in rows.rows):
+        targets["utility"] = [float(row["utility"]) for row in rows.rows]
     return seqs, targets
 
 
