@@ -422,7 +422,16 @@ def encode_text(tokenizer: Any, text: str) -> list[int]:
     return list(tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
-def _with_eos(ids: list[int], eos: int) -> list[int]:
+def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
+    """:func:`encode_text` of each text, in one tokenizer call: a fast tokenizer encodes a batch in Rust, where
+    a call per text spends most of its time in transformers' Python wrapper (48k SFT examples: 4.1 s as 96k
+    calls, 1.8 s as one)."""
+    if not texts:
+        return []
+    return [list(ids) for ids in tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
+
+
+def with_eos(ids: list[int], eos: int) -> list[int]:
     return ids if ids and ids[-1] == eos else [*ids, eos]
 
 
@@ -433,11 +442,17 @@ def encode_prompt_completion(tokenizer: Any, prompt: str, completion: str, *, co
     ``conversational``: the texts are a chat template's rendering, and the completion ends at its last end of
     turn instead (:func:`rlhf.chat.end_at_last_stop`: no EOS appended after the template's own, as TRL; EOS
     only when the template writes no stop token at all)."""
-    p = encode_text(tokenizer, prompt)
-    c = encode_text(tokenizer, completion)
+    return join_prompt_completion(tokenizer, encode_text(tokenizer, prompt), encode_text(tokenizer, completion),
+                                  completion_only_loss=completion_only_loss, conversational=conversational)
+
+
+def join_prompt_completion(tokenizer: Any, p: list[int], c: list[int], *, completion_only_loss: bool = True,
+                           conversational: bool = False) -> tuple[list[int], list[int], int]:
+    """:func:`encode_prompt_completion` from the prompt's and the completion's ids (:func:`encode_text` of
+    each), for callers that encode many texts in one call (:func:`encode_texts`)."""
     c = end_at_last_stop(c, tokenizer) if conversational else c
     if not conversational or not c or c[-1] not in stop_token_ids(tokenizer):
-        c = _with_eos(c, tokenizer.eos_token_id)
+        c = with_eos(c, tokenizer.eos_token_id)
     mask = ([0] * len(p) if completion_only_loss else [1] * len(p)) + [1] * len(c)
     return p + c, mask, len(p)
 
@@ -541,18 +556,24 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
     # (roles out of order, a missing system message...), is named here rather than failing deep in the loop
     for row, where in zip(rows.rows, rows.where):
         _check_renders(row, where, fmt, conversational_pc, tokenizer)
+    # the texts of every row encoded in one call each (encode_texts), then joined row by row
+    if fmt == "prompt_completion":
+        pairs = [(row["prompt"], row["completion"]) for row in rows.rows]
+        if conversational_pc:
+            rendered = [apply_chat_template({"prompt": p, "completion": c}, tokenizer) for p, c in pairs]
+            pairs = [(r["prompt"], r["completion"]) for r in rendered]
+        prompt_ids = encode_texts(tokenizer, [p for p, _ in pairs])
+        completion_ids = encode_texts(tokenizer, [c for _, c in pairs])
+    elif fmt == "text":
+        text_ids = encode_texts(tokenizer, [row["text"] for row in rows.rows])
     examples = []
-    for row, where in zip(rows.rows, rows.where):
+    for i, (row, where) in enumerate(zip(rows.rows, rows.where)):
         if fmt == "prompt_completion":
-            prompt, completion = row["prompt"], row["completion"]
-            if conversational_pc:
-                rendered = apply_chat_template({"prompt": prompt, "completion": completion}, tokenizer)
-                prompt, completion = rendered["prompt"], rendered["completion"]
-            ids, mask, first = encode_prompt_completion(tokenizer, prompt, completion,
-                                                        completion_only_loss=completion_only_loss,
-                                                        conversational=conversational_pc)
+            ids, mask, first = join_prompt_completion(tokenizer, prompt_ids[i], completion_ids[i],
+                                                      completion_only_loss=completion_only_loss,
+                                                      conversational=conversational_pc)
         elif fmt == "text":
-            ids = _with_eos(encode_text(tokenizer, row["text"]), tokenizer.eos_token_id)
+            ids = with_eos(text_ids[i], tokenizer.eos_token_id)
             mask, first = [1] * len(ids), 1
         else:
             ids, mask, first = encode_messages(tokenizer, row["messages"], assistant_only_loss=completion_only_loss)

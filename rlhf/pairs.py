@@ -58,9 +58,11 @@ from rlhf.data import (
     SourceStats,
     Truncation,
     encode_prompt_completion,
+    encode_texts,
     is_conversational_value,
     load_rows,
     pad_sequences,
+    with_eos,
 )
 from rlhf.engine import EpochSampler
 
@@ -276,10 +278,29 @@ class PreferenceStats(SourceStats):
 def tokenize_pair(tokenizer: Any, pair: Mapping[str, Any]) -> dict[str, Any]:
     """``{"prompt_ids", "chosen_ids", "rejected_ids"}`` (+ ``margin``, ``p_chosen``) of one normalised pair,
     untruncated."""
-    prompt_ids, chosen_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["chosen"])
-    prompt_ids_r, rejected_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["rejected"])
-    if prompt_ids_r != prompt_ids:  # a chat template that renders the prompt differently per response
-        raise DataError("the prompt tokenises differently with the chosen and the rejected response")
+    if is_conversational_value(pair["prompt"]):
+        prompt_ids, chosen_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["chosen"])
+        prompt_ids_r, rejected_ids = encode_prompt_response(tokenizer, pair["prompt"], pair["rejected"])
+        if prompt_ids_r != prompt_ids:  # a chat template that renders the prompt differently per response
+            raise DataError("the prompt tokenises differently with the chosen and the rejected response")
+        return _pair_example(pair, prompt_ids, chosen_ids, rejected_ids)
+    return tokenize_text_pairs(tokenizer, [pair])[0]
+
+
+def tokenize_text_pairs(tokenizer: Any, pairs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`tokenize_pair` of text (not conversational) pairs, their prompts, chosen and rejected responses
+    encoded in one tokenizer call each (:func:`rlhf.data.encode_texts`): :func:`encode_prompt_response`'s text
+    encoding, the prompt once per pair rather than once per response."""
+    eos = tokenizer.eos_token_id
+    prompts = encode_texts(tokenizer, [p["prompt"] for p in pairs])
+    chosen = encode_texts(tokenizer, [p["chosen"] for p in pairs])
+    rejected = encode_texts(tokenizer, [p["rejected"] for p in pairs])
+    return [_pair_example(pair, p, with_eos(c, eos), with_eos(r, eos))
+            for pair, p, c, r in zip(pairs, prompts, chosen, rejected)]
+
+
+def _pair_example(pair: Mapping[str, Any], prompt_ids: list[int], chosen_ids: list[int],
+                  rejected_ids: list[int]) -> dict[str, Any]:
     out: dict[str, Any] = {"prompt_ids": prompt_ids, "chosen_ids": chosen_ids, "rejected_ids": rejected_ids}
     for key in PAIR_SCALARS:
         if key in pair:
@@ -306,9 +327,11 @@ def build_preference_dataset(source: str | Path | PreferenceRows, tokenizer: Any
         print(f"warning: {rows.source}: dropped {rows.n_invalid} invalid rows of {rows.n_read}, e.g. "
               + "; ".join(rows.invalid_examples), file=sys.stderr, flush=True)
     examples = []
+    # text pairs encoded in three tokenizer calls, not three per pair; conversational ones each through its template
+    tokenized = None if rows.conversational else iter(tokenize_text_pairs(tokenizer, rows.pairs))
     for pair, where in zip(rows.pairs, rows.where):
         try:
-            ex = tokenize_pair(tokenizer, pair)
+            ex = tokenize_pair(tokenizer, pair) if tokenized is None else next(tokenized)
         except DataError as e:
             raise DataError(f"{where}: {e}") from None
         p, c, r = ex["prompt_ids"], ex["chosen_ids"], ex["rejected_ids"]

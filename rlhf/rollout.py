@@ -44,7 +44,7 @@ from typing import Literal
 
 import torch
 
-from rlhf.data import encode_text, pad_sequences
+from rlhf.data import encode_texts, pad_sequences
 from rlhf.fast_forward import StaticCache, lean_hidden, lean_logits, lean_plan, lean_usable
 from rlhf.sequence import is_stop_token, position_ids_from_mask, response_mask_after_eos
 
@@ -93,7 +93,7 @@ def encode_prompts(tokenizer, prompts: Sequence[str], *, max_prompt_length: int 
     counts them so the caller can report it. Padding is explicit (left), whatever the tokenizer's own
     ``padding_side`` says.
     """
-    encoded = [encode_text(tokenizer, p) for p in prompts]
+    encoded = encode_texts(tokenizer, prompts)
     n_truncated = 0
     if max_prompt_length is not None:
         n_truncated = sum(len(ids) > max_prompt_length for ids in encoded)

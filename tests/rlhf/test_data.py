@@ -219,3 +219,36 @@ def test_collator_pads_on_the_explicit_side():
     with pytest.raises(ValueError):
         pad_sequences([[1]], 0, "middle")  # type: ignore[arg-type]
     assert right["input_ids"].dtype == torch.long
+
+
+# ----------------------------------------------------------------------------- batched encoding
+def test_batched_encodings_equal_one_text_at_a_time(tmp_path, tokenizer):
+    """build_lm_dataset and build_preference_dataset encode all texts in one tokenizer call each (encode_texts);
+    the examples must be exactly those of encoding row by row (encode_text, encode_prompt_completion,
+    encode_prompt_response), on the task's word tokenizer and on a byte-level BPE that adds a BOS."""
+    from rlhf.data import encode_prompt_completion, encode_text, encode_texts
+    from rlhf.pairs import build_preference_dataset, encode_prompt_response
+    from tests.rlhf import tiny_models
+
+    bpe = tiny_models.save_tokenizer(tiny_models.build_bpe(tiny_models.corpus(200)),
+                                     tiny_models.TOKENIZERS["bos_markers"], tmp_path / "bpe")
+    texts = tiny_models.corpus(40, seed=3)
+    rows = [{"prompt": " ".join(t.split()[:3]), "completion": " " + " ".join(t.split()[3:])} for t in texts]
+    rows += [{"prompt": "x", "completion": "y"}, {"prompt": "  spaced  ", "completion": "é ü ."}]
+    pc = _jsonl(tmp_path / "pc.jsonl", rows)
+    tx = _jsonl(tmp_path / "tx.jsonl", [{"text": t} for t in texts])
+    pairs = _jsonl(tmp_path / "pairs.jsonl", [{"prompt": r["prompt"], "chosen": r["completion"], "rejected": "bad ."}
+                                              for r in rows])
+    for tok in (tokenizer, bpe):
+        assert encode_texts(tok, texts) == [encode_text(tok, t) for t in texts] and encode_texts(tok, []) == []
+        examples, _ = build_lm_dataset(pc, tok, max_length=4096)
+        one_by_one = [encode_prompt_completion(tok, r["prompt"], r["completion"]) for r in rows]
+        assert [(e["input_ids"], e["response_mask"]) for e in examples] == [(i, m) for i, m, _ in one_by_one]
+        examples, _ = build_lm_dataset(tx, tok, max_length=4096)
+        eos = tok.eos_token_id
+        assert [e["input_ids"] for e in examples] == [encode_text(tok, t) + [eos] for t in texts]
+        examples, _ = build_preference_dataset(pairs, tok, max_length=4096)
+        for e, r in zip(examples, rows, strict=True):
+            p, c = encode_prompt_response(tok, r["prompt"], r["completion"])
+            assert (e["prompt_ids"], e["chosen_ids"]) == (p, c)
+            assert e["rejected_ids"] == encode_prompt_response(tok, r["prompt"], "bad .")[1]
