@@ -130,7 +130,7 @@ sft:
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_ratio: 0.05
-  eval_every: 50
+  eval_every: 250  # was 50: 31 held-out passes were ~8 of the stage's 70 s; the model is the same bit for bit
   log_every: 10
 preferences:
   max_train_prompts: 2000
@@ -149,7 +149,7 @@ reward:
   num_epochs: 1
   lr: 1.0e-3
   warmup_ratio: 0.05
-  eval_every: 100  # was 25: the 7 extra passes over the 1,200 held-out pairs were ~10 of the stage's 35 CPU s
+  eval_every: 200  # was 25, then 100: each pass over the 1,200 held-out pairs costs ~1 s; the model is the same
   log_every: 5
 ppo:
   # kl_coef 0.2 for 40 steps on the 48k-demonstration SFT model (a 1-thread trial, 200 x 2 samples at T=1): +0.780
@@ -180,7 +180,7 @@ dpo:
   max_steps: 64  # one pass over the 2,000 selected pairs (2 passes at sft_weight 1, lr 3e-4: 82% grammatical)
   lr: 3.0e-4
   warmup_ratio: 0.1
-  eval_every: 32  # was 10: the held-out-pair evaluations (policy + reference) took over half of its wall time
+  eval_every: 64  # was 10, then 32: held-out-pair evaluations at the start and the end only (the same model)
   save_every: 16
   log_every: 5
 rloo:
