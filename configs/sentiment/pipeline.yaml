@@ -168,21 +168,24 @@ ppo:
 dpo:
   max_length: 96
   beta: 0.25  # was 0.1: on the 2-layer chain 0.1 ran to KL 5-6 at 48% grammatical
-  # One pair per prompt, its 4 completions' Borda winner over their loser (of the 6 labelled pairs), instead of
-  # 2k random pairs of the 12k, with an RPO term (sft_weight 2): on this file's SFT model (200 x 2 samples at T=1,
-  # seed 0; two DPO seeds, 0 / 1) +0.503 / +0.456 gold at KL 0.51 / 0.47 with 91% / 92% grammatical, against
-  # +0.351 at 0.44 with 89% for 2k random pairs without it. lr 4e-4: +0.586 / +0.540 at KL 0.99 / 0.70 with 85% /
-  # 90%; sft_weight 3 at 4e-4: +0.563 / +0.522 with 86% / 89%; sft_weight 4 at 5e-4: +0.584 with 88%; best-vs-
-  # worst without the RPO term: +0.603 at KL 1.33 with 83%
+  # One pair per prompt, its 4 completions' Borda winner over their loser (of the 6 labelled pairs), with an RPO
+  # term. Since 2026-12-25: batches of 128 for 32 steps (2 passes over the 2,000 pairs), lr 6e-4, sft_weight 3
+  # (was 32 x 64 steps, one pass, lr 3e-4, sft_weight 2). On this file's SFT model, 200 prompts x 8 samples at
+  # T=1, sampling seeds 1 / 2: +0.525 / +0.495 gold at KL 0.81 / 0.82 with 91.6% / 90.0% grammatical, against
+  # +0.445 / +0.408 at 0.57 with 90.5% / 90.9% before (seed 0 x 2 samples, the demo's own evaluation: +0.582 at
+  # 0.78 with 89.5%, before +0.503 at 0.51 with 90.75%). Tried the same way (seeds 1 / 2): 64 x 64 steps at lr
+  # 4e-4 +0.574 / +0.532 with 88.6% / 88.4%, and with sft_weight 3 +0.522 / +0.488 with 90.7% / 90.1%; 128 x 32
+  # at lr 4e-4 +0.448 / +0.425 with 91.6% / 92.6%; beta 0.5, hinge, more steps at batch 32: more gold, below
+  # 90% grammatical. The larger batch, not the second pass, keeps the fluency (32 x 96 steps: 86.8% at seed 0).
   pair_selection: best_vs_worst
-  sft_weight: 2.0
-  batch_size: 32
-  max_steps: 64  # one pass over the 2,000 selected pairs (2 passes at sft_weight 1, lr 3e-4: 82% grammatical)
-  lr: 3.0e-4
+  sft_weight: 3.0
+  batch_size: 128
+  max_steps: 32
+  lr: 6.0e-4
   warmup_ratio: 0.1
-  eval_every: 64  # was 10, then 32: held-out-pair evaluations at the start and the end only (the same model)
-  save_every: 16
-  log_every: 5
+  eval_every: 32  # held-out-pair evaluations at the start and the end only (more of them give the same model)
+  save_every: 8
+  log_every: 4
 rloo:
   max_steps: 30
   batch_size: 16
