@@ -6,8 +6,8 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
-# Since 2026-12-25 (2-core AMD EPYC, idle): PPO kl_coef 0.25 (was 0.2; see the ppo section), DPO in batches of 128
-# for 32 steps at lr 6e-4, sft_weight 3 (see the dpo section), and fewer held-out evaluations in sft, reward and dpo (bit-identical models). A fresh clone of
+# Since 2026-12-25 (2-core AMD EPYC, idle): DPO in batches of 128 for 32 steps at lr 6e-4, sft_weight 3 (see the
+# dpo section), and fewer held-out evaluations in sft, reward and dpo (bit-identical models). A fresh clone of
 # 48459ab (06:03 UTC): make demo 5:27 with installation, pipeline 4:02 (task 3, base 102, sft 45, prefs 7, reward
 # 20, ppo 36, dpo 12, eval 11 s); SFT, PPO and the reward model as below; DPO +0.582 gold at KL 0.78 with 89.5%
 # grammatical (200 x 8 samples at seeds 1 / 2: +0.525 / +0.495 with 91.6% / 90.0%). In one sitting (06:09-06:17
@@ -159,16 +159,19 @@ reward:
   eval_every: 200  # was 25, then 100: each pass over the 1,200 held-out pairs costs ~1 s; the model is the same
   log_every: 5
 ppo:
-  # kl_coef 0.25 since 2026-12-25 (was 0.2). 200 prompts x 8 samples at T=1, sampling seeds 1 / 2 (seed 0 x 2, the
-  # demo's own evaluation, in brackets), 1-thread trials on this file's SFT model and reward model: 0.25 +0.701 /
+  # kl_coef 0.25, tried 2026-12-25 and not kept. 1-thread trials on this file's SFT and reward model, 200 prompts
+  # x 8 samples at T=1, sampling seeds 1 / 2 (seed 0 x 2, the demo's own evaluation, in brackets): 0.25 +0.701 /
   # +0.670 gold at KL 1.31 / 1.32 with 91.1% / 92.2% grammatical (+0.747 at 1.37, 91.5%); 0.2 +0.722 / +0.702 at
   # 1.50 / 1.51 with 88.9% / 89.5% (+0.780 at 1.44, 91.75%); 0.3 +0.682 / +0.663, 90.0% / 90.2%; 0.4 +0.675 /
-  # +0.651, 91.5% / 91.5% (+0.687 at 1.02, 89.5%).
+  # +0.651, 91.5% / 91.5% (+0.687 at 1.02, 89.5%). But make demo's own 0.25 run (2 threads, other floats, another
+  # model) gave +0.714 / +0.678 with 90.8% / 90.1% (+0.746 at 1.37 with 87.75%; 4 samples a prompt: 89.0%). Over
+  # those 3,600 samples 0.25 is 90.2% grammatical and 0.2 89.5%, within one standard error (0.7 points) of each
+  # other, and 0.2 has 0.03 more gold; so 0.2 stays.
   # kl_coef 0.2 for 40 steps on the 48k-demonstration SFT model (a 1-thread trial, 200 x 2 samples at T=1): +0.780
   # gold at KL 1.44 with 92% grammatical; the default 0.05 for 30 steps: +0.700 at KL 1.41 with 88%; 0.1 for 35:
   # +0.726 at 1.65 with 87%
   max_steps: 40
-  kl_coef: 0.25
+  kl_coef: 0.2
   batch_size: 64
   lr: 7.0e-5
   max_new_tokens: 24
