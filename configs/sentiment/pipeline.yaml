@@ -192,6 +192,10 @@ dpo:
   # 4e-4 +0.574 / +0.532 with 88.6% / 88.4%, and with sft_weight 3 +0.522 / +0.488 with 90.7% / 90.1%; 128 x 32
   # at lr 4e-4 +0.448 / +0.425 with 91.6% / 92.6%; beta 0.5, hinge, more steps at batch 32: more gold, below
   # 90% grammatical. The larger batch, not the second pass, keeps the fluency (32 x 96 steps: 86.8% at seed 0).
+  # Also on that line (seeds 1 / 2): 256 x 16 at lr 1e-3 +0.524 / +0.507 with 89.6% / 91.7%; 128 x 32 at 8e-4,
+  # sft_weight 4 +0.556 / +0.525 with 90.4% / 90.8%; 128 x 48 +0.563 / +0.544 with 89.6% / 88.9%; and pairs from
+  # 8 completions a prompt (preferences.completions_per_prompt 8, 56k labelled pairs): 128 x 32 at 6e-4 +0.646 /
+  # +0.615 with 89.1% / 90.1%, at 4e-4 +0.545 / +0.522 with 89.9% / 91.2%.
   pair_selection: best_vs_worst
   sft_weight: 3.0
   batch_size: 128
