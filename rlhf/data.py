@@ -416,22 +416,22 @@ class DataStats(SourceStats):
     loss_tokens: int = 0
 
 
-def encode_text(tokenizer: Any, text: str) -> list[int]:
-    """Token ids of ``text`` with no special tokens added (the one encoding used for prompts, completions,
-    texts, and by :mod:`rlhf.commands.generate`)."""
-    return list(tokenizer(text, add_special_tokens=False)["input_ids"])
-
-
 def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
-    """:func:`encode_text` of each text, in one tokenizer call: a fast tokenizer encodes a batch in Rust, where
-    a call per text spends most of its time in transformers' Python wrapper (48k SFT examples: 4.1 s as 96k
-    calls, 1.8 s as one)."""
+    """Token ids of each text with no special tokens added (the one encoding used for prompts, completions,
+    texts, and by :mod:`rlhf.commands.generate`), in one tokenizer call: a fast tokenizer encodes a batch in
+    Rust, where a call per text spends most of its time in transformers' Python wrapper (48k SFT examples:
+    4.1 s as 96k calls, 1.8 s as one)."""
     if not texts:
         return []
     return [list(ids) for ids in tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
 
 
-def with_eos(ids: list[int], eos: int) -> list[int]:
+def encode_text(tokenizer: Any, text: str) -> list[int]:
+    """:func:`encode_texts` of one text."""
+    return encode_texts(tokenizer, [text])[0]
+
+
+def _with_eos(ids: list[int], eos: int) -> list[int]:
     return ids if ids and ids[-1] == eos else [*ids, eos]
 
 
@@ -446,13 +446,20 @@ def encode_prompt_completion(tokenizer: Any, prompt: str, completion: str, *, co
                                   completion_only_loss=completion_only_loss, conversational=conversational)
 
 
+def end_completion(tokenizer: Any, c: list[int], *, conversational: bool = False) -> list[int]:
+    """A completion's ids as trained on: text ends with EOS; a chat template's rendering ends at its last end of
+    turn (EOS only when the template writes no stop token)."""
+    c = end_at_last_stop(c, tokenizer) if conversational else c
+    if not conversational or not c or c[-1] not in stop_token_ids(tokenizer):
+        c = _with_eos(c, tokenizer.eos_token_id)
+    return c
+
+
 def join_prompt_completion(tokenizer: Any, p: list[int], c: list[int], *, completion_only_loss: bool = True,
                            conversational: bool = False) -> tuple[list[int], list[int], int]:
     """:func:`encode_prompt_completion` from the prompt's and the completion's ids (:func:`encode_text` of
     each), for callers that encode many texts in one call (:func:`encode_texts`)."""
-    c = end_at_last_stop(c, tokenizer) if conversational else c
-    if not conversational or not c or c[-1] not in stop_token_ids(tokenizer):
-        c = with_eos(c, tokenizer.eos_token_id)
+    c = end_completion(tokenizer, c, conversational=conversational)
     mask = ([0] * len(p) if completion_only_loss else [1] * len(p)) + [1] * len(c)
     return p + c, mask, len(p)
 
@@ -573,7 +580,7 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
                                                       completion_only_loss=completion_only_loss,
                                                       conversational=conversational_pc)
         elif fmt == "text":
-            ids = with_eos(text_ids[i], tokenizer.eos_token_id)
+            ids = _with_eos(text_ids[i], tokenizer.eos_token_id)
             mask, first = [1] * len(ids), 1
         else:
             ids, mask, first = encode_messages(tokenizer, row["messages"], assistant_only_loss=completion_only_loss)

@@ -45,7 +45,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -59,10 +59,10 @@ from rlhf.data import (
     Truncation,
     encode_prompt_completion,
     encode_texts,
+    end_completion,
     is_conversational_value,
     load_rows,
     pad_sequences,
-    with_eos,
 )
 from rlhf.engine import EpochSampler
 
@@ -291,12 +291,24 @@ def tokenize_text_pairs(tokenizer: Any, pairs: Sequence[Mapping[str, Any]]) -> l
     """:func:`tokenize_pair` of text (not conversational) pairs, their prompts, chosen and rejected responses
     encoded in one tokenizer call each (:func:`rlhf.data.encode_texts`): :func:`encode_prompt_response`'s text
     encoding, the prompt once per pair rather than once per response."""
-    eos = tokenizer.eos_token_id
     prompts = encode_texts(tokenizer, [p["prompt"] for p in pairs])
     chosen = encode_texts(tokenizer, [p["chosen"] for p in pairs])
     rejected = encode_texts(tokenizer, [p["rejected"] for p in pairs])
-    return [_pair_example(pair, p, with_eos(c, eos), with_eos(r, eos))
+    return [_pair_example(pair, p, end_completion(tokenizer, c), end_completion(tokenizer, r))
             for pair, p, c, r in zip(pairs, prompts, chosen, rejected)]
+
+
+def _tokenized_pairs(tokenizer: Any, rows: PreferenceRows) -> Iterator[dict[str, Any]]:
+    """:func:`tokenize_pair` of every row: text pairs in three tokenizer calls (:func:`tokenize_text_pairs`),
+    conversational ones each through its template, an error naming its row."""
+    if not rows.conversational:
+        yield from tokenize_text_pairs(tokenizer, rows.pairs)
+        return
+    for pair, where in zip(rows.pairs, rows.where):
+        try:
+            yield tokenize_pair(tokenizer, pair)
+        except DataError as e:
+            raise DataError(f"{where}: {e}") from None
 
 
 def _pair_example(pair: Mapping[str, Any], prompt_ids: list[int], chosen_ids: list[int],
@@ -327,13 +339,7 @@ def build_preference_dataset(source: str | Path | PreferenceRows, tokenizer: Any
         print(f"warning: {rows.source}: dropped {rows.n_invalid} invalid rows of {rows.n_read}, e.g. "
               + "; ".join(rows.invalid_examples), file=sys.stderr, flush=True)
     examples = []
-    # text pairs encoded in three tokenizer calls, not three per pair; conversational ones each through its template
-    tokenized = None if rows.conversational else iter(tokenize_text_pairs(tokenizer, rows.pairs))
-    for pair, where in zip(rows.pairs, rows.where):
-        try:
-            ex = tokenize_pair(tokenizer, pair) if tokenized is None else next(tokenized)
-        except DataError as e:
-            raise DataError(f"{where}: {e}") from None
+    for ex, where in zip(_tokenized_pairs(tokenizer, rows), rows.where):
         p, c, r = ex["prompt_ids"], ex["chosen_ids"], ex["rejected_ids"]
         longest = len(p) + max(len(c), len(r))
         if longest > max_length:
