@@ -225,6 +225,10 @@ def _rms_norm(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor
     # (torch 2.13) the fused op raised full DPO's peak RSS on the 135M shape (a 30-layer forward + backward:
     # 3319 MiB vs 3241 written out, HF's 3297) and was slower in inference (0.51 vs 0.32 ms at 64 x 40 x 128),
     # at the same training speed
+    if x.dtype == torch.float32 and not torch.is_grad_enabled():
+        # the same products in the same order (IEEE products commute), with the mean's small temporary updated
+        # in place: a rollout's decode step normalises five [B, 1, H] rows, and each op is mostly dispatch
+        return x * (x * x).mean(-1, keepdim=True).add_(eps).rsqrt_() * weight
     h = x.float()
     h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
     return weight * h.to(x.dtype)
@@ -238,6 +242,14 @@ def _rotate_half(x: torch.Tensor) -> torch.Tensor:
 def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """The rotary embedding applied to ``x`` ``[..., heads, D]`` (Su et al. 2021), as HF's ``apply_rotary_pos_emb``."""
     return x * cos + _rotate_half(x) * sin
+
+
+def _rope_signed(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
+    """:func:`_rope` with ``sin_signed``: ``sin`` with its first half negated (:meth:`StaticCache.rotary`'s table).
+    ``rotate_half(x) * sin`` is then ``roll(x, D / 2) * sin_signed``: the same products (a negation is exact) in
+    two ops instead of four (chunk, negation, concatenation, product), 45 against 66 us at the demo's batch-64
+    decode step."""
+    return (x.roll(x.shape[-1] // 2, -1) * sin_signed).add_(x * cos)
 
 
 def _linear(x: torch.Tensor, layer: torch.nn.Module, raw: torch.Tensor | None = None) -> torch.Tensor:
@@ -475,6 +487,8 @@ class StaticCache:
         self._side = 0  # which of the two stores holds the current rows
         self._block = 0  # elements per layer's keys (or values) in a store
         self._rotary: tuple[torch.Tensor, torch.Tensor] | None = None
+        # the rollout's decode-step attention bias [B * kv_heads, 1, capacity] (see set_padding)
+        self.padding: torch.Tensor | None = None
         self._fused: _Fused | None | bool = False  # not yet made
         model = plan.model
         self._owned: threading.Lock | None = None
@@ -526,8 +540,18 @@ class StaticCache:
         self.values[i][:, :, start:end] = v
         return self.keys[i][:, :, :end], self.values[i][:, :, :end]
 
+    def set_padding(self, mask: torch.Tensor, dtype: torch.dtype) -> None:
+        """The rollout's padding mask of every slot, ``[B, capacity]`` (1 = a real token; the slots after the
+        prompt are the decoded tokens, real even after a row's end). Decode steps then read their attention
+        bias from it, a slice, instead of building it from their mask each step (five small ops, 36 of a
+        batch-64 step's ~2,200 us); they ignore the ``attention_mask`` they are given, which must be its prefix."""
+        self.padding = _padding_bias(mask.bool(), self._plan.num_kv_heads, dtype)
+
     def select_rows(self, rows: torch.Tensor) -> None:
         """Keep only ``rows`` of the batch (finished rows dropped): one copy into the other store."""
+        if self.padding is not None:
+            KV = self._plan.num_kv_heads
+            self.padding = self.padding.view(-1, KV, *self.padding.shape[1:])[rows].flatten(0, 1)
         if self.keys[0] is None:
             return
         _, KV, _, D = self.keys[0].shape
@@ -546,12 +570,15 @@ class StaticCache:
 
     def rotary(self, rot: torch.nn.Module, position_ids: torch.Tensor, dtype: torch.dtype
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``cos, sin`` ``[*position_ids.shape, head_dim]`` of the rotary embedding: rows of a table of every
-        position below ``capacity`` (computed once per rollout, each row the value HF's module computes for that
-        position), instead of the products, concatenation and cos/sin of a fresh computation every step."""
+        """``cos, sin_signed`` ``[*position_ids.shape, head_dim]`` of the rotary embedding (for
+        :func:`_rope_signed`: ``sin``'s first half negated): rows of a table of every position below
+        ``capacity`` (computed once per rollout, each row the value HF's module computes for that position),
+        instead of the products, concatenation and cos/sin of a fresh computation every step."""
         if self._rotary is None or self._rotary[0].dtype != dtype:
             positions = torch.arange(self.capacity, device=position_ids.device)
-            self._rotary = _rotary_cos_sin(rot, positions, dtype)
+            cos, sin = _rotary_cos_sin(rot, positions, dtype)
+            half = sin.shape[-1] // 2
+            self._rotary = cos, torch.cat((-sin[..., :half], sin[..., half:]), dim=-1)
         return self._rotary[0][position_ids], self._rotary[1][position_ids]
 
 
@@ -626,6 +653,14 @@ def _fused_weights(plan: LeanPlan) -> _Fused | None:
     return kept
 
 
+def _padding_bias(keys: torch.Tensor, kv_heads: int, dtype: torch.dtype) -> torch.Tensor:
+    """A decode step's attention bias ``[B * kv_heads, 1, S]`` from the keys' padding mask ``[B, S]`` (True = a real
+    key): 0 for a real key, -inf for padding, repeated for each KV head (:func:`_decode_attention`'s layout)."""
+    B, S = keys.shape
+    return torch.zeros((B, 1, S), dtype=dtype, device=keys.device).masked_fill_(
+        ~keys.view(B, 1, S), float("-inf")).repeat_interleave(kv_heads, dim=0)
+
+
 def _decode_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor, scale: float
                       ) -> torch.Tensor:
     """One query position per row, without gradients: ``q`` ``[B, H, 1, D]``, ``k, v`` ``[B, KV, S, D]``, ``bias``
@@ -635,15 +670,25 @@ def _decode_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: t
     B, H, _, D = q.shape
     KV, S = k.shape[1], k.shape[2]
     bias = bias if bias.dtype == q.dtype else bias.to(q.dtype)
-    scores = torch.baddbmm(bias, q.reshape(B * KV, H // KV, D), k.reshape(B * KV, S, D).transpose(1, 2), alpha=scale)
-    return torch.bmm(scores.softmax(-1), v.reshape(B * KV, S, D)).view(B, H, 1, D)
+    q, k, v = q.reshape(B * KV, H // KV, D), k.reshape(B * KV, S, D), v.reshape(B * KV, S, D)
+    if S <= _SHORT_KEYS:
+        # products and sums: below 13 keys torch's CPU batched matmul takes a path 2-4x slower than at 13 (torch
+        # 2.13, measured at the demo's batch-64 step: 125 against 38 us for the values' product at 10 keys)
+        scores = (q.unsqueeze(2) * k.unsqueeze(1)).sum(-1).mul_(scale).add_(bias)
+        return (scores.softmax(-1).unsqueeze(-1) * v.unsqueeze(1)).sum(2).view(B, H, 1, D)
+    scores = torch.baddbmm(bias, q, k.transpose(1, 2), alpha=scale)
+    return torch.bmm(scores.softmax(-1), v).view(B, H, 1, D)
 
 
-def _add_linear(x: torch.Tensor, inp: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+_SHORT_KEYS = 12  # see _decode_attention
+
+
+def _add_linear(x: torch.Tensor, inp: torch.Tensor, layer: torch.nn.Module, plain: bool) -> torch.Tensor:
     """``x + layer(inp)``: without gradients, in float32 and for a plain ``nn.Linear`` one ``addmm`` (no separate
     add and its temporary). Not in half precision, where HF's two roundings (the product, then the sum) differ
-    from addmm's one by more than a float32 tolerance."""
-    if torch.is_grad_enabled() or type(layer) is not torch.nn.Linear or _autocast_on(x.device) \
+    from addmm's one by more than a float32 tolerance. ``plain``: the forward runs without gradients and without
+    autocast (decided once per forward, not per call)."""
+    if not plain or type(layer) is not torch.nn.Linear \
             or not (x.dtype == inp.dtype == layer.weight.dtype == torch.float32):
         return x + _linear(inp, layer)
     flat = x.reshape(-1, x.shape[-1])
@@ -672,19 +717,26 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     x = _embed(input_ids, base.embed_tokens)
     if cache is not None:
         cos, sin = cache.rotary(base.rotary_emb, position_ids, x.dtype)
+        rope = _rope_signed
     else:
         cos, sin = _rotary_cos_sin(base.rotary_emb, position_ids, x.dtype)
+        rope = _rope
     cos, sin = cos.unsqueeze(-2), sin.unsqueeze(-2)  # [B, T, 1, D] (or [N, 1, D]): broadcast over heads
     start = cache.length if cache is not None else 0
     S = start + T  # keys attended to
     is_causal, mask = False, None
+    H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
+    bias = None
+    if T == 1 and cache is not None and cache.padding is not None and not torch.is_grad_enabled():
+        # a decode step of a rollout that gave its cache the whole padding mask: its bias, no mask to build
+        bias, attention_mask = cache.padding[:, :, :S], None
     if attention_mask is not None and attention_mask.dim() == 2 and cache is None and T > 1 \
             and bool(attention_mask[:, 0].all()) and bool((attention_mask[:, 1:] <= attention_mask[:, :-1]).all()):
         # right padding only: plain causal attention gives every real position the same keys (padding keys
         # come after every real query), and SDPA's causal kernel needs no [B, T, T] mask
         attention_mask = None
     if attention_mask is None:
-        is_causal = T > 1
+        is_causal = T > 1 and bias is None
     elif attention_mask.dim() == 4:
         mask = attention_mask.bool()
     else:
@@ -695,13 +747,13 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
             q = torch.arange(start, S, device=x.device)[:, None]
             k = torch.arange(S, device=x.device)[None, :]
             mask = ((k <= q) & keys) | (k == q)  # [B, 1, T, S]: a padding query sees itself only
-    H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
     gqa = H != KV
+    amp = _autocast_on(x.device)
+    plain = not amp and not torch.is_grad_enabled()
     explicit = _explicit_attention(x)
-    bias = None
     if T == 1 and cache is not None and mask is not None and not torch.is_grad_enabled():
         # a decode step: the padding mask as an additive bias, made once for every layer
-        bias = x.new_zeros((B, 1, S)).masked_fill_(~mask.view(B, 1, S), float("-inf")).repeat_interleave(KV, dim=0)
+        bias = _padding_bias(mask.view(B, S), KV, x.dtype)
 
     def heads(t: torch.Tensor, n: int) -> torch.Tensor:  # rows -> [B, n, T, D], attention's layout
         if grid:
@@ -714,20 +766,19 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         o = o.transpose(1, 2).reshape(B, T, H * D)
         return o if grid else o.reshape(B * T, H * D)[packed]
 
-    fused = cache.fused_weights() if cache is not None and not torch.is_grad_enabled() \
-        and not _autocast_on(x.device) else None
+    fused = cache.fused_weights() if cache is not None and plain else None
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
-        hc = _matmul_input(h)
+        hc = _matmul_input(h) if amp else h
         if fused is not None:
             qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
             qk = qkv[..., :(H + KV) * D].unflatten(-1, (H + KV, D))
-            qk = _rope(qk, cos, sin)
+            qk = rope(qk, cos, sin)
             q, k, v = qk[..., :H, :].flatten(-2), qk[..., H:, :].flatten(-2), qkv[..., (H + KV) * D:]
         else:
-            q = _rope(_linear(hc, a.q_proj, h).unflatten(-1, (H, D)), cos, sin).flatten(-2)
-            k = _rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2)
+            q = rope(_linear(hc, a.q_proj, h).unflatten(-1, (H, D)), cos, sin).flatten(-2)
+            k = rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2)
             v = _linear(hc, a.v_proj, h)
         q, k, v = heads(q, H), heads(k, KV), heads(v, KV)
         if cache is not None:
@@ -736,17 +787,17 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
             o = _decode_attention(q, k, v, bias, a.scaling)
         else:
             o = _attention(q, k, v, mask, is_causal, a.scaling, gqa, explicit)
-        x = _add_linear(x, rows(o), a.o_proj)
+        x = _add_linear(x, rows(o), a.o_proj, plain)
         m = layer.mlp
         h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
-        hc = _matmul_input(h)
+        hc = _matmul_input(h) if amp else h
         if fused is not None:
             gate_up = F.linear(hc, fused.gate_up[i])
             inner = gate_up.shape[-1] // 2
             gated = _silu_gate(gate_up[..., :inner], gate_up[..., inner:])
         else:
             gated = _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h))
-        x = _add_linear(x, gated, m.down_proj)
+        x = _add_linear(x, gated, m.down_proj, plain)
     if cache is not None:
         cache.length = S
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)

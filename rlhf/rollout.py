@@ -194,7 +194,8 @@ def sample(
         temperature, top_k, top_p: as in ``model.generate`` (``top_k=0`` and ``top_p=1`` disable them).
         do_sample: ``False`` is greedy decoding (argmax of the logits).
         generator: RNG for the draws (``None`` = torch's global RNG, as ``model.generate``).
-        compact: drop finished rows from the batch and the cache as they finish (same tokens, faster).
+        compact: drop finished rows from the batch and the cache as they finish: faster, and the same
+            distribution (greedy: the same tokens; sampled, a seed's draws fall to other rows once rows drop).
         draw: how a token is drawn from the (filtered) distribution, see :func:`draw_tokens`:
             ``"inverse_cdf"`` (one uniform per row: fast) or ``"multinomial"`` (``torch.multinomial``, what
             ``model.generate`` calls: with ``compact=False`` the same seed gives generate's exact tokens).
@@ -244,10 +245,17 @@ def sample(
         logits = last_logits(input_ids, position_ids, attention_mask)
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
+    compacted = False  # whether rows has dropped any (until then a step writes whole columns)
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
+    any_done = False  # whether done has a True, from the last step's sync (until then no row needs masking)
+    if not isinstance(eos_token_id, int):
+        stops = list(eos_token_id)
+        eos_token_id = stops[0] if len(stops) == 1 else torch.as_tensor(stops, device=device)
     # The attention mask of the whole loop (prompt | max_new_tokens decoded slots), sliced per step rather
     # than grown; under SDPA each step's mask goes in 4-D, as given, so transformers builds none.
     attn = torch.cat([attention_mask, attention_mask.new_ones((B, max_new_tokens))], dim=1)
+    if plan is not None:  # the decode steps' attention bias, made once (StaticCache.set_padding)
+        cache.set_padding(attn, plan.base.embed_tokens.weight.dtype)
     mask_4d = getattr(model.config, "_attn_implementation", None) == "sdpa"
     unfiltered = not top_k and top_p >= 1.0
     next_position = position_ids[:, -1] + 1  # number of real tokens so far
@@ -262,21 +270,29 @@ def sample(
         else:
             next_tokens = torch.argmax(scores, dim=-1)
         # finished rows still in the batch write what their slots already hold: padding, log-prob 0
-        next_tokens = next_tokens.masked_fill(done, pad_token_id)
-        tokens[rows, t] = next_tokens
-        token_logprobs[rows, t] = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1).masked_fill(done, 0.0)
+        if any_done:
+            next_tokens = next_tokens.masked_fill(done, pad_token_id)
+        chosen = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1)
+        if any_done:
+            chosen = chosen.masked_fill(done, 0.0)
+        if compacted:
+            tokens[rows, t], token_logprobs[rows, t] = next_tokens, chosen
+        else:
+            tokens[:, t], token_logprobs[:, t] = next_tokens, chosen
         steps = t + 1
         done = done | is_stop_token(next_tokens, eos_token_id)
         n_done = int(done.sum())  # the step's one host sync (on an accelerator it waits for the step's kernels)
         if n_done == done.shape[0] or t == max_new_tokens - 1:
             break
+        any_done = n_done > 0
         # Dropping rows copies the KV cache once (about what one decode step's cache append costs), so wait
-        # until a sixteenth of the batch has finished; finished rows kept meanwhile just decode padding.
-        if compact and n_done >= max(1, done.shape[0] // 16):
+        # until an eighth of the batch has finished; finished rows kept meanwhile just decode padding. (A
+        # sixteenth before 2026-12-25: an eighth was 3% faster at batch 64 and 6% at 16 on the demo's model.)
+        if compact and n_done >= max(1, done.shape[0] // 8):
             keep = (~done).nonzero().squeeze(-1)
             cache.select_rows(keep) if plan is not None else cache.batch_select_indices(keep)
             rows, attn, next_position, next_tokens = rows[keep], attn[keep], next_position[keep], next_tokens[keep]
-            done = done[keep]
+            done, any_done, compacted = done[keep], False, True
         # Decode step: one new token per row; the cache holds every earlier key/value.
         step_mask = attn[:, : P + t + 1]
         if plan is None and mask_4d:

@@ -201,11 +201,14 @@ def completion_labels(input_ids: torch.Tensor, response_mask: torch.Tensor,
     return torch.where(response_mask.bool(), input_ids, torch.full_like(input_ids, ignore_index))
 
 
-def is_stop_token(ids: torch.Tensor, stop_ids: int | Sequence[int]) -> torch.Tensor:
+def is_stop_token(ids: torch.Tensor, stop_ids: int | Sequence[int] | torch.Tensor) -> torch.Tensor:
     """Bool mask of ``ids`` that are a stop token: EOS, or any of several (EOS and a chat template's end of
-    turn, :func:`rlhf.chat.stop_token_ids`)."""
+    turn, :func:`rlhf.chat.stop_token_ids`), given as a list or as a 1-D tensor on ``ids``' device (what a
+    sampler that tests every step passes, made once)."""
     if isinstance(stop_ids, int):
         return ids == stop_ids
+    if isinstance(stop_ids, torch.Tensor):
+        return torch.isin(ids, stop_ids.to(device=ids.device, dtype=ids.dtype))
     return torch.isin(ids, torch.as_tensor(list(stop_ids), dtype=ids.dtype, device=ids.device))
 
 

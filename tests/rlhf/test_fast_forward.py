@@ -359,6 +359,49 @@ def _half_matches_float64(out, want, half, full, g, grad_tol):
         torch.testing.assert_close(a.grad.double(), b.grad, rtol=grad_tol, atol=grad_tol)
 
 
+@pytest.mark.parametrize("S", [3, 12, 13, 20])
+def test_decode_attention_equals_naive_loop(S):
+    """A decode step's attention (one query per row; grouped-query heads; an additive padding bias) on both of
+    its paths, products-and-sums below 13 keys and batched matmuls from 13, against softmax attention written
+    as loops over rows, heads and keys."""
+    import math
+
+    g = torch.Generator().manual_seed(S)
+    B, H, KV, D = 3, 4, 2, 8
+    q, k, v = torch.randn(B, H, 1, D, generator=g), torch.randn(B, KV, S, D, generator=g), \
+        torch.randn(B, KV, S, D, generator=g)
+    pad = torch.zeros(B, S, dtype=torch.bool)
+    pad[1, :2] = True  # row 1's first two keys are left padding
+    bias = torch.zeros(B, 1, S).masked_fill(pad[:, None], float("-inf")).repeat_interleave(KV, dim=0)
+    out = ff._decode_attention(q, k, v, bias, scale=D ** -0.5)
+    want = torch.zeros(B, H, 1, D)
+    for b in range(B):
+        for h in range(H):
+            kv = h // (H // KV)
+            scores = [float(q[b, h, 0] @ k[b, kv, s]) / math.sqrt(D) if not pad[b, s] else -math.inf
+                      for s in range(S)]
+            top = max(scores)
+            weights = [math.exp(x - top) for x in scores]
+            for s in range(S):
+                want[b, h, 0] += weights[s] / sum(weights) * v[b, kv, s]
+    torch.testing.assert_close(out, want, **TOL)
+
+
+def test_sampler_elementwise_forms_are_exact():
+    """The sampler's forms of RMSNorm (no gradients, float32) and of the rotary embedding (sin's first half
+    negated in the table, a roll instead of rotate_half) give the training forms' values bit for bit."""
+    g = torch.Generator().manual_seed(5)
+    x, w = torch.randn(6, 1, 32, generator=g), torch.randn(32, generator=g)
+    with torch.enable_grad():
+        plain = ff._rms_norm(x, w, 1e-6)
+    with torch.no_grad():
+        assert torch.equal(ff._rms_norm(x, w, 1e-6), plain)
+    qk = torch.randn(6, 1, 3, 32, generator=g)
+    cos, sin = torch.randn(6, 1, 1, 32, generator=g), torch.randn(6, 1, 1, 32, generator=g)
+    signed = torch.cat((-sin[..., :16], sin[..., 16:]), dim=-1)
+    assert torch.equal(ff._rope_signed(qk, cos, signed), ff._rope(qk, cos, sin))
+
+
 def test_silu_gate_equals_autograd():
     """The SiLU gate that training runs (its backward recomputes the SiLU) gives autograd's ``silu(gate) * up``
     values and gradients: bf16 inputs against float64 copies, to bf16's precision; float32 inputs exactly
