@@ -54,8 +54,10 @@ Contracts:
 
 from __future__ import annotations
 
+import ast
 import datetime
 import json
+import logging
 import math
 import os
 import shutil
@@ -103,6 +105,43 @@ MAX_FLOAT32 = 3.4028234663852886e38
 __all__ = ["TrainConfig", "EpochSampler", "Run", "start_run", "run_on_main", "end_processes", "resume_position",
            "data_metrics",
            "latest_checkpoint", "NonFiniteError", "MAX_CONSECUTIVE_NONFINITE", "TOKENS_KEY", "CHECKPOINT_DIR"]
+
+
+class TiedAliasNotice(logging.Filter):
+    """Drops accelerate's "Removed shared tensor {...} while saving" warning (printed at every checkpoint of a
+    model whose LM head is tied to its embeddings) when every name it lists is a tied alias in ``models``: a
+    later name of a group of state-dict entries sharing one storage, which safetensors stores once, as
+    accelerate drops it. ``--resume`` loads a checkpoint into a model built with the same ties, which restore
+    the alias, so the warning says nothing to act on; a shared tensor that is not such an alias keeps it."""
+
+    _PREFIX = "Removed shared tensor "
+
+    def __init__(self, models: Iterable[torch.nn.Module]):
+        super().__init__()
+        self.aliases: set[str] = set()
+        try:
+            for model in models:
+                seen: set[tuple[int, int]] = set()
+                for name, tensor in model.state_dict().items():
+                    if not isinstance(tensor, torch.Tensor):
+                        continue
+                    key = (tensor.untyped_storage().data_ptr(), tensor.untyped_storage().nbytes())
+                    if key in seen:  # accelerate's names: the module's own, or under a DDP wrapper's "module."
+                        self.aliases.update((name, "module." + name))
+                    seen.add(key)
+        except (RuntimeError, NotImplementedError, TypeError):  # a sharded state dict: the warning stays
+            self.aliases.clear()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        start, end = msg.find(self._PREFIX), msg.find(" while saving")
+        if start < 0 or end < start:
+            return True
+        try:
+            names = ast.literal_eval(msg[start + len(self._PREFIX): end])
+        except (ValueError, SyntaxError):
+            return True
+        return not (isinstance(names, set) and names and names <= self.aliases)
 
 
 # ----------------------------------------------------------------------------- the common config
@@ -812,6 +851,9 @@ class Run:
         tmp = begin_checkpoint(root, self.step) if self.is_main else None
         acc.wait_for_everyone()
         tmp = tmp or root / f".tmp-{final.name}"  # the other processes write into the main process's directory
+        notice = logging.getLogger("accelerate.utils.other")
+        quiet = TiedAliasNotice(m for m in map(self.unwrap, self._models))
+        notice.addFilter(quiet)
         try:
             acc.save_state(str(tmp))
             acc.wait_for_everyone()  # every process's files are in tmp before it is sealed and renamed
@@ -832,6 +874,8 @@ class Run:
             if self.is_main:
                 shutil.rmtree(tmp, ignore_errors=True)
             raise write_failure(self.stage, final, root, e, marker=TRAINER_STATE) from None
+        finally:
+            notice.removeFilter(quiet)
         if self.is_main:
             prune_checkpoints(root, self.cfg.keep_checkpoints, marker=TRAINER_STATE)
         acc.wait_for_everyone()

@@ -11,7 +11,7 @@ import torch
 
 from rl_core.infra.config import ConfigError
 from rl_core.infra.runs import read_metrics
-from rlhf.engine import EpochSampler, NonFiniteError, TrainConfig, latest_checkpoint, start_run
+from rlhf.engine import EpochSampler, NonFiniteError, TiedAliasNotice, TrainConfig, latest_checkpoint, start_run
 
 
 def _data(n=40):
@@ -25,11 +25,11 @@ def _collate(items):
     return torch.stack([a for a, _ in items]), torch.stack([b for _, b in items])
 
 
-def _train(cfg, resume=False, nan_at=None, stop_after=None):
+def _train(cfg, resume=False, nan_at=None, stop_after=None, make_model=lambda: torch.nn.Linear(4, 1)):
     """A linear regression through the engine, exactly as a stage writes its loop. Returns (model, run)."""
     run = start_run(cfg, stage="toy", resume=resume)
     torch.manual_seed(cfg.seed)
-    model = torch.nn.Linear(4, 1)
+    model = make_model()
     train_dl = run.dataloader(_data(), _collate, shuffle=True)
     eval_dl = run.dataloader(_data(12), _collate, batch_size=5)
     optimizer = run.optimizer(model)
@@ -184,3 +184,43 @@ def test_checkpoint_directory_is_complete_when_present(tmp_path):
         assert {"trainer_state.json", "optimizer.bin", "random_states_0.pkl"} <= names
         assert any(n.startswith("model") for n in names)
     shutil.rmtree(tmp_path / "run")
+
+
+class _TiedRegression(torch.nn.Module):
+    """A regression whose second layer shares the first one's weight (as an LM head tied to its embeddings)."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = torch.nn.Linear(4, 4, bias=False), torch.nn.Linear(4, 4, bias=False)
+        self.b.weight = self.a.weight
+        self.out = torch.nn.Linear(4, 1)
+
+    def forward(self, x):
+        return self.out(self.b(self.a(x)))
+
+
+def test_checkpoints_of_tied_weights_print_no_shared_tensor_warning(tmp_path, caplog):
+    """accelerate warns "Removed shared tensor {...} while saving" at every checkpoint of a model with tied
+    weights (the demo's LM head: a dozen lines in make demo's log); the tied alias is restored on --resume, so
+    the engine drops that warning, and keeps it for a shared tensor that is not a tie of the saved models."""
+    import logging
+
+    caplog.set_level(logging.WARNING)
+    cfg = _cfg(tmp_path, max_steps=4, save_every=2, eval_every=0)
+    model, _ = _train(cfg, make_model=_TiedRegression)
+    assert latest_checkpoint(tmp_path / "run") is not None
+    assert not [r for r in caplog.records if "Removed shared tensor" in r.getMessage()]
+    resumed, _ = _train(replace(cfg, max_steps=6), resume=True, make_model=_TiedRegression)
+    assert resumed.b.weight is resumed.a.weight  # the tie holds after a resume
+
+    notice = TiedAliasNotice([_TiedRegression()])
+    assert notice.aliases == {"b.weight", "module.b.weight"}
+
+    def record(names):
+        msg = f"[RANK 0] Removed shared tensor {names} while saving. This should be OK, but check ..."
+        return logging.LogRecord("accelerate.utils.other", logging.WARNING, __file__, 1, msg, None, None)
+
+    assert not notice.filter(record({"b.weight"}))
+    assert notice.filter(record({"out.weight"}))  # not a tie of these models: kept
+    assert notice.filter(record({"b.weight", "out.weight"}))
+    assert notice.filter(logging.LogRecord("x", logging.WARNING, __file__, 1, "something else", None, None))
