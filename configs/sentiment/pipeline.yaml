@@ -6,6 +6,12 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Since 55452bc (2026-12-25): the sampler drops finished rows at an eighth of the batch, which gives rows other
+# draws, so the pairs and everything after them are a new draw of this recipe. A fresh clone of 7d7113e (08:05
+# UTC, idle): make demo 4:46 with installation, pipeline 3:38 (task 3, base 86, sft 44, prefs 7, reward 20, ppo 35,
+# dpo 10, eval 8 s); at T=1, 200 x 2 samples: SFT 90.25% grammatical; PPO +0.715 gold at KL 1.45 with 90.0%; DPO
+# +0.563 at 0.85 with 90.75%; reward model 0.856 / 0.897, Pearson 0.953. 200 x 8 at seeds 1 / 2: SFT 90.5 /
+# 90.7%; PPO +0.705 / +0.674 with 89.0 / 90.1%; DPO +0.515 / +0.496 with 89.4 / 90.0%.
 # Since 2026-12-25 (2-core AMD EPYC, idle): DPO in batches of 128 for 32 steps at lr 6e-4, sft_weight 3 (see the
 # dpo section), and fewer held-out evaluations in sft, reward and dpo (bit-identical models). A fresh clone of
 # 48459ab (06:03 UTC): make demo 5:27 with installation, pipeline 4:02 (task 3, base 102, sft 45, prefs 7, reward
