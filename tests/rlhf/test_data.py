@@ -221,6 +221,27 @@ def test_collator_pads_on_the_explicit_side():
     assert right["input_ids"].dtype == torch.long
 
 
+def test_pad_sequences_equals_a_naive_loop():
+    """Rows of any length (empty ones, tuples, ranges), both sides, a multiple of 8 or none, no rows at all."""
+    import random
+
+    rng = random.Random(3)
+    seqs = [[rng.randrange(1, 50) for _ in range(rng.randrange(0, 12))] for _ in range(9)]
+    seqs += [(), (7, 8), range(3, 6)]
+    for side in ("left", "right"):
+        for multiple in (None, 8):
+            width = max(len(s) for s in seqs)
+            width = -(-width // multiple) * multiple if multiple else width
+            want = torch.full((len(seqs), width), -1, dtype=torch.long)
+            for i, s in enumerate(seqs):
+                for j, v in enumerate(s):
+                    want[i, j if side == "right" else width - len(s) + j] = v
+            got = pad_sequences(seqs, -1, side, pad_to_multiple_of=multiple)
+            assert got.dtype == torch.long and torch.equal(got, want)
+    assert pad_sequences([], 0, "right").shape == (0, 0)
+    assert pad_sequences([[], []], 0, "left").shape == (2, 0)
+
+
 # ----------------------------------------------------------------------------- batched encoding
 def test_batched_encodings_equal_one_text_at_a_time(tmp_path, tokenizer):
     """build_lm_dataset and build_preference_dataset encode all texts in one tokenizer call each (encode_texts);
