@@ -700,7 +700,7 @@ def _add_linear(x: torch.Tensor, inp: torch.Tensor, layer: torch.nn.Module, plai
 
 def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Tensor,
                 attention_mask: torch.Tensor | None = None, cache: StaticCache | None = None,
-                packed: torch.Tensor | None = None) -> torch.Tensor:
+                packed: torch.Tensor | None = None, read: torch.Tensor | None = None) -> torch.Tensor:
     """Final-norm hidden states ``[B, T, H]`` of the decoder. With ``cache``, the new keys/values are written at
     slots ``cache.length ..`` and attention runs over every filled slot; ``attention_mask`` is then the ``[B,
     cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1).
@@ -708,10 +708,19 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     ``packed`` (``[N]`` long, the flat indices ``b * T + t`` of the real tokens, ascending): every layer but
     attention runs on those N rows only, and the result is their hidden states ``[N, H]``; attention scatters
     them into the ``[B, T]`` grid (zeros at padding, which the mask hides). Why: a rollout's left-padded prompts
-    are over half padding in the demo (prefill ran 576 rows for 254 tokens)."""
+    are over half padding in the demo (prefill ran 576 rows for 254 tokens).
+
+    ``read`` (``[B, K]`` long positions, without ``cache`` or ``packed``): only those positions' outputs are
+    wanted (a reward model's score at each response's last token), and the result is their hidden states
+    ``[B, K, H]``. The last layer then computes keys and values at every position (what the read queries
+    attend to) but its queries, attention, output projection and MLP at the read positions only: the same
+    values, since no later layer reads the others. Why: that is most of the last layer's work, over a third of
+    the demo's 2-layer reward model's FLOPs."""
     base = plan.base
     B, T = input_ids.shape
     grid = packed is None
+    if read is not None and (cache is not None or not grid):
+        raise ValueError("read needs a cache-free forward on the [B, T] grid")
     if not grid:
         input_ids, position_ids = input_ids.reshape(-1)[packed], position_ids.reshape(-1)[packed]
     x = _embed(input_ids, base.embed_tokens)
@@ -767,10 +776,15 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         return o if grid else o.reshape(B * T, H * D)[packed]
 
     fused = cache.fused_weights() if cache is not None and plain else None
+    last = len(base.layers) - 1
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
         hc = _matmul_input(h) if amp else h
+        if read is not None and i == last:
+            x = _read_layer(layer, x, h, hc, read, cos, sin, rope, mask, is_causal, S, (H, KV, D), gqa, explicit,
+                            plain, amp)
+            break
         if fused is not None:
             qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
             qk = qkv[..., :(H + KV) * D].unflatten(-1, (H + KV, D))
@@ -801,6 +815,41 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     if cache is not None:
         cache.length = S
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
+
+
+def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor, read: torch.Tensor,
+                cos: torch.Tensor, sin: torch.Tensor, rope: Callable, mask: torch.Tensor | None, is_causal: bool,
+                S: int, shape: tuple[int, int, int], gqa: bool, explicit: bool, plain: bool, amp: bool
+                ) -> torch.Tensor:
+    """:func:`lean_hidden`'s last layer at the ``read`` positions ``[B, K]`` only: ``x`` ``[B, T, H]`` (its
+    input), ``h`` / ``hc`` its normed input (and that cast for the matmuls) -> the layer's output ``[B, K, H]``.
+    Keys and values come from every position; the queries, attention, output projection and MLP from the read
+    ones (the mask's rows at them: a query's keys are what they are in the full layer)."""
+    a, m = layer.self_attn, layer.mlp
+    H, KV, D = shape
+    B, K = read.shape
+
+    def pick(t: torch.Tensor) -> torch.Tensor:  # [B, T, ...] -> [B, K, ...] at the read positions
+        t = t.expand(B, *t.shape[1:])  # (position ids, and so the rotary tables, may be one row for all)
+        return t.gather(1, read.view(B, K, *[1] * (t.dim() - 2)).expand(B, K, *t.shape[2:]))
+
+    k = rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).transpose(1, 2)  # [B, KV, T, D]
+    v = _linear(hc, a.v_proj, h).unflatten(-1, (KV, D)).transpose(1, 2)
+    h_read = pick(h)
+    hc_read = h_read if hc is h else pick(hc)
+    q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), pick(cos), pick(sin)).transpose(1, 2)
+    if mask is not None:  # [B, 1, T | 1, S] -> the read queries' rows [B, 1, K, S]
+        rows = mask if mask.shape[2] == 1 else \
+            mask.gather(2, read[:, None, :, None].expand(-1, mask.shape[1], -1, mask.shape[-1]))
+    elif is_causal:
+        rows = torch.arange(S, device=read.device)[None, None, None, :] <= read[:, None, :, None]
+    else:
+        rows = None
+    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit)  # [B, H, K, D]
+    x = _add_linear(pick(x), o.transpose(1, 2).reshape(B, K, H * D), a.o_proj, plain)
+    h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
+    hc = _matmul_input(h) if amp else h
+    return _add_linear(x, _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj, plain)
 
 
 def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor | None,
@@ -836,17 +885,16 @@ def classifier_scores(model: torch.nn.Module, input_ids: torch.Tensor, attention
         return None
     plan, context, fp32 = lean
     with context():
-        h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         B, T = input_ids.shape
         at = index
         if at is None:
             pad = plan.model.config.get_text_config().pad_token_id
             if pad is None and B != 1:
                 raise ValueError("Cannot handle batch sizes > 1 if no padding token is defined.")  # HF's rule
-            at = torch.full((B,), T - 1, device=h.device, dtype=torch.long) if pad is None else \
-                (torch.arange(T, device=h.device) * (input_ids != pad)).argmax(-1)
+            at = torch.full((B,), T - 1, device=input_ids.device, dtype=torch.long) if pad is None else \
+                (torch.arange(T, device=input_ids.device) * (input_ids != pad)).argmax(-1)
             at = at[:, None]
-        picked = h.gather(1, at[..., None].expand(-1, -1, h.shape[-1]))  # [B, K, H]
+        picked = lean_hidden(plan, input_ids, position_ids, attention_mask, read=at)  # [B, K, H]
         scores = _linear(picked, plan.model.score)
         scores = scores.float() if fp32 else scores
         return scores if index is not None else scores[:, 0]

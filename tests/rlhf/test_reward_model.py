@@ -76,7 +76,9 @@ def test_saved_reward_model_is_plain_transformers_and_scores_identically(rm_dir,
     enc = plain_tok(texts, return_tensors="pt", padding=True, add_special_tokens=False)
     with torch.no_grad():
         theirs = plain(**enc).logits[:, 0].tolist()  # right padding: no position ids needed
-    assert ours == pytest.approx(theirs, abs=1e-6)
+    # to float32 rounding (scores near 10, whose spacing is 1e-6; the lean forward's last layer attends from
+    # the read position alone, another summation order than the full layer's)
+    assert ours == pytest.approx(theirs, abs=1e-5)
 
 
 def test_api_score_texts_prefer_batching_and_order(rm_dir, tok):
