@@ -700,7 +700,8 @@ def _add_linear(x: torch.Tensor, inp: torch.Tensor, layer: torch.nn.Module, plai
 
 def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Tensor,
                 attention_mask: torch.Tensor | None = None, cache: StaticCache | None = None,
-                packed: torch.Tensor | None = None, read: torch.Tensor | None = None) -> torch.Tensor:
+                packed: torch.Tensor | None = None, read: torch.Tensor | None = None,
+                read_valid: torch.Tensor | None = None) -> torch.Tensor:
     """Final-norm hidden states ``[B, T, H]`` of the decoder. With ``cache``, the new keys/values are written at
     slots ``cache.length ..`` and attention runs over every filled slot; ``attention_mask`` is then the ``[B,
     cache.length + T]`` padding mask of all slots (prefill: T > 1 adds the causal part; decode: T == 1).
@@ -714,8 +715,12 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     wanted (a reward model's score at each response's last token), and the result is their hidden states
     ``[B, K, H]``. The last layer then computes keys and values at every position (what the read queries
     attend to) but its queries, attention, output projection and MLP at the read positions only: the same
-    values, since no later layer reads the others. Why: that is most of the last layer's work, over a third of
-    the demo's 2-layer reward model's FLOPs."""
+    values, since no later layer reads the others (a last layer with a dropout in training, such as a LoRA
+    dropout, runs in full and is read after, to draw HF's dropout masks). ``read_valid`` (``[B, K]`` bool): only
+    those entries of ``read`` are wanted (rows that read fewer positions pad theirs); the last layer's row-wise
+    work runs on them alone and the result is ``[N, H]``, in row-major order. Why: that is most of the last layer's
+    work, over a third of the demo's 2-layer reward model's FLOPs; :func:`causal_lm_logits` reads the positions
+    whose logits are kept (SFT's completion, DPO's and PPO's responses)."""
     base = plan.base
     B, T = input_ids.shape
     grid = packed is None
@@ -776,14 +781,16 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         return o if grid else o.reshape(B * T, H * D)[packed]
 
     fused = cache.fused_weights() if cache is not None and plain else None
-    last = len(base.layers) - 1
+    # a layer that draws random numbers (a LoRA dropout in training) runs in full, then is read, so that it
+    # draws the masks HF's forward draws
+    last = len(base.layers) - 1 if read is not None and not _draws_randomness(base.layers[-1]) else -1
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
         hc = _matmul_input(h) if amp else h
-        if read is not None and i == last:
-            x = _read_layer(layer, x, h, hc, read, cos, sin, rope, mask, is_causal, S, (H, KV, D), gqa, explicit,
-                            plain, amp)
+        if i == last:
+            x = _read_layer(layer, x, h, hc, read, read_valid, cos, sin, rope, mask, is_causal, S, (H, KV, D), gqa,
+                            explicit, plain, amp)
             break
         if fused is not None:
             qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
@@ -814,30 +821,42 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         x = _add_linear(x, gated, m.down_proj, plain)
     if cache is not None:
         cache.length = S
+    if read is not None and last < 0:
+        x = x.gather(1, read[..., None].expand(-1, -1, x.shape[-1]))
+        x = x if read_valid is None else x[read_valid]
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
 
 
+def _draws_randomness(module: torch.nn.Module) -> bool:
+    return module.training and any(isinstance(m, torch.nn.Dropout) and m.p > 0 for m in module.modules())
+
+
 def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor, read: torch.Tensor,
-                cos: torch.Tensor, sin: torch.Tensor, rope: Callable, mask: torch.Tensor | None, is_causal: bool,
-                S: int, shape: tuple[int, int, int], gqa: bool, explicit: bool, plain: bool, amp: bool
-                ) -> torch.Tensor:
+                valid: torch.Tensor | None, cos: torch.Tensor, sin: torch.Tensor, rope: Callable,
+                mask: torch.Tensor | None, is_causal: bool, S: int, shape: tuple[int, int, int], gqa: bool,
+                explicit: bool, plain: bool, amp: bool) -> torch.Tensor:
     """:func:`lean_hidden`'s last layer at the ``read`` positions ``[B, K]`` only: ``x`` ``[B, T, H]`` (its
-    input), ``h`` / ``hc`` its normed input (and that cast for the matmuls) -> the layer's output ``[B, K, H]``.
-    Keys and values come from every position; the queries, attention, output projection and MLP from the read
-    ones (the mask's rows at them: a query's keys are what they are in the full layer)."""
+    input), ``h`` / ``hc`` its normed input (and that cast for the matmuls) -> the layer's output ``[B, K, H]``
+    (with ``valid``, ``[N, H]`` at its True entries). Keys and values come from every position; the queries,
+    attention, output projection and MLP from the read ones (the mask's rows at them: a query's keys are what
+    they are in the full layer)."""
     a, m = layer.self_attn, layer.mlp
     H, KV, D = shape
     B, K = read.shape
 
-    def pick(t: torch.Tensor) -> torch.Tensor:  # [B, T, ...] -> [B, K, ...] at the read positions
+    def pick(t: torch.Tensor) -> torch.Tensor:  # [B, T, ...] -> [B, K, ...] at the read positions (-> [N, ...])
         t = t.expand(B, *t.shape[1:])  # (position ids, and so the rotary tables, may be one row for all)
-        return t.gather(1, read.view(B, K, *[1] * (t.dim() - 2)).expand(B, K, *t.shape[2:]))
+        t = t.gather(1, read.view(B, K, *[1] * (t.dim() - 2)).expand(B, K, *t.shape[2:]))
+        return t if valid is None else t[valid]
 
     k = rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).transpose(1, 2)  # [B, KV, T, D]
     v = _linear(hc, a.v_proj, h).unflatten(-1, (KV, D)).transpose(1, 2)
     h_read = pick(h)
     hc_read = h_read if hc is h else pick(hc)
-    q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), pick(cos), pick(sin)).transpose(1, 2)
+    q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), pick(cos), pick(sin))
+    if valid is not None:  # the valid rows back into the [B, K] grid, for attention (zeros at the others)
+        q = q.new_zeros((B, K, H, D)).masked_scatter(valid[..., None, None], q)
+    q = q.transpose(1, 2)
     if mask is not None:  # [B, 1, T | 1, S] -> the read queries' rows [B, 1, K, S]
         rows = mask if mask.shape[2] == 1 else \
             mask.gather(2, read[:, None, :, None].expand(-1, mask.shape[1], -1, mask.shape[-1]))
@@ -845,8 +864,8 @@ def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: to
         rows = torch.arange(S, device=read.device)[None, None, None, :] <= read[:, None, :, None]
     else:
         rows = None
-    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit)  # [B, H, K, D]
-    x = _add_linear(pick(x), o.transpose(1, 2).reshape(B, K, H * D), a.o_proj, plain)
+    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit).transpose(1, 2).reshape(B, K, H * D)
+    x = _add_linear(pick(x), o if valid is None else o[valid], a.o_proj, plain)
     h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
     hc = _matmul_input(h) if amp else h
     return _add_linear(x, _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj, plain)
@@ -864,11 +883,24 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
                      use_cache=False, **extra).logits
     plan, context, fp32 = lean
     with context():
-        h = lean_hidden(plan, input_ids, position_ids, attention_mask)
+        B, T = input_ids.shape
         if isinstance(logits_to_keep, torch.Tensor):
-            h = h[logits_to_keep]
-        elif logits_to_keep:
-            h = h[:, -logits_to_keep:]
+            # the last layer at the kept positions only (lean_hidden's read): each row's kept positions first,
+            # in order, padded to the row with the most by positions that are computed and dropped
+            counts = logits_to_keep.sum(-1)
+            K = int(counts.max()) if B else 0
+            if 0 < K < T:
+                read = torch.sort((~logits_to_keep).to(torch.uint8), dim=-1, stable=True).indices[:, :K]
+                valid = torch.arange(K, device=read.device) < counts[:, None]
+                # [N, H] in row-major order, as the full forward's h[logits_to_keep]
+                h = lean_hidden(plan, input_ids, position_ids, attention_mask, read=read, read_valid=valid)
+            else:
+                h = lean_hidden(plan, input_ids, position_ids, attention_mask)[logits_to_keep]
+        elif logits_to_keep and logits_to_keep < T:
+            read = torch.arange(T - logits_to_keep, T, device=input_ids.device).expand(B, -1)
+            h = lean_hidden(plan, input_ids, position_ids, attention_mask, read=read)
+        else:
+            h = lean_hidden(plan, input_ids, position_ids, attention_mask)
         logits = lean_logits(plan, h)
         return logits.float() if fp32 else logits
 
