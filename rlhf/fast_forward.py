@@ -718,14 +718,16 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     values, since no later layer reads the others (a last layer with a dropout in training, such as a LoRA
     dropout, runs in full and is read after, to draw HF's dropout masks). ``read_valid`` (``[B, K]`` bool): only
     those entries of ``read`` are wanted (rows that read fewer positions pad theirs); the last layer's row-wise
-    work runs on them alone and the result is ``[N, H]``, in row-major order. Why: that is most of the last layer's
+    work runs on them alone and the result is ``[N, H]``, in row-major order. With ``packed`` (a rollout's
+    prefill), ``read`` is ``[B]``: the index among the packed rows of each row's one read token, its last real
+    one; the last layer writes its keys and values to ``cache`` and the result is ``[B, H]``. Why: that is most of the last layer's
     work, over a third of the demo's 2-layer reward model's FLOPs; :func:`causal_lm_logits` reads the positions
     whose logits are kept (SFT's completion, DPO's and PPO's responses)."""
     base = plan.base
     B, T = input_ids.shape
     grid = packed is None
-    if read is not None and (cache is not None or not grid):
-        raise ValueError("read needs a cache-free forward on the [B, T] grid")
+    if read is not None and cache is not None and grid:
+        raise ValueError("read with a cache needs packed rows (a rollout's prefill)")
     if not grid:
         input_ids, position_ids = input_ids.reshape(-1)[packed], position_ids.reshape(-1)[packed]
     x = _embed(input_ids, base.embed_tokens)
@@ -788,6 +790,11 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
         hc = _matmul_input(h) if amp else h
+        if i == last and not grid:
+            rows = _read_mask(mask, is_causal, (packed[read] % T)[:, None], start, S)
+            x = _read_layer_packed(layer, x, h, hc, read, cos, sin, rope, heads, cache, i, start, rows, (H, KV, D),
+                                   gqa, explicit, plain, amp)
+            break
         if i == last:
             x = _read_layer(layer, x, h, hc, read, read_valid, cos, sin, rope, mask, is_causal, S, (H, KV, D), gqa,
                             explicit, plain, amp)
@@ -827,6 +834,44 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
 
 
+def _read_layer_packed(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor,
+                       read: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, rope: Callable, heads: Callable,
+                       cache: StaticCache | None, i: int, start: int, rows: torch.Tensor | None,
+                       shape: tuple[int, int, int], gqa: bool, explicit: bool, plain: bool, amp: bool
+                       ) -> torch.Tensor:
+    """:func:`_read_layer` on packed rows (``x``, ``h``, ``hc`` ``[N, H]``): keys and values of every row (into
+    ``cache``), the rest at the rows ``read`` ``[B]`` alone, one per batch row, whose attention mask is ``rows``
+    (:func:`_read_mask`) -> ``[B, H]``. A rollout's prefill, which reads each prompt's last token."""
+    a, m = layer.self_attn, layer.mlp
+    H, KV, D = shape
+    B = read.shape[0]
+    k = heads(rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2), KV)  # [B, KV, T, D]
+    v = heads(_linear(hc, a.v_proj, h), KV)
+    if cache is not None:
+        k, v = cache.write(i, k, v, start)
+    h_read, x = h[read], x[read]
+    hc_read = h_read if hc is h else hc[read]
+    q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), cos[read], sin[read])[:, :, None]
+    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit).reshape(B, H * D)  # [B, H, 1, D] -> rows
+    x = _add_linear(x, o, a.o_proj, plain)
+    h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
+    hc = _matmul_input(h) if amp else h
+    return _add_linear(x, _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj, plain)
+
+
+def _read_mask(mask: torch.Tensor | None, is_causal: bool, at: torch.Tensor, start: int, S: int
+               ) -> torch.Tensor | None:
+    """The attention mask of queries at grid positions ``at`` ``[B, K]`` only: ``mask``'s rows at them ``[B, 1,
+    K, S]`` (``[B, 1, T, S]``, or ``[B, 1, 1, S]`` as it is), or under ``is_causal`` the keys up to each query's
+    position ``start + at``; None when every key is seen."""
+    if mask is not None:
+        return mask if mask.shape[2] == 1 else \
+            mask.gather(2, at[:, None, :, None].expand(-1, mask.shape[1], -1, mask.shape[-1]))
+    if is_causal:
+        return torch.arange(S, device=at.device)[None, None, None, :] <= (start + at)[:, None, :, None]
+    return None
+
+
 def _draws_randomness(module: torch.nn.Module) -> bool:
     return module.training and any(isinstance(m, torch.nn.Dropout) and m.p > 0 for m in module.modules())
 
@@ -857,14 +902,7 @@ def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: to
     if valid is not None:  # the valid rows back into the [B, K] grid, for attention (zeros at the others)
         q = q.new_zeros((B, K, H, D)).masked_scatter(valid[..., None, None], q)
     q = q.transpose(1, 2)
-    if mask is not None:  # [B, 1, T | 1, S] -> the read queries' rows [B, 1, K, S]
-        rows = mask if mask.shape[2] == 1 else \
-            mask.gather(2, read[:, None, :, None].expand(-1, mask.shape[1], -1, mask.shape[-1]))
-    elif is_causal:
-        rows = torch.arange(S, device=read.device)[None, None, None, :] <= read[:, None, :, None]
-    else:
-        rows = None
-    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit).transpose(1, 2).reshape(B, K, H * D)
+    o = _attention(q, k, v, _read_mask(mask, is_causal, read, 0, S), False, a.scaling, gqa, explicit).transpose(1, 2).reshape(B, K, H * D)
     x = _add_linear(pick(x), o if valid is None else o[valid], a.o_proj, plain)
     h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
     hc = _matmul_input(h) if amp else h

@@ -238,9 +238,11 @@ def sample(
     if plan is not None and not bool(attention_mask.all()):
         # the lean prefill on the real prompt tokens only (left padding was over half the rows in the demo); each
         # row's last token is its last real one, the last of its run in the packed order
+        # (and the last layer past its keys and values at that token alone: lean_hidden's read)
         real = attention_mask.reshape(-1).nonzero().squeeze(-1)
-        h = lean_hidden(plan, input_ids, position_ids, attention_mask, cache, packed=real)
-        logits = lean_logits(plan, h[attention_mask.sum(-1).cumsum(0) - 1]).float()
+        last = attention_mask.sum(-1).cumsum(0) - 1
+        logits = lean_logits(plan, lean_hidden(plan, input_ids, position_ids, attention_mask, cache, packed=real,
+                                               read=last)).float()
     else:
         logits = last_logits(input_ids, position_ids, attention_mask)
 
