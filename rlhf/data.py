@@ -423,7 +423,9 @@ def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
     4.1 s as 96k calls, 1.8 s as one)."""
     if not texts:
         return []
-    return [list(ids) for ids in tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
+    # (a fast tokenizer's rows are fresh lists already: copied, they cost a fifth of DPO's data loading)
+    return [ids if type(ids) is list else list(ids)
+            for ids in tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
 
 
 def encode_text(tokenizer: Any, text: str) -> list[int]:
@@ -446,20 +448,24 @@ def encode_prompt_completion(tokenizer: Any, prompt: str, completion: str, *, co
                                   completion_only_loss=completion_only_loss, conversational=conversational)
 
 
-def end_completion(tokenizer: Any, c: list[int], *, conversational: bool = False) -> list[int]:
+def end_completion(tokenizer: Any, c: list[int], *, conversational: bool = False,
+                   eos_token_id: int | None = None) -> list[int]:
     """A completion's ids as trained on: text ends with EOS; a chat template's rendering ends at its last end of
-    turn (EOS only when the template writes no stop token)."""
+    turn (EOS only when the template writes no stop token). ``eos_token_id``: the tokenizer's, from a caller
+    that ends many completions (a tokenizer's attribute lookup costs more than the rest of this call)."""
     c = end_at_last_stop(c, tokenizer) if conversational else c
     if not conversational or not c or c[-1] not in stop_token_ids(tokenizer):
-        c = _with_eos(c, tokenizer.eos_token_id)
+        c = _with_eos(c, tokenizer.eos_token_id if eos_token_id is None else eos_token_id)
     return c
 
 
 def join_prompt_completion(tokenizer: Any, p: list[int], c: list[int], *, completion_only_loss: bool = True,
-                           conversational: bool = False) -> tuple[list[int], list[int], int]:
+                           conversational: bool = False, eos_token_id: int | None = None
+                           ) -> tuple[list[int], list[int], int]:
     """:func:`encode_prompt_completion` from the prompt's and the completion's ids (:func:`encode_text` of
-    each), for callers that encode many texts in one call (:func:`encode_texts`)."""
-    c = end_completion(tokenizer, c, conversational=conversational)
+    each), for callers that encode many texts in one call (:func:`encode_texts`; ``eos_token_id`` as in
+    :func:`end_completion`)."""
+    c = end_completion(tokenizer, c, conversational=conversational, eos_token_id=eos_token_id)
     mask = ([0] * len(p) if completion_only_loss else [1] * len(p)) + [1] * len(c)
     return p + c, mask, len(p)
 
@@ -574,13 +580,14 @@ def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train"
     elif fmt == "text":
         text_ids = encode_texts(tokenizer, [row["text"] for row in rows.rows])
     examples = []
+    eos = tokenizer.eos_token_id
     for i, (row, where) in enumerate(zip(rows.rows, rows.where)):
         if fmt == "prompt_completion":
             ids, mask, first = join_prompt_completion(tokenizer, prompt_ids[i], completion_ids[i],
                                                       completion_only_loss=completion_only_loss,
-                                                      conversational=conversational_pc)
+                                                      conversational=conversational_pc, eos_token_id=eos)
         elif fmt == "text":
-            ids = _with_eos(text_ids[i], tokenizer.eos_token_id)
+            ids = _with_eos(text_ids[i], eos)
             mask, first = [1] * len(ids), 1
         else:
             ids, mask, first = encode_messages(tokenizer, row["messages"], assistant_only_loss=completion_only_loss)

@@ -294,7 +294,9 @@ def tokenize_text_pairs(tokenizer: Any, pairs: Sequence[Mapping[str, Any]]) -> l
     prompts = encode_texts(tokenizer, [p["prompt"] for p in pairs])
     chosen = encode_texts(tokenizer, [p["chosen"] for p in pairs])
     rejected = encode_texts(tokenizer, [p["rejected"] for p in pairs])
-    return [_pair_example(pair, p, end_completion(tokenizer, c), end_completion(tokenizer, r))
+    eos = tokenizer.eos_token_id
+    return [_pair_example(pair, p, end_completion(tokenizer, c, eos_token_id=eos),
+                          end_completion(tokenizer, r, eos_token_id=eos))
             for pair, p, c, r in zip(pairs, prompts, chosen, rejected)]
 
 
