@@ -423,9 +423,11 @@ def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
     4.1 s as 96k calls, 1.8 s as one)."""
     if not texts:
         return []
-    # (a fast tokenizer's rows are fresh lists already: copied, they cost a fifth of DPO's data loading)
-    return [ids if type(ids) is list else list(ids)
-            for ids in tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
+    # only the ids: transformers converts every field it returns from Rust (attention mask and token types too:
+    # a fifth of the call); a fast tokenizer's rows are fresh lists already, not copied
+    encoded = tokenizer(list(texts), add_special_tokens=False, return_attention_mask=False,
+                        return_token_type_ids=False)["input_ids"]
+    return [ids if type(ids) is list else list(ids) for ids in encoded]
 
 
 def encode_text(tokenizer: Any, text: str) -> list[int]:
