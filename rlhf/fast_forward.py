@@ -925,9 +925,10 @@ def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_
         if isinstance(logits_to_keep, torch.Tensor):
             # the last layer at the kept positions only (lean_hidden's read): each row's kept positions first,
             # in order, padded to the row with the most by positions that are computed and dropped
+            # (only where that skips real work: a language-modelling batch keeps all but each row's last position)
             counts = logits_to_keep.sum(-1)
             K = int(counts.max()) if B else 0
-            if 0 < K < T:
+            if 0 < K < T and int(counts.sum()) <= _READ_AT_MOST * B * T:
                 read = torch.sort((~logits_to_keep).to(torch.uint8), dim=-1, stable=True).indices[:, :K]
                 valid = torch.arange(K, device=read.device) < counts[:, None]
                 # [N, H] in row-major order, as the full forward's h[logits_to_keep]
@@ -985,6 +986,10 @@ def _lean_call(model: torch.nn.Module, head: str, width: int
     if plan is None or plan.head != head or not lean_usable(plan, width):
         return None
     return plan, context, any(_amp_patched(m) for m in (plan.outer_ref(), plan.model))
+
+
+# causal_lm_logits reads the last layer at the kept positions when they are at most this share of the batch's
+_READ_AT_MOST = 0.75
 
 
 def lean_logits(plan: LeanPlan, hidden: torch.Tensor) -> torch.Tensor:
