@@ -6,6 +6,12 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Since e47cdf6 (2026-12-25): the last layer only where it is read (reward, SFT, DPO, PPO, the rollout prefill),
+# the same arithmetic with other rounding, so another draw of every stage. A fresh clone (09:13 UTC, idle, a slow
+# hour): make demo 5:35 with installation, pipeline 4:13 (task 3, base 95, sft 50, prefs 8, reward 23, ppo 44, dpo
+# 10, eval 13 s); at T=1, 200 x 2 samples: SFT 91% grammatical; PPO +0.689 gold at KL 1.35 with 86.5%; DPO +0.515
+# at 1.08 with 87%; reward model 0.832 / 0.891, Pearson 0.952. 200 x 8 at seeds 1 / 2: SFT 91.7 / 89.9%; PPO
+# +0.683 / +0.727 with 86.8 / 87.2%; DPO +0.508 / +0.521 with 88.1 / 88.0%.
 # Since 55452bc (2026-12-25): the sampler drops finished rows at an eighth of the batch, which gives rows other
 # draws, so the pairs and everything after them are a new draw of this recipe. A fresh clone of 7d7113e (08:05
 # UTC, idle): make demo 4:46 with installation, pipeline 3:38 (task 3, base 86, sft 44, prefs 7, reward 20, ppo 35,
