@@ -786,18 +786,17 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
     # a layer that draws random numbers (a LoRA dropout in training) runs in full, then is read, so that it
     # draws the masks HF's forward draws
     last = len(base.layers) - 1 if read is not None and not _draws_randomness(base.layers[-1]) else -1
+    if read is not None:
+        # the read rows: [B, K] positions of the grid (-> [N] with read_valid), or [B] packed rows, one per row
+        pick = _grid_rows(read, read_valid) if grid else lambda t: t[read][:, None]
+        at = read if grid else (packed[read] % T)[:, None]  # their grid positions [B, K]
     for i, layer in enumerate(base.layers):
         a = layer.self_attn
         h = _rms_norm(x, layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
         hc = _matmul_input(h) if amp else h
-        if i == last and not grid:
-            rows = _read_mask(mask, is_causal, (packed[read] % T)[:, None], start, S)
-            x = _read_layer_packed(layer, x, h, hc, read, cos, sin, rope, heads, cache, i, start, rows, (H, KV, D),
-                                   gqa, explicit, plain, amp)
-            break
         if i == last:
-            x = _read_layer(layer, x, h, hc, read, read_valid, cos, sin, rope, mask, is_causal, S, (H, KV, D), gqa,
-                            explicit, plain, amp)
+            x = _read_layer(layer, x, h, hc, pick, read_valid, heads, cache, i, start, cos, sin, rope,
+                            _read_mask(mask, is_causal, at, start, S), (H, KV, D), gqa, explicit, plain, amp)
             break
         if fused is not None:
             qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
@@ -816,47 +815,43 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
         else:
             o = _attention(q, k, v, mask, is_causal, a.scaling, gqa, explicit)
         x = _add_linear(x, rows(o), a.o_proj, plain)
-        m = layer.mlp
-        h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
-        hc = _matmul_input(h) if amp else h
-        if fused is not None:
-            gate_up = F.linear(hc, fused.gate_up[i])
-            inner = gate_up.shape[-1] // 2
-            gated = _silu_gate(gate_up[..., :inner], gate_up[..., inner:])
-        else:
-            gated = _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h))
-        x = _add_linear(x, gated, m.down_proj, plain)
+        x = _mlp_block(layer, x, plain, amp, None if fused is None else fused.gate_up[i])
     if cache is not None:
         cache.length = S
-    if read is not None and last < 0:
-        x = x.gather(1, read[..., None].expand(-1, -1, x.shape[-1]))
-        x = x if read_valid is None else x[read_valid]
+    if read is not None and last < 0:  # the last layer ran in full: its read rows
+        x = pick(x)
+    x = x[:, 0] if read is not None and not grid else x  # packed: one read row each, [B, H]
     return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
 
 
-def _read_layer_packed(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor,
-                       read: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, rope: Callable, heads: Callable,
-                       cache: StaticCache | None, i: int, start: int, rows: torch.Tensor | None,
-                       shape: tuple[int, int, int], gqa: bool, explicit: bool, plain: bool, amp: bool
-                       ) -> torch.Tensor:
-    """:func:`_read_layer` on packed rows (``x``, ``h``, ``hc`` ``[N, H]``): keys and values of every row (into
-    ``cache``), the rest at the rows ``read`` ``[B]`` alone, one per batch row, whose attention mask is ``rows``
-    (:func:`_read_mask`) -> ``[B, H]``. A rollout's prefill, which reads each prompt's last token."""
-    a, m = layer.self_attn, layer.mlp
-    H, KV, D = shape
-    B = read.shape[0]
-    k = heads(rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2), KV)  # [B, KV, T, D]
-    v = heads(_linear(hc, a.v_proj, h), KV)
-    if cache is not None:
-        k, v = cache.write(i, k, v, start)
-    h_read, x = h[read], x[read]
-    hc_read = h_read if hc is h else hc[read]
-    q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), cos[read], sin[read])[:, :, None]
-    o = _attention(q, k, v, rows, False, a.scaling, gqa, explicit).reshape(B, H * D)  # [B, H, 1, D] -> rows
-    x = _add_linear(x, o, a.o_proj, plain)
+def _mlp_block(layer: torch.nn.Module, x: torch.Tensor, plain: bool, amp: bool,
+               gate_up: torch.Tensor | None = None) -> torch.Tensor:
+    """A decoder layer's second half on its residual stream ``x``: ``x + down(silu(gate(n)) * up(n))`` with ``n``
+    the post-attention RMSNorm of ``x``; ``gate_up``: the two projections' fused weight (a rollout's, see
+    :func:`_fused_weights`), one matmul instead of two."""
+    m = layer.mlp
     h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
     hc = _matmul_input(h) if amp else h
-    return _add_linear(x, _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj, plain)
+    if gate_up is not None:
+        both = F.linear(hc, gate_up)
+        inner = both.shape[-1] // 2
+        gated = _silu_gate(both[..., :inner], both[..., inner:])
+    else:
+        gated = _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h))
+    return _add_linear(x, gated, m.down_proj, plain)
+
+
+def _grid_rows(read: torch.Tensor, valid: torch.Tensor | None) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``[B, T, ...] -> [B, K, ...]`` at the positions ``read`` ``[B, K]`` (-> ``[N, ...]`` at ``valid``'s
+    True entries)."""
+    B, K = read.shape
+
+    def pick(t: torch.Tensor) -> torch.Tensor:
+        t = t.expand(B, *t.shape[1:])  # (position ids, and so the rotary tables, may be one row for all)
+        t = t.gather(1, read.view(B, K, *[1] * (t.dim() - 2)).expand(B, K, *t.shape[2:]))
+        return t if valid is None else t[valid]
+
+    return pick
 
 
 def _read_mask(mask: torch.Tensor | None, is_causal: bool, at: torch.Tensor, start: int, S: int
@@ -876,37 +871,30 @@ def _draws_randomness(module: torch.nn.Module) -> bool:
     return module.training and any(isinstance(m, torch.nn.Dropout) and m.p > 0 for m in module.modules())
 
 
-def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor, read: torch.Tensor,
-                valid: torch.Tensor | None, cos: torch.Tensor, sin: torch.Tensor, rope: Callable,
-                mask: torch.Tensor | None, is_causal: bool, S: int, shape: tuple[int, int, int], gqa: bool,
-                explicit: bool, plain: bool, amp: bool) -> torch.Tensor:
-    """:func:`lean_hidden`'s last layer at the ``read`` positions ``[B, K]`` only: ``x`` ``[B, T, H]`` (its
-    input), ``h`` / ``hc`` its normed input (and that cast for the matmuls) -> the layer's output ``[B, K, H]``
-    (with ``valid``, ``[N, H]`` at its True entries). Keys and values come from every position; the queries,
-    attention, output projection and MLP from the read ones (the mask's rows at them: a query's keys are what
-    they are in the full layer)."""
-    a, m = layer.self_attn, layer.mlp
+def _read_layer(layer: torch.nn.Module, x: torch.Tensor, h: torch.Tensor, hc: torch.Tensor, pick: Callable,
+                valid: torch.Tensor | None, heads: Callable, cache: StaticCache | None, i: int, start: int,
+                cos: torch.Tensor, sin: torch.Tensor, rope: Callable, rows: torch.Tensor | None,
+                shape: tuple[int, int, int], gqa: bool, explicit: bool, plain: bool, amp: bool) -> torch.Tensor:
+    """:func:`lean_hidden`'s last layer at its read rows only: ``x`` its input, ``h`` / ``hc`` its normed input
+    (and that cast for the matmuls), ``pick`` the read rows of a per-row tensor (``[B, K, ...]``, or ``[N, ...]``
+    at ``valid``'s True entries), ``rows`` their attention mask (:func:`_read_mask`) -> the layer's output at
+    them. Keys and values come from every position (written to ``cache`` when given: a rollout's prefill); the
+    queries, attention, output projection and MLP from the read rows (a query's keys are what they are in the
+    full layer)."""
+    a = layer.self_attn
     H, KV, D = shape
-    B, K = read.shape
-
-    def pick(t: torch.Tensor) -> torch.Tensor:  # [B, T, ...] -> [B, K, ...] at the read positions (-> [N, ...])
-        t = t.expand(B, *t.shape[1:])  # (position ids, and so the rotary tables, may be one row for all)
-        t = t.gather(1, read.view(B, K, *[1] * (t.dim() - 2)).expand(B, K, *t.shape[2:]))
-        return t if valid is None else t[valid]
-
-    k = rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).transpose(1, 2)  # [B, KV, T, D]
-    v = _linear(hc, a.v_proj, h).unflatten(-1, (KV, D)).transpose(1, 2)
+    k = heads(rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2), KV)  # [B, KV, T, D]
+    v = heads(_linear(hc, a.v_proj, h), KV)
+    if cache is not None:
+        k, v = cache.write(i, k, v, start)
     h_read = pick(h)
     hc_read = h_read if hc is h else pick(hc)
     q = rope(_linear(hc_read, a.q_proj, h_read).unflatten(-1, (H, D)), pick(cos), pick(sin))
     if valid is not None:  # the valid rows back into the [B, K] grid, for attention (zeros at the others)
-        q = q.new_zeros((B, K, H, D)).masked_scatter(valid[..., None, None], q)
-    q = q.transpose(1, 2)
-    o = _attention(q, k, v, _read_mask(mask, is_causal, read, 0, S), False, a.scaling, gqa, explicit).transpose(1, 2).reshape(B, K, H * D)
+        q = q.new_zeros((*valid.shape, H, D)).masked_scatter(valid[..., None, None], q)
+    o = _attention(q.transpose(1, 2), k, v, rows, False, a.scaling, gqa, explicit).transpose(1, 2).flatten(2)
     x = _add_linear(pick(x), o if valid is None else o[valid], a.o_proj, plain)
-    h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
-    hc = _matmul_input(h) if amp else h
-    return _add_linear(x, _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h)), m.down_proj, plain)
+    return _mlp_block(layer, x, plain, amp)
 
 
 def causal_lm_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor | None,

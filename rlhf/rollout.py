@@ -247,7 +247,6 @@ def sample(
         logits = last_logits(input_ids, position_ids, attention_mask)
 
     rows = torch.arange(B, device=device)  # original row of each row of the (compacted) batch
-    compacted = False  # whether rows has dropped any (until then a step writes whole columns)
     done = torch.zeros(B, dtype=torch.bool, device=device)  # finished rows still in the batch
     any_done = False  # whether done has a True, from the last step's sync (until then no row needs masking)
     if not isinstance(eos_token_id, int):
@@ -277,9 +276,9 @@ def sample(
         chosen = logp.gather(-1, next_tokens.unsqueeze(-1)).squeeze(-1)
         if any_done:
             chosen = chosen.masked_fill(done, 0.0)
-        if compacted:
+        if rows.shape[0] < B:  # compacted: the kept rows' slots
             tokens[rows, t], token_logprobs[rows, t] = next_tokens, chosen
-        else:
+        else:  # every row still in the batch: whole columns
             tokens[:, t], token_logprobs[:, t] = next_tokens, chosen
         steps = t + 1
         done = done | is_stop_token(next_tokens, eos_token_id)
@@ -294,7 +293,7 @@ def sample(
             keep = (~done).nonzero().squeeze(-1)
             cache.select_rows(keep) if plan is not None else cache.batch_select_indices(keep)
             rows, attn, next_position, next_tokens = rows[keep], attn[keep], next_position[keep], next_tokens[keep]
-            done, any_done, compacted = done[keep], False, True
+            done, any_done = done[keep], False
         # Decode step: one new token per row; the cache holds every earlier key/value.
         step_mask = attn[:, : P + t + 1]
         if plan is None and mask_4d:

@@ -387,6 +387,22 @@ def test_decode_attention_equals_naive_loop(S):
     torch.testing.assert_close(out, want, **TOL)
 
 
+def test_read_rows_after_a_full_last_layer_equal_hf(monkeypatch):
+    """A last layer that draws random numbers (a LoRA dropout in training) runs in full and is read after; on the
+    rollout's packed prefill and on kept log-prob positions that gives HF's tokens and log-probs (forced here on
+    a dropout-free model, so the two forwards are comparable)."""
+    model = _model("llama").eval()
+    ids, mask, response = _batch("left", B=4, T=7)
+    monkeypatch.setattr(ff, "_draws_randomness", lambda module: True)
+    out = []
+    for mode in ("off", "auto"):
+        ff.set_fast_forward(mode)
+        r = sample(model, ids, mask, max_new_tokens=6, eos_token_id=[1], pad_token_id=0, do_sample=False)
+        out.append((r.input_ids, sequence_logprobs(model, ids, mask, response)[0]))
+    assert torch.equal(out[0][0], out[1][0])
+    torch.testing.assert_close(out[1][1], out[0][1], **TOL)
+
+
 def test_sampler_elementwise_forms_are_exact():
     """The sampler's forms of RMSNorm (no gradients, float32) and of the rotary embedding (sin's first half
     negated in the table, a roll instead of rotate_half) give the training forms' values bit for bit."""
