@@ -45,6 +45,8 @@ consumed by :mod:`rlhf.sequence` (the one place of the logits/labels shift).
 
 from __future__ import annotations
 
+import functools
+import gc
 import json
 import math
 import sys
@@ -79,6 +81,26 @@ class Record:
     error: str | None = None
 
 
+def gc_paused(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` with Python's cyclic garbage collector paused while it runs (back on after, if it was on). Why: a
+    data set is hundreds of thousands of small lists and dicts and none of them is garbage, yet creating them
+    sets off the collector's full passes over every object alive, each longer than the last: a third to half of
+    loading and tokenising the demo's 48k SFT examples. Reference counting still frees everything as usual."""
+
+    @functools.wraps(fn)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        was_on = gc.isenabled()
+        gc.disable()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if was_on:
+                gc.enable()
+
+    return run
+
+
+@gc_paused
 def read_records(source: str | Path, split: str = "train") -> list[Record]:
     """Every row of ``source`` as a :class:`Record` (see the module docstring for what a source may be).
 
@@ -292,6 +314,7 @@ class Rows:
         return datasets.Dataset.from_list(self.rows)
 
 
+@gc_paused
 def load_rows(source: str | Path, *, fields: Mapping[str, FieldKind], optional: Mapping[str, FieldKind] | None = None,
               split: str = "train", skip_invalid: bool = False,
               check_row: Callable[[dict[str, Any]], tuple[str, str] | None] | None = None,
@@ -423,11 +446,39 @@ def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
     4.1 s as 96k calls, 1.8 s as one)."""
     if not texts:
         return []
+    rust = _rust_encoder(tokenizer)
+    if rust is not None:
+        return [encoding.ids for encoding in rust(list(texts), add_special_tokens=False)]
     # only the ids: transformers converts every field it returns from Rust (attention mask and token types too:
     # a fifth of the call); a fast tokenizer's rows are fresh lists already, not copied
     encoded = tokenizer(list(texts), add_special_tokens=False, return_attention_mask=False,
                         return_token_type_ids=False)["input_ids"]
     return [ids if type(ids) is list else list(ids) for ids in encoded]
+
+
+def _rust_encoder(tokenizer: Any) -> Callable[..., list[Any]] | None:
+    """The Rust ``encode_batch`` that transformers' own call of a fast tokenizer makes, set up as that call sets
+    it up (no truncation or padding, its ``split_special_tokens``), for a tokenizer whose call is transformers'
+    unchanged (a subclass that overrides it, or a seq2seq tokenizer's input/target modes, takes the full call);
+    ``encode_batch_fast`` where the installed ``tokenizers`` has it (the same ids, no character offsets). Why:
+    transformers turns each Rust encoding into a dict of lists in Python, over half of the call's time for
+    short texts (36k preference texts of the demo: 0.6-1.0 s, this 0.25-0.45)."""
+    try:
+        from transformers.tokenization_utils_base import PaddingStrategy, PreTrainedTokenizerBase, TruncationStrategy
+        from transformers.tokenization_utils_tokenizers import TokenizersBackend
+    except ImportError:  # another transformers layout: its own call
+        return None
+    cls = type(tokenizer)
+    if not isinstance(tokenizer, TokenizersBackend) or cls.__call__ is not PreTrainedTokenizerBase.__call__ \
+            or cls._encode_plus is not TokenizersBackend._encode_plus or hasattr(tokenizer, "_switch_to_input_mode"):
+        return None
+    backend = tokenizer.backend_tokenizer
+    tokenizer.set_truncation_and_padding(padding_strategy=PaddingStrategy.DO_NOT_PAD,
+                                         truncation_strategy=TruncationStrategy.DO_NOT_TRUNCATE, max_length=None,
+                                         stride=0, pad_to_multiple_of=None, padding_side=None)
+    if backend.encode_special_tokens != tokenizer.split_special_tokens:
+        backend.encode_special_tokens = tokenizer.split_special_tokens
+    return getattr(backend, "encode_batch_fast", backend.encode_batch)
 
 
 def encode_text(tokenizer: Any, text: str) -> list[int]:
@@ -544,6 +595,7 @@ def _check_renders(row: dict[str, Any], where: str, fmt: str, conversational: bo
             raise DataError(f"{where}: the chat template refuses this conversation ({first})") from None
 
 
+@gc_paused
 def build_lm_dataset(source: str | Path, tokenizer: Any, *, split: str = "train", format: Format = "auto",
                      max_length: int = 128, truncation: Truncation = "truncate", completion_only_loss: bool = True,
                      skip_invalid: bool = False) -> tuple[list[dict[str, list[int]]], DataStats]:

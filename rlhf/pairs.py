@@ -60,6 +60,7 @@ from rlhf.data import (
     encode_prompt_completion,
     encode_texts,
     end_completion,
+    gc_paused,
     is_conversational_value,
     load_rows,
     pad_sequences,
@@ -149,6 +150,7 @@ class PreferenceRows:
         return len(self.pairs)
 
 
+@gc_paused
 def load_preference_rows(source: str | Path, *, split: str = "train", skip_invalid: bool = False,
                          keep: Mapping[str, FieldKind] | None = None) -> PreferenceRows:
     """Read and validate a preference source (any :func:`rlhf.data.read_records` source).
@@ -322,6 +324,7 @@ def _pair_example(pair: Mapping[str, Any], prompt_ids: list[int], chosen_ids: li
     return out
 
 
+@gc_paused
 def build_preference_dataset(source: str | Path | PreferenceRows, tokenizer: Any, *, split: str = "train",
                              max_length: int = 128, truncation: Truncation = "truncate",
                              skip_invalid: bool = False, verbose: bool = True

@@ -273,3 +273,67 @@ def test_batched_encodings_equal_one_text_at_a_time(tmp_path, tokenizer):
             p, c = encode_prompt_response(tok, r["prompt"], r["completion"])
             assert (e["prompt_ids"], e["chosen_ids"]) == (p, c)
             assert e["rejected_ids"] == encode_prompt_response(tok, r["prompt"], "bad .")[1]
+
+
+def test_encode_texts_equals_transformers_own_call(tmp_path, tokenizer):
+    """encode_texts calls a fast tokenizer's Rust encoder directly (_rust_encoder): its ids must be exactly those
+    of transformers' own call, for every tokenizer variant of the architecture tests and the task's word
+    tokenizer, with texts that hold special tokens, after a call that left padding and truncation set on the
+    Rust tokenizer, and with split_special_tokens; a tokenizer class with its own __call__ takes that call."""
+    from rlhf.data import _rust_encoder, encode_texts
+    from tests.rlhf import tiny_models
+
+    bpe = tiny_models.build_bpe(tiny_models.corpus(200))
+    toks = [tokenizer] + [tiny_models.save_tokenizer(bpe, spec, tmp_path / name)
+                          for name, spec in tiny_models.TOKENIZERS.items()]
+    texts = tiny_models.corpus(30, seed=5) + ["", " ", "é ü .", "a<|im_end|>b", "<|im_start|>user\nhi"]
+    for tok in toks:
+        assert _rust_encoder(tok) is not None
+        want = tok(texts, add_special_tokens=False)["input_ids"]
+        assert encode_texts(tok, texts) == want
+        tok.backend_tokenizer.enable_truncation(3)  # as a padded, truncated call of transformers leaves them
+        tok.backend_tokenizer.enable_padding(length=8, pad_id=0)
+        assert encode_texts(tok, texts) == want
+        tok.split_special_tokens = True
+        try:
+            assert encode_texts(tok, texts) == tok(texts, add_special_tokens=False)["input_ids"]
+        finally:
+            tok.split_special_tokens = False
+        assert encode_texts(tok, texts) == want
+
+    class OwnCall(type(tokenizer)):
+        def __call__(self, *args, **kwargs):  # e.g. a model's tokenizer that rewrites its texts first
+            return super().__call__(*args, **kwargs)
+
+    own = OwnCall.__new__(OwnCall)
+    own.__dict__.update(tokenizer.__dict__)
+    assert _rust_encoder(own) is None
+    assert encode_texts(own, texts) == tokenizer(texts, add_special_tokens=False)["input_ids"]
+
+
+def test_gc_paused_restores_the_collector_state():
+    """Data loading pauses the cyclic collector (gc_paused) and puts it back as it was, also after an error."""
+    import gc
+
+    from rlhf.data import gc_paused
+
+    seen = []
+
+    @gc_paused
+    def load(fail=False):
+        seen.append(gc.isenabled())
+        if fail:
+            raise ValueError("bad row")
+        return 7
+
+    assert gc.isenabled()
+    assert load() == 7 and seen == [False] and gc.isenabled()
+    with pytest.raises(ValueError):
+        load(fail=True)
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        load()
+        assert not gc.isenabled()  # a caller's own pause is left alone
+    finally:
+        gc.enable()
