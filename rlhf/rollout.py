@@ -230,7 +230,11 @@ def sample(
     def last_logits(ids: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The float32 logits at the last position, the new keys/values appended to the cache."""
         if plan is not None:
-            return lean_logits(plan, lean_hidden(plan, ids, positions, mask, cache)[:, -1]).float()
+            # a decode step through the cache's own path where it applies (the same numbers, less Python)
+            hidden = cache.decode(ids, positions) if ids.shape[1] == 1 else None
+            if hidden is None:
+                hidden = lean_hidden(plan, ids, positions, mask, cache)[:, -1]
+            return lean_logits(plan, hidden).float()
         return model(input_ids=ids, attention_mask=mask, position_ids=positions, cache=cache, use_cache=True,
                      **extra).logits[:, -1].float()
 

@@ -136,6 +136,69 @@ def test_sampler_cache_gives_hf_tokens(arch, do_sample):
     torch.testing.assert_close(lean.logprobs, hf.logprobs, **TOL)
 
 
+@pytest.mark.parametrize("arch", ["llama", "qwen2", "mistral"])
+def test_cache_decode_step_equals_lean_hidden_bit_for_bit(arch, monkeypatch):
+    """StaticCache.decode (a rollout's decode step with its weights looked up once) gives lean_hidden's numbers
+    exactly: the same tokens and log-probs over whole rollouts (grouped-query attention with a tied head, q/k/v
+    bias, compaction, keys past _SHORT_KEYS), and it is the path the steps took."""
+    model = _model(arch).eval()
+    with torch.no_grad():  # non-zero biases (HF initialises them to 0), so that a dropped bias shows
+        for m in model.modules():
+            if isinstance(m, torch.nn.Linear) and m.bias is not None:
+                m.bias.normal_(0.0, 0.5)
+    ids, mask, _ = _batch("left", B=4, T=7)
+    ids, mask = ids.repeat(4, 1), mask.repeat(4, 1)
+    taken = []
+    decode = ff.StaticCache.decode
+
+    def counted(self, *args):
+        out = decode(self, *args)
+        taken.append(out is not None)
+        return out
+
+    out = []
+    for path in (counted, lambda self, *args: None):
+        monkeypatch.setattr(ff.StaticCache, "decode", path)
+        out.append([sample(model, ids, mask, max_new_tokens=10, eos_token_id=list(range(1, V // 4)), pad_token_id=0,
+                           do_sample=True, generator=torch.Generator().manual_seed(seed)) for seed in range(3)])
+    assert taken and all(taken)
+    for fast, general in zip(*out):
+        assert torch.equal(fast.input_ids, general.input_ids) and torch.equal(fast.logprobs, general.logprobs)
+    assert len(set(out[0][0].lengths.tolist())) > 2  # rows ended apart: the cache dropped rows on the way
+
+
+def test_cache_decode_step_falls_back():
+    """StaticCache.decode declines (None: the caller runs lean_hidden) before the prefill and set_padding, with
+    gradients on, under autocast, and for a LoRA model (no fused weights)."""
+    import peft
+
+    model = _model("llama").eval()
+    plan = ff.lean_plan(model)
+    ids, mask, _ = _batch("left", B=4, T=7)
+    pos = position_ids_from_mask(mask)
+    step_ids, step_pos = ids[:, :1], pos[:, -1:] + 1
+    with torch.no_grad():
+        cache = ff.StaticCache(plan, 12)
+        assert cache.decode(step_ids, step_pos) is None  # no prefill yet
+        ff.lean_hidden(plan, ids, pos, mask, cache)
+        assert cache.decode(step_ids, step_pos) is None  # no padding mask yet
+        cache.set_padding(torch.cat([mask, mask.new_ones(4, 5)], 1), torch.float32)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert cache.decode(step_ids, step_pos) is None
+        assert cache.decode(step_ids, step_pos) is not None
+    with torch.enable_grad():
+        assert cache.decode(step_ids, step_pos + 1) is None
+    cache.release()
+    lora = peft.get_peft_model(_model("llama"), peft.LoraConfig(r=4, target_modules="all-linear")).eval()
+    lplan = ff.lean_plan(lora)
+    with torch.no_grad():
+        cache = ff.StaticCache(lplan, 12)
+        ff.lean_hidden(lplan, ids, pos, mask, cache)
+        cache.set_padding(torch.cat([mask, mask.new_ones(4, 5)], 1), torch.float32)
+        assert cache.decode(step_ids, step_pos) is None
+    cache.release()
+
+
 def test_static_cache_select_rows_keeps_the_rows():
     model = _model("llama").eval()
     plan = ff.lean_plan(model)
