@@ -47,6 +47,22 @@ def forward_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_ma
     return causal_lm_logits(model, input_ids, attention_mask, position_ids_from_mask(attention_mask))
 
 
+def response_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_mask: torch.Tensor,
+                    prompt_length: int) -> torch.Tensor:
+    """Logits ``[B, T - P + 1, V]`` at the positions that predict a rollout's response tokens (``P - 1 .. T - 1``
+    of left-padded prompts of length ``P``), computed there only: the LM head and the last layer's row-wise work
+    (``logits_to_keep`` as an int; a model without it runs in full and is sliced). Then
+    ``gather_token_logprobs(logits, input_ids[:, P - 1:])`` is the response tokens' log-probs ``[B, T - P]``, the
+    full forward's ``[:, P - 1:]``."""
+    from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
+
+    n = input_ids.shape[1] - prompt_length + 1
+    position_ids = position_ids_from_mask(attention_mask)
+    if accepts_logits_to_keep(model.model if isinstance(model, AdapterDisabled) else model):
+        return causal_lm_logits(model, input_ids, attention_mask, position_ids, n)
+    return causal_lm_logits(model, input_ids, attention_mask, position_ids)[:, -n:]
+
+
 def gather_token_logprobs(logits: torch.Tensor, input_ids: torch.Tensor) -> torch.Tensor:
     """log p(x_{t+1} | x_{<=t}) for every position: ``[B, T-1]`` (the shift happens here).
 

@@ -109,12 +109,13 @@ from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disab
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
+from rlhf.fast_forward import classifier_scores
 from rlhf.sequence import (
-    forward_logits,
     gather_token_logprobs,
     is_stop_token,
     last_token_index,
     position_ids_from_mask,
+    response_logits,
     token_entropy,
 )
 
@@ -277,11 +278,21 @@ class ValueModel(torch.nn.Module):
             raise UserError(f"critic: {type(model).__name__} has no backbone + 'score' head to read values from")
         self.model = model
 
-    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor, last: int | None = None
+                ) -> torch.Tensor:
+        """Values ``[B, T]``, or with ``last`` at the last ``last`` positions only, ``[B, last]`` (the lean
+        forward's read rows where it runs: its last layer and score head there alone)."""
+        position_ids = position_ids_from_mask(attention_mask)
+        if last is not None:
+            B, T = input_ids.shape
+            at = torch.arange(T - last, T, device=input_ids.device).expand(B, -1)
+            scores = classifier_scores(self.model, input_ids, attention_mask, position_ids, index=at)
+            if scores is not None:
+                return scores.squeeze(-1).float()
         backbone = getattr(self.model, self.model.base_model_prefix)
-        hidden = backbone(input_ids=input_ids, attention_mask=attention_mask,
-                          position_ids=position_ids_from_mask(attention_mask), use_cache=False).last_hidden_state
-        return self.model.score(hidden).squeeze(-1).float()
+        hidden = backbone(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids,
+                          use_cache=False).last_hidden_state
+        return self.model.score(hidden if last is None else hidden[:, -last:]).squeeze(-1).float()
 
 
 class PolicyAndCritic(torch.nn.Module):
@@ -307,18 +318,28 @@ class PolicyAndCritic(torch.nn.Module):
     def has_values(self) -> bool:
         return self.critic is not None or self.value_head is not None
 
-    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor
+    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor, prompt_length: int | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(logits [B, T, V], values [B, T] or None)`` with explicit position ids (padding-side independent)."""
+        """``(logits [B, T, V], values [B, T] or None)`` with explicit position ids (padding-side independent).
+        With ``prompt_length`` P (a rollout of left-padded prompts) both at positions ``P - 1 .. T - 1`` only,
+        ``[B, T - P + 1, ...]``: what the update reads, computed there alone (:func:`rlhf.sequence.response_logits`,
+        the critic's read rows). Why: the full forward's LM head and last layer at the prompt positions were
+        thrown away at every minibatch of every PPO epoch."""
+        if prompt_length is not None and self.value_head is None:
+            logits = response_logits(self.policy, input_ids, attention_mask, prompt_length)
+            values = self.critic(input_ids, attention_mask, last=logits.shape[1]) if self.critic is not None else None
+            return logits, values
         out = self.policy(input_ids=input_ids, attention_mask=attention_mask,
                           position_ids=position_ids_from_mask(attention_mask), use_cache=False,
                           output_hidden_states=self.value_head is not None)
-        values = None
+        logits, values = out.logits, None
         if self.value_head is not None:
             values = self.value_head(out.hidden_states[-1]).squeeze(-1).float()
         elif self.critic is not None:
             values = self.critic(input_ids, attention_mask)
-        return out.logits, values
+        if prompt_length is not None:
+            logits, values = logits[:, prompt_length - 1:], None if values is None else values[:, prompt_length - 1:]
+        return logits, values
 
 
 def load_models(cfg: PPOConfig, device: Any, out_dir: Path | None = None, write: bool = True, sharded: bool = False
@@ -397,11 +418,11 @@ def reference_logprobs(ref: torch.nn.Module, trained: PolicyAndCritic, rollout: 
     sampler's own (equal to a fresh forward's)."""
     P, input_ids, attention_mask, mask = rollout.prompt_length, rollout.input_ids, rollout.attention_mask, \
         rollout.token_mask
-    ref_logits = forward_logits(ref, input_ids, attention_mask) / temperature
-    ref_logprobs = gather_token_logprobs(ref_logits, input_ids)[:, P - 1:] * mask
+    ref_logits = response_logits(ref, input_ids, attention_mask, P) / temperature
+    ref_logprobs = gather_token_logprobs(ref_logits, input_ids[:, P - 1:]) * mask
     old_values = None
     if trained.has_values:
-        old_values = trained(input_ids, attention_mask)[1][:, P - 1:-1] * mask
+        old_values = trained(input_ids, attention_mask, prompt_length=P)[1][:, :-1] * mask
     return ref_logprobs, old_values
 
 
@@ -487,11 +508,12 @@ def update(model: torch.nn.Module, trained: PolicyAndCritic, batch: dict[str, to
     P, T = prompt_length, cfg.temperature
 
     def evaluate(mb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        logits, values = model(mb["input_ids"], mb["attention_mask"])
-        logits = logits[:, P - 1:] / T  # the response positions only (and their next-token targets)
+        # the response positions only (and their next-token targets)
+        logits, values = model(mb["input_ids"], mb["attention_mask"], prompt_length=P)
+        logits = logits / T
         logprobs = gather_token_logprobs(logits, mb["input_ids"][:, P - 1:])
         entropy = token_entropy(logits if cfg.ent_coef else logits.detach())  # in the loss only via ent_coef
-        return logprobs, entropy, None if values is None else values[:, P - 1:-1]
+        return logprobs, entropy, None if values is None else values[:, :-1]
 
     # gradient checkpointing acts only in train mode (transformers checks module.training); dropout is 0 then
     with checkpointing_mode(model, cfg.gradient_checkpointing):

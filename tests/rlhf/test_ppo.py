@@ -245,3 +245,59 @@ def test_resume_equals_uninterrupted_run(world, tmp_path):
              for line in (d / "metrics.jsonl").read_text().splitlines()] for d in (full, cut)]
     assert rows[0] == rows[1]
     assert json.loads((cut / "summary.json").read_text())["resumed_from"].endswith("step-0000002")
+
+
+@pytest.mark.parametrize("arch", ["llama", "gpt2"])
+def test_response_only_forward_equals_the_full_forwards_slices(tokenizer, arch):
+    """PolicyAndCritic(prompt_length=P), the update's forward, and response_logits, the reference's, compute the
+    LM head, the critic's score head and (lean path) the last layer at the response positions P-1.. only: their
+    logits and values equal the full forward's slices there, gradients included, for a Llama (the lean forward)
+    and GPT-2 (HF's, with logits_to_keep), with a reward-model critic and with a value head on the policy; the
+    LoRA reference (adapter off) likewise."""
+    import peft
+    from transformers import AutoModelForSequenceClassification
+
+    from rlhf.adapters import AdapterDisabled
+    from rlhf.commands.ppo import PolicyAndCritic, ValueModel
+    from rlhf.models import build_tiny_lm
+    from rlhf.sequence import forward_logits, response_logits
+
+    policy = build_tiny_lm(tokenizer, arch, seed=0, hidden_size=32, num_layers=2, num_heads=4)
+    cfg = type(policy.config)(**{**policy.config.to_dict(), "num_labels": 1, "architectures": None})
+    torch.manual_seed(1)
+    rm = AutoModelForSequenceClassification.from_config(cfg)
+    rm.config.pad_token_id = tokenizer.pad_token_id
+    g = torch.Generator().manual_seed(0)
+    B, P, L = 4, 6, 5
+    ids = torch.randint(5, len(tokenizer), (B, P + L), generator=g)
+    mask = torch.ones_like(ids)
+    mask[0, :2] = 0  # left padding
+    mask[1, :1] = 0
+    mask[2, P + 3:] = 0  # a response that ended early
+    ids = ids.masked_fill(mask == 0, tokenizer.pad_token_id)
+    real = mask[:, P - 1:].bool()
+    for trained in (PolicyAndCritic(policy, ValueModel(rm)), PolicyAndCritic(policy, value_head=True)):
+        outs = []
+        for prompt_length in (None, P):
+            trained.zero_grad(set_to_none=True)
+            logits, values = trained(ids, mask, prompt_length=prompt_length)
+            if prompt_length is None:
+                logits, values = logits[:, P - 1:], values[:, P - 1:]
+            # the real positions only: at padding the two forwards differ by design (what a padding query
+            # attends to), and the update masks those positions out
+            logits, values = logits[real], values[real]
+            (logits.square().mean() + values.square().mean()).backward()
+            grads = [p.grad.clone() for p in trained.parameters() if p.grad is not None]
+            outs.append((logits.detach(), values.detach(), grads))
+        (full_l, full_v, full_g), (resp_l, resp_v, resp_g) = outs
+        assert resp_l.shape == (int(real.sum()), policy.config.vocab_size)
+        torch.testing.assert_close(resp_l, full_l, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(resp_v, full_v, rtol=1e-4, atol=1e-5)
+        assert len(resp_g) == len(full_g)
+        for a, b in zip(resp_g, full_g):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    lora = peft.get_peft_model(policy, peft.LoraConfig(r=4, target_modules="all-linear"))
+    ref = AdapterDisabled(lora)
+    with torch.no_grad():
+        torch.testing.assert_close(response_logits(ref, ids, mask, P)[real],
+                                   forward_logits(ref, ids, mask)[:, P - 1:][real], rtol=1e-4, atol=1e-5)
