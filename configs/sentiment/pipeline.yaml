@@ -6,6 +6,10 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Since 76f5f5f (2026-12-25): the sampler's decode step (the same tokens), faster data loading, PPO's update on
+# the response positions only (its weights differ by rounding, the evaluation's figures do not). A fresh clone
+# (10:57 UTC, idle): make demo 5:08 with installation, pipeline 3:45 (task 3, base 95, sft 47, prefs 7, reward
+# 15, ppo 36, dpo 10, eval 8 s); de6a83f in the same sitting 3:52; the figures of the e47cdf6 draw below.
 # Since e47cdf6 (2026-12-25): the last layer only where it is read (reward, SFT, DPO, PPO, the rollout prefill),
 # the same arithmetic with other rounding, so another draw of every stage. A fresh clone (09:13 UTC, idle, a slow
 # hour): make demo 5:35 with installation, pipeline 4:13 (task 3, base 95, sft 50, prefs 8, reward 23, ppo 44, dpo
