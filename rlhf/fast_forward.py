@@ -583,25 +583,22 @@ class StaticCache:
             return None
         plan, base = self._plan, self._plan.base
         H, KV, D = plan.num_heads, plan.num_kv_heads, plan.head_dim
-        B, QK = input_ids.shape[0], (plan.num_heads + plan.num_kv_heads) * plan.head_dim
+        B = input_ids.shape[0]
         x = _embed(input_ids, base.embed_tokens).view(B, -1)
         cos, sin = self.rotary(base.rotary_emb, position_ids, x.dtype)  # [B, 1, D]: broadcast over heads
         start = self.length
         S = start + 1
         bias = self.padding[:, :, :S]
         for i, layer in enumerate(program):
-            h = _rms_norm(x, layer.norm, layer.eps)
-            qkv = F.linear(h, layer.qkv, layer.qkv_bias)
-            qk = _rope_signed(qkv[:, :QK].view(B, H + KV, D), cos, sin)
+            qk, v = _fused_qkv(_rms_norm(x, layer.norm, layer.eps), layer.qkv, layer.qkv_bias, H + KV, D, cos, sin,
+                               _rope_signed)
             keys, values = self.keys[i], self.values[i]
             keys[:, :, start] = qk[:, H:]
-            values[:, :, start] = qkv[:, QK:].view(B, KV, D)
+            values[:, :, start] = v.view(B, KV, D)
             o = _decode_attention(qk[:, :H].unsqueeze(2), keys[:, :, :S], values[:, :, :S], bias, layer.scaling)
             x = _addmm(x, o.view(B, H * D), layer.o_proj_t, layer.o_proj_bias)
-            h = _rms_norm(x, layer.post_norm, layer.post_eps)
-            both = F.linear(h, layer.gate_up)
-            inner = both.shape[-1] // 2
-            x = _addmm(x, _silu_gate(both[:, :inner], both[:, inner:]), layer.down_proj_t, layer.down_proj_bias)
+            gated = _fused_gate(_rms_norm(x, layer.post_norm, layer.post_eps), layer.gate_up)
+            x = _addmm(x, gated, layer.down_proj_t, layer.down_proj_bias)
         self.length = S
         return _rms_norm(x, base.norm.weight, base.norm.variance_epsilon)
 
@@ -729,6 +726,21 @@ def _fused_weights(plan: LeanPlan) -> _Fused | None:
                 torch.cat(bias, out=bias_buf)
             torch.cat(gu, out=gu_buf)
     return kept
+
+
+def _fused_qkv(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, n_qk: int, D: int,
+               cos: torch.Tensor, sin: torch.Tensor, rope: Callable) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fused q/k/v projection of ``h`` (:class:`_Fused`): ``(qk, v)``, the query and key heads
+    ``[..., n_qk, D]`` (queries first) with ``rope`` applied, and the values ``[..., kv_heads * D]``."""
+    qkv = F.linear(h, weight, bias)
+    return rope(qkv[..., :n_qk * D].unflatten(-1, (n_qk, D)), cos, sin), qkv[..., n_qk * D:]
+
+
+def _fused_gate(h: torch.Tensor, gate_up: torch.Tensor) -> torch.Tensor:
+    """``silu(gate(h)) * up(h)`` through the fused gate/up weight (:class:`_Fused`): one matmul."""
+    both = F.linear(h, gate_up)
+    inner = both.shape[-1] // 2
+    return _silu_gate(both[..., :inner], both[..., inner:])
 
 
 def _padding_bias(keys: torch.Tensor, kv_heads: int, dtype: torch.dtype) -> torch.Tensor:
@@ -882,10 +894,8 @@ def lean_hidden(plan: LeanPlan, input_ids: torch.Tensor, position_ids: torch.Ten
                             _read_mask(mask, is_causal, at, start, S), (H, KV, D), gqa, explicit, plain, amp)
             break
         if fused is not None:
-            qkv = F.linear(hc, fused.qkv[i], fused.qkv_bias[i])
-            qk = qkv[..., :(H + KV) * D].unflatten(-1, (H + KV, D))
-            qk = rope(qk, cos, sin)
-            q, k, v = qk[..., :H, :].flatten(-2), qk[..., H:, :].flatten(-2), qkv[..., (H + KV) * D:]
+            qk, v = _fused_qkv(hc, fused.qkv[i], fused.qkv_bias[i], H + KV, D, cos, sin, rope)
+            q, k = qk[..., :H, :].flatten(-2), qk[..., H:, :].flatten(-2)
         else:
             q = rope(_linear(hc, a.q_proj, h).unflatten(-1, (H, D)), cos, sin).flatten(-2)
             k = rope(_linear(hc, a.k_proj, h).unflatten(-1, (KV, D)), cos, sin).flatten(-2)
@@ -916,9 +926,7 @@ def _mlp_block(layer: torch.nn.Module, x: torch.Tensor, plain: bool, amp: bool,
     h = _rms_norm(x, layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
     hc = _matmul_input(h) if amp else h
     if gate_up is not None:
-        both = F.linear(hc, gate_up)
-        inner = both.shape[-1] // 2
-        gated = _silu_gate(both[..., :inner], both[..., inner:])
+        gated = _fused_gate(hc, gate_up)
     else:
         gated = _silu_gate(_linear(hc, m.gate_proj, h), _linear(hc, m.up_proj, h))
     return _add_linear(x, gated, m.down_proj, plain)

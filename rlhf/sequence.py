@@ -54,11 +54,9 @@ def response_logits(model: torch.nn.Module, input_ids: torch.Tensor, attention_m
     (``logits_to_keep`` as an int; a model without it runs in full and is sliced). Then
     ``gather_token_logprobs(logits, input_ids[:, P - 1:])`` is the response tokens' log-probs ``[B, T - P]``, the
     full forward's ``[:, P - 1:]``."""
-    from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
-
     n = input_ids.shape[1] - prompt_length + 1
     position_ids = position_ids_from_mask(attention_mask)
-    if accepts_logits_to_keep(model.model if isinstance(model, AdapterDisabled) else model):
+    if accepts_logits_to_keep(model):
         return causal_lm_logits(model, input_ids, attention_mask, position_ids, n)
     return causal_lm_logits(model, input_ids, attention_mask, position_ids)[:, -n:]
 
@@ -95,9 +93,12 @@ def label_logprobs(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 
 
 def core_model(model: torch.nn.Module) -> torch.nn.Module:
-    """The Hugging Face model inside a training loop's wrappers (DDP's ``.module``, a peft model's base model):
-    the object whose ``forward`` signature and ``config`` say what the model supports."""
-    model = getattr(model, "module", model)
+    """The Hugging Face model inside a training loop's wrappers (DDP's ``.module``, a peft model's base model,
+    the LoRA reference :class:`rlhf.adapters.AdapterDisabled`): the object whose ``forward`` signature and
+    ``config`` say what the model supports."""
+    from rlhf.adapters import AdapterDisabled  # here: rlhf.adapters imports the model stack
+
+    model = model.model if isinstance(model, AdapterDisabled) else getattr(model, "module", model)
     return model.get_base_model() if hasattr(model, "get_base_model") else model
 
 

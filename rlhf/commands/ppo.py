@@ -104,12 +104,12 @@ from rlhf.adapters import (BASE_MODEL_DIR, AdapterDisabled, base_dtype, checkpoi
                            starting_model)
 from rlhf.chat import stop_token_ids
 from rlhf.engine import Run, TrainConfig, start_run
+from rlhf.fast_forward import classifier_scores
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, load_causal_lm,
                          load_frozen_lm, load_reward_model, load_tokenizer, save_model_atomic)
 from rlhf.rollout import Rollout, decode_responses
 from rlhf.sampling import SamplingConfig, load_prompts, sample_batch, sample_responses, sampling_option, sequence_kl
 from rlhf.scorers import Scorer, call_scorer, is_function_ref, load_function, load_scorers, score_each
-from rlhf.fast_forward import classifier_scores
 from rlhf.sequence import (
     gather_token_logprobs,
     is_stop_token,
