@@ -45,7 +45,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -418,9 +418,20 @@ class PreferenceCollator:
         return t
 
 
-def pair_length(example: Mapping[str, Any]) -> int:
-    """The padded width a pair needs: prompt + the longer of its two responses."""
-    return len(example["prompt_ids"]) + max(len(example["chosen_ids"]), len(example["rejected_ids"]))
+def pair_length(example: Mapping[str, Any], shared_prompt: bool = False) -> int:
+    """The padded width a pair needs: prompt + the longer of its two responses as two rows (:func:`concat_pairs`),
+    or prompt + chosen + rejected as the one row of :func:`rlhf.sequence.shared_prompt_layout` (``shared_prompt``).
+    Batching by length groups by the width of the layout the forward runs: grouped by the two-row width, pairs
+    with a long and a short response fill batches whose one-row width is far from even."""
+    prompt, chosen, rejected = len(example["prompt_ids"]), len(example["chosen_ids"]), len(example["rejected_ids"])
+    return prompt + chosen + rejected if shared_prompt else prompt + max(chosen, rejected)
+
+
+def pair_widths(examples: Sequence[Mapping[str, Any]], runs_shared_prompt: Callable[[int], bool]) -> list[int]:
+    """:func:`pair_length` of each pair in the layout its forward runs: the one-row layout where
+    ``runs_shared_prompt(width)`` says the model takes a row as wide as the widest pair's, else two rows."""
+    shared = bool(examples) and runs_shared_prompt(max(pair_length(ex, True) for ex in examples))
+    return [pair_length(ex, shared) for ex in examples]
 
 
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:

@@ -53,6 +53,7 @@ from typing import Any, Literal
 
 import contextlib
 import copy
+import functools
 import time
 
 import torch
@@ -65,7 +66,7 @@ from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
-                         concat_pairs, load_preference_rows, pair_length, select_pairs)
+                         concat_pairs, load_preference_rows, pair_widths, select_pairs)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -142,6 +143,11 @@ class DPOConfig(TrainConfig):
 
 
 # ----------------------------------------------------------------------------- log-probs of a batch of pairs
+def runs_shared_prompt(model: torch.nn.Module, width: int) -> bool:
+    """Whether :func:`pair_logps` runs ``model`` on the one-row layout of a pair batch ``width`` tokens wide."""
+    return accepts_logits_to_keep(model) and supports_shared_prompt(model, width)
+
+
 def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Summed response log-probs of both sides of each pair with ONE forward: ``chosen_logps``,
     ``rejected_logps`` ``[B]``, and the response lengths in tokens ``chosen_lengths``, ``rejected_lengths``
@@ -153,7 +159,7 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
     """
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
     layout = shared_prompt_layout(batch) if accepts_logits_to_keep(model) else None
-    if layout is not None and supports_shared_prompt(model, layout["input_ids"].shape[1]):
+    if layout is not None and runs_shared_prompt(model, layout["input_ids"].shape[1]):
         chosen, rejected = shared_prompt_logprobs(model, layout)
     else:
         chosen, rejected = summed_logprobs(model, seq["input_ids"], seq["attention_mask"],
@@ -216,12 +222,14 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
                     device: Any, autocast: Any = None) -> list[tuple[float, float]]:
     """``(ref_chosen_logps, ref_rejected_logps)`` of every tokenised pair, in the order given (the precompute pass).
 
-    Pairs are batched in order of length (the result does not depend on the batching: position ids come from
-    the attention mask), so batches carry almost no padding; the results are put back in the original order.
+    Pairs are batched in order of their width in the layout the forward runs (:func:`rlhf.pairs.pair_widths`;
+    the result does not depend on the batching: position ids come from the attention mask), so batches carry
+    almost no padding; the results are put back in the original order.
     """
     was_training = getattr(reference, "training", False)  # the policy as its own reference: back to train mode
     reference.eval()
-    order = sorted(range(len(examples)), key=lambda i: pair_length(examples[i]))
+    widths = pair_widths(examples, functools.partial(runs_shared_prompt, reference))
+    order = sorted(range(len(examples)), key=widths.__getitem__)
     out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
     for start in range(0, len(order), batch_size):
         idx = order[start:start + batch_size]
@@ -414,7 +422,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
     #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed (a resumed
     #    run too: the policy holds the starting weights until setup_training restores the checkpoint's)
-    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(ex) for ex in train_set])
+    train_dl = run.dataloader(train_set, collate, shuffle=True,
+                              lengths=pair_widths(train_set, functools.partial(runs_shared_prompt, policy)))
     reference_pass_s = 0.0  # the pre-pass's wall time: outside the training loop's, but the same work per pair
     if cfg.precompute_ref and reference is not None:
         t0 = time.perf_counter()
@@ -422,7 +431,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         reference_pass_s = time.perf_counter() - t0
         reference = None
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
-        eval_set = sorted(eval_set, key=pair_length)
+        widths = pair_widths(eval_set, functools.partial(runs_shared_prompt, policy))
+        eval_set = [eval_set[i] for i in sorted(range(len(eval_set)), key=widths.__getitem__)]
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 5. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

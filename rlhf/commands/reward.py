@@ -23,6 +23,7 @@ the same expectation: the like-for-like comparison (``eval/accuracy`` counts thi
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -47,7 +48,7 @@ from rlhf.pairs import (
     encode_prompt_response,
     fit_to_length,
     load_preference_rows,
-    pair_length,
+    pair_widths,
 )
 from rlhf.reward_model import reward_scores, score_sequences
 from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
@@ -94,16 +95,20 @@ class RewardConfig(TrainConfig):
 
 
 # ----------------------------------------------------------------------------- loss and evaluation
+def runs_shared_prompt(model: torch.nn.Module, width: int) -> bool:
+    """Whether :func:`pair_rewards` runs ``model`` on the one-row layout of a pair batch ``width`` tokens wide."""
+    head = getattr(core_model(model), "score", None)  # transformers' sequence-classification head
+    return isinstance(head, torch.nn.Module) and supports_shared_prompt(model, width)
+
+
 def pair_rewards(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """``(chosen_rewards, rejected_rewards)``, ``[B]`` each, from ONE forward: one row per pair with the prompt
     computed once (:func:`rlhf.sequence.shared_prompt_layout`; the scalar head read at each response's last
     token) when the model supports it, else the stacked ``[2B, T]`` batch. The same numbers either way
     (tests/rlhf/test_speed_equivalence.py)."""
     layout = shared_prompt_layout(batch)
-    head = getattr(core_model(model), "score", None)  # transformers' sequence-classification head
-    if (layout is not None and isinstance(head, torch.nn.Module)
-            and supports_shared_prompt(model, layout["input_ids"].shape[1])):
-        return _shared_prompt_rewards(model, head, layout)
+    if layout is not None and runs_shared_prompt(model, layout["input_ids"].shape[1]):
+        return _shared_prompt_rewards(model, core_model(model).score, layout)
     both = concat_pairs(batch)
     rewards = reward_scores(model, both["input_ids"], both["attention_mask"])
     chosen, rejected = rewards.chunk(2)
@@ -307,9 +312,10 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     cfg = fit_max_length(cfg, model, tokenizer)
     train_set, eval_set, train_stats, eval_stats, gold_seqs, gold = load_data(cfg, tokenizer)
     collate = PreferenceCollator(tokenizer.pad_token_id, padding_side=cfg.padding_side)
-    # group_by_length: megabatches of 8 batches sorted by length, then the batches shuffled (rlhf.engine.EpochSampler)
-    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=[pair_length(e) for e in train_set],
-                              length_order="shuffled_batches")
+    # group_by_length: megabatches of 8 batches sorted by the width of the layout the forward runs, then the
+    # batches shuffled (rlhf.engine.EpochSampler)
+    widths = pair_widths(train_set, functools.partial(runs_shared_prompt, model))
+    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=widths, length_order="shuffled_batches")
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

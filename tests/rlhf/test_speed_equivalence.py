@@ -164,6 +164,67 @@ def test_eager_attention_takes_the_plain_path_with_the_same_numbers(world):
             torch.testing.assert_close(a[key], b[key], **TOL)
 
 
+def test_pairs_are_batched_by_the_width_of_the_layout_the_forward_runs(world, monkeypatch):
+    """Batching by length groups pairs by their width in the layout the forward runs: prompt + chosen + rejected
+    in the one-row layout (SDPA), prompt + the longer response in two rows (eager attention). The training order
+    of dpo and reward and the reference pre-pass's batches follow it."""
+    from rlhf.commands import dpo, reward
+    from rlhf.engine import Run
+    from rlhf.pairs import pair_widths
+
+    model_dir = world["models"]["llama"]
+    tok, examples = _pairs(model_dir, world["data"], n=12)
+    one_row = [len(e["prompt_ids"]) + len(e["chosen_ids"]) + len(e["rejected_ids"]) for e in examples]
+    two_rows = [len(e["prompt_ids"]) + max(len(e["chosen_ids"]), len(e["rejected_ids"])) for e in examples]
+    assert one_row != two_rows
+    policy, scorer = load_causal_lm(str(model_dir), tok), load_reward_model(str(model_dir), tok)
+    for runs, model in ((dpo.runs_shared_prompt, policy), (reward.runs_shared_prompt, scorer)):
+        assert pair_widths(examples, lambda w, m=model, r=runs: r(m, w)) == one_row
+        model.config._attn_implementation = "eager"
+        assert pair_widths(examples, lambda w, m=model, r=runs: r(m, w)) == two_rows
+        model.config._attn_implementation = "sdpa"
+    assert pair_widths([], lambda w: True) == []
+
+    # the reference pre-pass: batches in one-row width order, results in the order given
+    seen: list[list[int]] = []
+    real = dpo.pair_logps
+
+    def spy(model, batch):
+        seen.append((batch["chosen_attention_mask"].sum(-1) + batch["rejected_attention_mask"].sum(-1)
+                     - (batch["chosen_attention_mask"] * (1 - batch["chosen_response_mask"])).sum(-1)).tolist())
+        return real(model, batch)
+
+    monkeypatch.setattr(dpo, "pair_logps", spy)
+    collate = dpo.DPOCollator(PreferenceCollator(tok.pad_token_id))
+    ref = dpo.reference_logps(policy, examples, collate, batch_size=4, device="cpu")
+    assert [w for b in seen for w in b] == sorted(one_row)
+    monkeypatch.setattr(dpo, "pair_logps", real)
+    with torch.no_grad():
+        alone = [dpo.pair_logps(policy, collate([e])) for e in examples]
+    torch.testing.assert_close(torch.tensor(ref), torch.tensor([[a["chosen_logps"].item(), a["rejected_logps"].item()]
+                                                                for a in alone]), **TOL)
+
+    # the training dataloaders are grouped by the one-row widths
+    captured: dict[str, list[int]] = {}
+    real_loader = Run.dataloader
+
+    def loader(self, dataset, collate, *args, lengths=None, **kw):
+        if lengths is not None:
+            captured[self.cfg.__class__.__name__] = list(lengths)
+        return real_loader(self, dataset, collate, *args, lengths=lengths, **kw)
+
+    monkeypatch.setattr(Run, "dataloader", loader)
+    out = Path(world["data"]["prefs"]).parent.parent
+    common = dict(model=str(model_dir), train_data=str(world["data"]["prefs"]), eval_data=None, batch_size=4,
+                  max_steps=1, max_length=60, save_every=0, save_models=False, tensorboard=False)
+    dpo.train_dpo(dpo.DPOConfig(output_dir=str(out / "w_dpo"), **common))
+    reward.train_reward(reward.RewardConfig(output_dir=str(out / "w_rm"), **{k: v for k, v in common.items()
+                                                                             if k != "save_models"}))
+    full, _ = build_preference_dataset(str(world["data"]["prefs"]), tok, max_length=60, verbose=False)
+    expected = [len(e["prompt_ids"]) + len(e["chosen_ids"]) + len(e["rejected_ids"]) for e in full]
+    assert captured == {"DPOConfig": expected, "RewardConfig": expected}
+
+
 @pytest.mark.parametrize("arch", ["llama", "gpt2", "qwen2"])
 def test_shared_prompt_rewards_equal_the_pooled_score_of_each_sequence(world, arch):
     """Reward pairs with the prompt shared: the score head read at each response's last token equals the
