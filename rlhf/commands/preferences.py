@@ -68,6 +68,11 @@ class PreferencesConfig(SamplingConfig):
     seed: int = option(0, "seed of sampling and of the annotators' draws")
     max_new_tokens: int = sampling_option("max_new_tokens", 48)
     batch_size: int = option(128, "prompts per sampling batch")
+    train_temperature: float | None = option(
+        None, "sampling temperature of the training pairs' completions (null = temperature); the held-out pairs "
+        "and gold-eval samples keep temperature. Above 1 the training pairs hold more of the policy's unlikely "
+        "completions (the ones RL drifts to), ranked by the annotators, while the reward model is measured on "
+        "the distribution RL starts from")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -78,6 +83,8 @@ class PreferencesConfig(SamplingConfig):
         check(self.fluency_weight >= 0 and math.isfinite(self.fluency_weight),
               f"fluency_weight must be >= 0, got {self.fluency_weight!r}")
         check_positive(self, "batch_size", "gold_eval_samples_per_prompt")
+        check(self.train_temperature is None or (self.train_temperature > 0 and math.isfinite(self.train_temperature)),
+              f"train_temperature must be > 0 (or null), got {self.train_temperature!r}")
         check_positive(self, "max_train_prompts", "max_test_prompts", "max_gold_eval_prompts", allow_zero=True)
 
 
@@ -143,7 +150,10 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
     if torch.cuda.is_available():
         model = model.to("cuda")
     def sample_texts(prompts: list[str], stream: str) -> list[str]:
-        return sample_responses(model, tokenizer, prompts, **cfg.sampling_kwargs(), batch_size=cfg.batch_size,
+        sampling = cfg.sampling_kwargs()
+        if stream == "train" and cfg.train_temperature is not None:
+            sampling["temperature"] = cfg.train_temperature
+        return sample_responses(model, tokenizer, prompts, **sampling, batch_size=cfg.batch_size,
                                 seed=_split_seed(cfg.seed, stream)).responses
 
     def read_prompts(source: str, limit: int) -> list[str]:
@@ -157,7 +167,9 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
         return call_scorer(lambda p, r: utility(p, r, list(gold), cfg.fluency_weight), prompts, texts,
                            name=f"annotator_utility {cfg.annotator_utility}")
 
-    stats.update(tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
+    stats.update(temperature=cfg.temperature,
+                 train_temperature=cfg.temperature if cfg.train_temperature is None else cfg.train_temperature,
+                 tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
                  pairing=cfg.pairing, annotator_utility=cfg.annotator_utility,
                  fluency_weight=cfg.fluency_weight if utility else None)
     k = cfg.completions_per_prompt

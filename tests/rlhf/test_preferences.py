@@ -308,6 +308,41 @@ def test_make_preferences_on_a_tiny_model(tmp_path, tok):
     assert (out / "train.jsonl").read_text() == before
 
 
+def test_train_temperature_samples_the_training_pairs_only(tmp_path, tok, monkeypatch):
+    """train_temperature applies to the training pairs' completions; the held-out pairs and the gold-eval
+    samples keep temperature (the reward model is measured where RL starts), and stats records both."""
+    import rlhf.commands.preferences as prefs
+    from rlhf.models import build_tiny_lm, save_model
+    from rlhf.tasks.sentiment import sample_review
+
+    lm = build_tiny_lm(tok, "llama", hidden_size=16, num_layers=1, num_heads=2, intermediate_size=32, seed=0)
+    save_model(lm, tok, tmp_path / "lm")
+    rng = random.Random(4)
+    _write(tmp_path / "prompts.jsonl", [{"prompt": sample_review(rng)[0]} for _ in range(4)])
+    seen: dict[int, float] = {}
+    real = prefs.sample_responses
+
+    def spy(model, tokenizer, prompts, **kw):
+        seen[kw["seed"]] = kw["temperature"]
+        return real(model, tokenizer, prompts, **kw)
+
+    monkeypatch.setattr(prefs, "sample_responses", spy)
+    src = str(tmp_path / "prompts.jsonl")
+    common = dict(model=str(tmp_path / "lm"), train_prompts=src, test_prompts=src, gold_eval_prompts=src,
+                  completions_per_prompt=2, max_new_tokens=4, seed=5, temperature=0.9)
+    stats = make_preferences(PreferencesConfig(output_dir=str(tmp_path / "a"), train_temperature=1.4, **common))
+    streams = {s: prefs._split_seed(5, s) for s in ("train", "test", "gold_eval")}
+    assert {s: seen[seed] for s, seed in streams.items()} == {"train": 1.4, "test": 0.9, "gold_eval": 0.9}
+    assert (stats["temperature"], stats["train_temperature"]) == (0.9, 1.4)
+    seen.clear()
+    stats = make_preferences(PreferencesConfig(output_dir=str(tmp_path / "b"), **common))
+    assert set(seen.values()) == {0.9} and stats["train_temperature"] == 0.9
+    from rl_core.infra.config import ConfigError
+
+    with pytest.raises(ConfigError, match="train_temperature"):
+        PreferencesConfig(train_temperature=0.0)
+
+
 def test_make_preferences_with_the_fluency_utility_labels_and_bounds_with_it(tmp_path, tok, monkeypatch):
     """p_chosen and the Bayes ceiling come from the annotators' own P of u = gold + w * [grammatical]; the rows'
     scores stay gold. Sampling is replaced by fixed texts, half of them grammatical, so both terms matter."""
