@@ -446,14 +446,22 @@ def encode_texts(tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
     4.1 s as 96k calls, 1.8 s as one)."""
     if not texts:
         return []
+    # each distinct text once: data sets repeat them (a prompt per completion, a response in several pairs: the
+    # demo's 12k preference pairs hold 36k texts, 10k of them distinct); every text still gets its own list
+    unique = list(dict.fromkeys(texts))
     rust = _rust_encoder(tokenizer)
     if rust is not None:
-        return [encoding.ids for encoding in rust(list(texts), add_special_tokens=False)]
-    # only the ids: transformers converts every field it returns from Rust (attention mask and token types too:
-    # a fifth of the call); a fast tokenizer's rows are fresh lists already, not copied
-    encoded = tokenizer(list(texts), add_special_tokens=False, return_attention_mask=False,
-                        return_token_type_ids=False)["input_ids"]
-    return [ids if type(ids) is list else list(ids) for ids in encoded]
+        ids = [encoding.ids for encoding in rust(unique, add_special_tokens=False)]
+    else:
+        # only the ids: transformers converts every field it returns from Rust (attention mask and token types
+        # too: a fifth of the call); a fast tokenizer's rows are fresh lists already, not copied
+        encoded = tokenizer(unique, add_special_tokens=False, return_attention_mask=False,
+                            return_token_type_ids=False)["input_ids"]
+        ids = [row if type(row) is list else list(row) for row in encoded]
+    if len(unique) == len(texts):
+        return ids
+    by_text = dict(zip(unique, ids))
+    return [list(by_text[text]) for text in texts]
 
 
 def _rust_encoder(tokenizer: Any) -> Callable[..., list[Any]] | None:

@@ -291,11 +291,12 @@ def tokenize_pair(tokenizer: Any, pair: Mapping[str, Any]) -> dict[str, Any]:
 
 def tokenize_text_pairs(tokenizer: Any, pairs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """:func:`tokenize_pair` of text (not conversational) pairs, their prompts, chosen and rejected responses
-    encoded in one tokenizer call each (:func:`rlhf.data.encode_texts`): :func:`encode_prompt_response`'s text
-    encoding, the prompt once per pair rather than once per response."""
-    prompts = encode_texts(tokenizer, [p["prompt"] for p in pairs])
-    chosen = encode_texts(tokenizer, [p["chosen"] for p in pairs])
-    rejected = encode_texts(tokenizer, [p["rejected"] for p in pairs])
+    encoded in one tokenizer call (:func:`rlhf.data.encode_texts`, each distinct text once):
+    :func:`encode_prompt_response`'s text encoding, the prompt once per pair rather than once per response."""
+    n = len(pairs)
+    # one call for the three fields: a response is often chosen in one pair and rejected in another
+    ids = encode_texts(tokenizer, [p[key] for key in ("prompt", "chosen", "rejected") for p in pairs])
+    prompts, chosen, rejected = ids[:n], ids[n:2 * n], ids[2 * n:]
     eos = tokenizer.eos_token_id
     return [_pair_example(pair, p, end_completion(tokenizer, c, eos_token_id=eos),
                           end_completion(tokenizer, r, eos_token_id=eos))

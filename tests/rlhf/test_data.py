@@ -311,6 +311,30 @@ def test_encode_texts_equals_transformers_own_call(tmp_path, tokenizer):
     assert encode_texts(own, texts) == tokenizer(texts, add_special_tokens=False)["input_ids"]
 
 
+def test_encode_texts_encodes_each_distinct_text_once_and_returns_a_list_per_text(tokenizer):
+    """Repeated texts (a prompt per completion, a response in several pairs) are encoded once; each text still
+    gets its own list, equal to its own encoding, so a caller that changes one changes no other."""
+    from rlhf.data import encode_text, encode_texts
+
+    texts = ["the movie was great .", "it was bad .", "the movie was great .", "", "it was bad .", "the movie was great ."]
+    got = encode_texts(tokenizer, texts)
+    assert got == [encode_text(tokenizer, t) for t in texts]
+    assert len({id(ids) for ids in got}) == len(texts)
+    got[0].append(-1)
+    assert got[2] == got[5] == encode_text(tokenizer, texts[0])
+
+    class Counting(type(tokenizer)):  # transformers' call (its own __call__), which sees the texts asked for
+        def __call__(self, batch, *args, **kwargs):
+            seen.append(list(batch))
+            return super().__call__(batch, *args, **kwargs)
+
+    seen: list[list[str]] = []
+    own = Counting.__new__(Counting)
+    own.__dict__.update(tokenizer.__dict__)
+    assert encode_texts(own, texts) == [encode_text(tokenizer, t) for t in texts]
+    assert seen == [["the movie was great .", "it was bad .", ""]]
+
+
 def test_gc_paused_restores_the_collector_state():
     """Data loading pauses the cyclic collector (gc_paused) and puts it back as it was, also after an error."""
     import gc
