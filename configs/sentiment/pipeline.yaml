@@ -14,7 +14,9 @@
 # 92.2%); DPO +0.488 at 0.82 with 89%; reward model 0.833 / 0.891, gold Pearson 0.939 (its Pearson with the
 # annotators' utility 0.885; that utility's own Pearson with gold is 0.90). Draws at train temperature 1.0 / 1.1
 # / 1.2 / 1.3: PPO 86.8 / 89.2 / 85.8 / 91.2% grammatical, RM Pearson 0.961 / 0.936 / 0.940 / 0.925 (README):
-# 1.15 is the best of five draws, and its margin is within the spread between draws.
+# 1.15 is the best of five draws, and its margin is within the spread between draws. A fresh clone of ff61fc3
+# (12:36 UTC, idle): make demo 4:38 with installation, pipeline 3:19 (task 3, base 87, sft 42, prefs 6, reward 13,
+# ppo 29, dpo 8, eval 7 s), the same figures; 8a62364 in the same sitting: pipeline 3:42.
 # Since 76f5f5f (2026-12-25): the sampler's decode step (the same tokens), faster data loading, PPO's update on
 # the response positions only (its weights differ by rounding, the evaluation's figures do not). A fresh clone
 # (10:57 UTC, idle): make demo 5:08 with installation, pipeline 3:45 (task 3, base 95, sft 47, prefs 7, reward
