@@ -435,6 +435,13 @@ def pair_widths(examples: Sequence[Mapping[str, Any]], runs_shared_prompt: Calla
     return [pair_length(ex, shared) for ex in examples]
 
 
+def width_order(examples: Sequence[Mapping[str, Any]], runs_shared_prompt: Callable[[int], bool]) -> list[int]:
+    """The indices of ``examples`` by their :func:`pair_widths`, narrowest first (stable): batches of pairs taken
+    in this order carry almost no padding."""
+    widths = pair_widths(examples, runs_shared_prompt)
+    return sorted(range(len(examples)), key=widths.__getitem__)
+
+
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:
     """The :class:`rlhf.engine.EpochSampler` that ``rlhf reward`` draws its batches from (``group_by_length``):
     examples of similar length in the same batch, in the ``"shuffled_batches"`` order (mega-batches of

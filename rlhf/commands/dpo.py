@@ -66,7 +66,7 @@ from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
-                         concat_pairs, load_preference_rows, pair_widths, select_pairs)
+                         concat_pairs, load_preference_rows, pair_widths, select_pairs, width_order)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -154,11 +154,11 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
     ``[B]`` (IPO's normaliser). ``batch`` is a :class:`rlhf.pairs.PreferenceCollator` batch.
 
     The forward is one row per pair with the prompt computed once (:func:`rlhf.sequence.shared_prompt_layout`)
-    when the model supports it (:func:`rlhf.sequence.supports_shared_prompt`), else one ``[2B, T]`` batch of
+    when the model runs it (:func:`runs_shared_prompt`), else one ``[2B, T]`` batch of
     both sides; the numbers are the same (tests/rlhf/test_speed_equivalence.py).
     """
     seq = concat_pairs(batch)  # [2B, T], chosen rows first
-    layout = shared_prompt_layout(batch) if accepts_logits_to_keep(model) else None
+    layout = shared_prompt_layout(batch)
     if layout is not None and runs_shared_prompt(model, layout["input_ids"].shape[1]):
         chosen, rejected = shared_prompt_logprobs(model, layout)
     else:
@@ -222,14 +222,13 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
                     device: Any, autocast: Any = None) -> list[tuple[float, float]]:
     """``(ref_chosen_logps, ref_rejected_logps)`` of every tokenised pair, in the order given (the precompute pass).
 
-    Pairs are batched in order of their width in the layout the forward runs (:func:`rlhf.pairs.pair_widths`;
+    Pairs are batched in order of their width in the layout the forward runs (:func:`rlhf.pairs.width_order`;
     the result does not depend on the batching: position ids come from the attention mask), so batches carry
     almost no padding; the results are put back in the original order.
     """
     was_training = getattr(reference, "training", False)  # the policy as its own reference: back to train mode
     reference.eval()
-    widths = pair_widths(examples, functools.partial(runs_shared_prompt, reference))
-    order = sorted(range(len(examples)), key=widths.__getitem__)
+    order = width_order(examples, functools.partial(runs_shared_prompt, reference))
     out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
     for start in range(0, len(order), batch_size):
         idx = order[start:start + batch_size]
@@ -431,8 +430,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         reference_pass_s = time.perf_counter() - t0
         reference = None
     if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
-        widths = pair_widths(eval_set, functools.partial(runs_shared_prompt, policy))
-        eval_set = [eval_set[i] for i in sorted(range(len(eval_set)), key=widths.__getitem__)]
+        eval_set = [eval_set[i] for i in width_order(eval_set, functools.partial(runs_shared_prompt, policy))]
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 5. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

@@ -149,10 +149,12 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
     model = load_causal_lm(cfg.model, tokenizer)
     if torch.cuda.is_available():
         model = model.to("cuda")
+    train_temperature = cfg.temperature if cfg.train_temperature is None else cfg.train_temperature
+
     def sample_texts(prompts: list[str], stream: str) -> list[str]:
         sampling = cfg.sampling_kwargs()
-        if stream == "train" and cfg.train_temperature is not None:
-            sampling["temperature"] = cfg.train_temperature
+        if stream == "train":
+            sampling["temperature"] = train_temperature
         return sample_responses(model, tokenizer, prompts, **sampling, batch_size=cfg.batch_size,
                                 seed=_split_seed(cfg.seed, stream)).responses
 
@@ -167,9 +169,7 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
         return call_scorer(lambda p, r: utility(p, r, list(gold), cfg.fluency_weight), prompts, texts,
                            name=f"annotator_utility {cfg.annotator_utility}")
 
-    stats.update(temperature=cfg.temperature,
-                 train_temperature=cfg.temperature if cfg.train_temperature is None else cfg.train_temperature,
-                 tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
+    stats.update(temperature=cfg.temperature, train_temperature=train_temperature, tau=cfg.tau, judge=cfg.judge, model=cfg.model, completions_per_prompt=cfg.completions_per_prompt,
                  pairing=cfg.pairing, annotator_utility=cfg.annotator_utility,
                  fluency_weight=cfg.fluency_weight if utility else None)
     k = cfg.completions_per_prompt
