@@ -442,6 +442,41 @@ def width_order(examples: Sequence[Mapping[str, Any]], runs_shared_prompt: Calla
     return sorted(range(len(examples)), key=widths.__getitem__)
 
 
+# where one side of a pair is found in a response cover: (index of the covering pair, 0 its chosen / 1 its rejected)
+Slot = tuple[int, int]
+
+
+def response_cover(examples: Sequence[Mapping[str, Any]]) -> tuple[list[dict[str, list[int]]], list[tuple[Slot, Slot]]]:
+    """Each distinct ``(prompt_ids, response_ids)`` of the pairs once, two responses to a pair: ``(cover, where)``,
+    where ``cover`` holds tokenised pairs and ``where[i]`` the :data:`Slot` of example ``i``'s chosen and of its
+    rejected response in it.
+
+    For a pass whose per-response result depends on its prompt and that response alone (a fixed model's
+    log-probs or rewards), the cover gives every pair's results from fewer rows. Data labelled as all pairs of K
+    responses per prompt (``rlhf preferences --pairing all``, UltraFeedback-style sets) holds each response in
+    K-1 pairs: the demo's 12k pairs of 4 responses per prompt hold 7.9k distinct responses in 24k sides. A
+    prompt's responses pair up in the order first seen, so pairs whose responses occur nowhere else cover
+    themselves, unchanged; an odd one out is paired with itself.
+    """
+    groups: dict[tuple[int, ...], dict[tuple[int, ...], None]] = {}  # prompt -> its responses, first seen first
+    for ex in examples:
+        responses = groups.setdefault(tuple(ex["prompt_ids"]), {})
+        responses.setdefault(tuple(ex["chosen_ids"]))
+        responses.setdefault(tuple(ex["rejected_ids"]))
+    cover: list[dict[str, list[int]]] = []
+    slot: dict[tuple[tuple[int, ...], tuple[int, ...]], Slot] = {}
+    for prompt, responses in groups.items():
+        found = list(responses)
+        for j in range(0, len(found), 2):
+            a, b = found[j], found[min(j + 1, len(found) - 1)]
+            slot[prompt, a] = (len(cover), 0)
+            slot.setdefault((prompt, b), (len(cover), 1))
+            cover.append({"prompt_ids": list(prompt), "chosen_ids": list(a), "rejected_ids": list(b)})
+    where = [(slot[tuple(ex["prompt_ids"]), tuple(ex["chosen_ids"])],
+              slot[tuple(ex["prompt_ids"]), tuple(ex["rejected_ids"])]) for ex in examples]
+    return cover, where
+
+
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:
     """The :class:`rlhf.engine.EpochSampler` that ``rlhf reward`` draws its batches from (``group_by_length``):
     examples of similar length in the same batch, in the ``"shuffled_batches"`` order (mega-batches of

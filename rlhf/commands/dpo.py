@@ -66,7 +66,8 @@ from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
-                         concat_pairs, load_preference_rows, pair_widths, select_pairs, width_order)
+                         concat_pairs, load_preference_rows, pair_widths, response_cover, select_pairs,
+                         width_order)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -222,24 +223,30 @@ def reference_logps(reference: torch.nn.Module, examples: list[dict[str, Any]], 
                     device: Any, autocast: Any = None) -> list[tuple[float, float]]:
     """``(ref_chosen_logps, ref_rejected_logps)`` of every tokenised pair, in the order given (the precompute pass).
 
-    Pairs are batched in order of their width in the layout the forward runs (:func:`rlhf.pairs.width_order`;
-    the result does not depend on the batching: position ids come from the attention mask), so batches carry
+    A response's log-probs under a fixed model depend on its prompt and itself alone, so where responses recur
+    across pairs (all pairs of K responses per prompt: each response is in K-1 of them) the pass runs each
+    distinct prompt + response once, two to a row (:func:`rlhf.pairs.response_cover`): a third of the rows for
+    the demo's pairs of 4 responses per prompt. Where none recurs it runs the pairs as given. Rows are batched in
+    order of their width in the layout the forward runs (:func:`rlhf.pairs.width_order`; the result does not
+    depend on the batching, to float rounding: position ids come from the attention mask), so batches carry
     almost no padding; the results are put back in the original order.
     """
     was_training = getattr(reference, "training", False)  # the policy as its own reference: back to train mode
     reference.eval()
-    order = width_order(examples, functools.partial(runs_shared_prompt, reference))
-    out: list[tuple[float, float]] = [(0.0, 0.0)] * len(examples)
+    cover, where = response_cover(examples)
+    rows = cover if len(cover) < len(examples) else examples
+    order = width_order(rows, functools.partial(runs_shared_prompt, reference))
+    out: list[tuple[float, float]] = [(0.0, 0.0)] * len(rows)
     for start in range(0, len(order), batch_size):
         idx = order[start:start + batch_size]
-        batch = {k: v.to(device) for k, v in collate([examples[i] for i in idx]).items()}
+        batch = {k: v.to(device) for k, v in collate([rows[i] for i in idx]).items()}
         with autocast() if autocast is not None else contextlib.nullcontext():
             lp = pair_logps(reference, batch)
         for i, rc, rr in zip(idx, lp["chosen_logps"].float().tolist(), lp["rejected_logps"].float().tolist()):
             out[i] = (rc, rr)
     if was_training:
         reference.train()
-    return out
+    return out if rows is examples else [(out[c][side_c], out[r][side_r]) for (c, side_c), (r, side_r) in where]
 
 
 @dataclass

@@ -515,3 +515,68 @@ def test_dpo_trains_on_the_selected_pairs(tiny, tmp_path, capsys):
     assert summary["data"]["train"]["pairs"] == 8 and summary["data"]["train"]["rows_read"] == 24
     err = capsys.readouterr().err
     assert "pair_selection best_vs_worst kept 8 pairs, one per prompt, of 24" in err and "grouped by prompt_id" in err
+
+
+# ----------------------------------------------------------------------------- the pre-pass over distinct responses
+def _all_pairs_rows(n_prompts: int, k: int, seed: int) -> list[dict[str, str]]:
+    """All k(k-1)/2 pairs of k completions of each of n_prompts openings (``rlhf preferences --pairing all``)."""
+    from rlhf.tasks.sentiment import sample_review
+
+    rng = random.Random(seed)
+    by_prompt: dict[str, list[str]] = {}
+    while sum(len(v) == k for v in by_prompt.values()) < n_prompts:
+        prompt, completion = sample_review(rng)
+        found = by_prompt.setdefault(prompt, [])
+        if len(found) < k and " " + completion not in found:
+            found.append(" " + completion)
+    return [{"prompt": p, "chosen": rs[i], "rejected": rs[j]} for p, rs in by_prompt.items() if len(rs) == k
+            for i in range(k) for j in range(i + 1, k)]
+
+
+def test_response_cover_holds_each_distinct_response_once():
+    from rlhf.pairs import response_cover
+
+    def ex(p, c, r):
+        return {"prompt_ids": list(p), "chosen_ids": list(c), "rejected_ids": list(r), "margin": 1.0}
+
+    # prompt (1,): all 10 pairs of 5 responses; prompt (2,): one pair; prompt (3, 4): a response in two pairs
+    five = [(10 + i, 0) for i in range(5)]
+    examples = [ex((1,), five[i], five[j]) for i in range(5) for j in range(i + 1, 5)]
+    examples += [ex((2,), (7, 0), (8, 0)), ex((3, 4), (5, 0), (6, 0)), ex((3, 4), (9, 0), (5, 0))]
+    cover, where = response_cover(examples)
+    # ceil(distinct / 2) rows per prompt: 3 + 1 + 2, each distinct (prompt, response) in one of them
+    assert len(cover) == 6
+    seen = [(tuple(c["prompt_ids"]), tuple(c[side])) for c in cover for side in ("chosen_ids", "rejected_ids")]
+    distinct = {(tuple(e["prompt_ids"]), tuple(e[s])) for e in examples for s in ("chosen_ids", "rejected_ids")}
+    assert set(seen) == distinct and len(seen) - len(distinct) == 2  # prompt (1,)'s and (3, 4)'s odd ones out
+    for e, slots in zip(examples, where):
+        for side, (row, at) in zip(("chosen_ids", "rejected_ids"), slots):
+            assert cover[row]["prompt_ids"] == e["prompt_ids"]
+            assert cover[row][("chosen_ids", "rejected_ids")[at]] == e[side]
+    # pairs whose responses recur nowhere cover themselves, in order
+    alone = examples[:1] + examples[-3:-1]
+    cover, where = response_cover(alone)
+    assert cover == [{k: e[k] for k in ("prompt_ids", "chosen_ids", "rejected_ids")} for e in alone]
+    assert where == [((i, 0), (i, 1)) for i in range(3)]
+
+
+def test_reference_pass_runs_each_distinct_response_once(tiny, tmp_path, monkeypatch):
+    """All pairs of 4 responses per prompt: the pre-pass gives each pair's log-probs as that pair alone does,
+    from a third of the rows (each distinct response once, two to a row)."""
+    import rlhf.commands.dpo as dpo
+
+    data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(3, 4, seed=3))
+    model, tok = _load(tiny["model"])
+    model = _perturbed(model, seed=2).eval()
+    examples, _ = build_preference_dataset(str(data), tok, max_length=64)
+    assert len(examples) == 18
+    collate = DPOCollator(PreferenceCollator(tok.pad_token_id))
+    rows, real = [], dpo.pair_logps
+    monkeypatch.setattr(dpo, "pair_logps", lambda m, b: rows.append(b["chosen_input_ids"].shape[0]) or real(m, b))
+    ref = dpo.reference_logps(model, examples, collate, batch_size=4, device="cpu")
+    assert sum(rows) == 6  # 3 prompts x 4 responses, two to a row (18 pairs, 36 sides)
+    monkeypatch.setattr(dpo, "pair_logps", real)
+    with torch.no_grad():
+        alone = [real(model, collate([e])) for e in examples]
+    torch.testing.assert_close(torch.tensor(ref), torch.tensor([[a["chosen_logps"].item(), a["rejected_logps"].item()]
+                                                                for a in alone]), atol=1e-5, rtol=1e-5)
