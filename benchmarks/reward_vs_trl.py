@@ -12,7 +12,11 @@ grad clipping 1.0, no evaluation, no checkpointing during the loop, seed 0.
 
 Contenders (each library's defaults otherwise):
 
-* ``rlhf`` -- :func:`rlhf.commands.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``);
+* ``rlhf`` -- :func:`rlhf.commands.reward.train_reward` with its defaults: length-grouped batches (``group_by_length``),
+  and on pairs whose responses recur (the demo's: all 6 pairs of 4 responses per prompt) each prompt's pairs in
+  one batch with each distinct response run once (``group_responses``; about 30 pairs a step of ``--batch_size``
+  32, and its ``loop pairs/s`` counts the pairs it trained on);
+* ``rlhf (no response grouping)`` (only when named) -- ``group_responses: false``: the pairs batched one by one;
 * ``trl`` -- ``trl.RewardTrainer``: random batches (its default);
 * ``trl (group_by_length)`` -- ``train_sampling_strategy="group_by_length"`` with a precomputed ``length`` column
   (and ``remove_unused_columns=False`` so the sampler can see it): transformers' ``LengthGroupedSampler``, TRL's
@@ -66,7 +70,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TRL = ["trl", "trl (group_by_length)", "trl (bf16)", "trl (bf16 + group_by_length)", "trl (bf16 + eager + group_by_length)"]
 # The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (RewardConfig.bf16 is True unless
 # fp16 is set, on CPU too); the others are fp32 like ours (benchmarks/README.md).
-CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)", "rlhf (bf16)"]
+# "rlhf (no response grouping)": group_responses false, the pairs batched one by one even where responses recur
+CONTENDERS = ["rlhf", *TRL, "rlhf (no grouping)", "rlhf (no response grouping)", "rlhf (bf16)"]
 DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
@@ -86,6 +91,7 @@ def _worker(args: argparse.Namespace) -> dict:
                            batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length, lr=args.lr,
                            lr_scheduler="cosine", warmup_ratio=0.0, max_grad_norm=1.0, seed=0, log_every=10,
                            save_every=0, tensorboard=False, group_by_length=args.worker != "rlhf (no grouping)",
+                           group_responses=args.worker != "rlhf (no response grouping)",
                            precision="bf16" if "bf16" in args.worker else "fp32")
         summary = train_reward(cfg)
         wall = time.perf_counter() - t0

@@ -477,6 +477,74 @@ def response_cover(examples: Sequence[Mapping[str, Any]]) -> tuple[list[dict[str
     return cover, where
 
 
+def response_groups(examples: Sequence[Mapping[str, Any]], max_pairs: int) -> list[list[int]]:
+    """The indices of the pairs that share a response, together: the connected components of the pairs linked
+    by a common ``(prompt_ids, response_ids)``, in order of their first pair, each cut into chunks of at most
+    ``max_pairs`` pairs. All pairs of K responses of a prompt form one group; a pair whose responses occur
+    nowhere else is a group of its own."""
+    if max_pairs < 1:
+        raise ValueError(f"max_pairs must be >= 1, got {max_pairs}")
+    parent = list(range(len(examples)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    first: dict[tuple[tuple[int, ...], tuple[int, ...]], int] = {}  # (prompt, response) -> a pair holding it
+    for i, ex in enumerate(examples):
+        prompt = tuple(ex["prompt_ids"])
+        for side in ("chosen_ids", "rejected_ids"):
+            j = first.setdefault((prompt, tuple(ex[side])), i)
+            a, b = root(i), root(j)
+            if a != b:
+                parent[max(a, b)] = min(a, b)  # the earlier pair roots its group
+    components: dict[int, list[int]] = {}
+    for i in range(len(examples)):
+        components.setdefault(root(i), []).append(i)
+    return [members[k:k + max_pairs] for members in components.values() for k in range(0, len(members), max_pairs)]
+
+
+@dataclass
+class ResponseCoverCollator:
+    """Collates a batch of pair groups (lists of tokenised pairs, :func:`response_groups`) with each distinct
+    prompt + response of the batch once: :class:`PreferenceCollator` over the batch's :func:`response_cover`
+    rows, plus ``chosen_index`` / ``rejected_index`` ``[P]`` (each pair's place in the rows' outputs flattened
+    as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own ``margin`` /
+    ``p_chosen``. A batch in which no response recurs is collated as its pairs, without indices."""
+
+    pairs: PreferenceCollator
+
+    def __call__(self, groups: Iterable[Sequence[Mapping[str, Any]]]) -> dict[str, torch.Tensor]:
+        examples = [ex for group in groups for ex in group]
+        cover, where = response_cover(examples)
+        if len(cover) == len(examples):
+            return self.pairs(examples)
+        out = self.pairs(cover)
+        out["chosen_index"] = torch.tensor([2 * row + side for (row, side), _ in where])
+        out["rejected_index"] = torch.tensor([2 * row + side for _, (row, side) in where])
+        for key in PAIR_SCALARS:
+            if all(key in ex for ex in examples):
+                out[key] = torch.tensor([float(ex[key]) for ex in examples], dtype=torch.float32)
+        return out
+
+
+def pair_values(chosen: torch.Tensor, rejected: torch.Tensor, batch: Mapping[str, torch.Tensor]
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pair ``(chosen, rejected)`` values from the per-row values of a batch's rows: the rows' own values,
+    or, for a :class:`ResponseCoverCollator` batch, each pair's two gathered from the cover rows."""
+    if "chosen_index" not in batch:
+        return chosen, rejected
+    flat = torch.stack([chosen, rejected], 1).flatten()
+    return flat[batch["chosen_index"]], flat[batch["rejected_index"]]
+
+
+def batch_pairs(batch: Mapping[str, torch.Tensor]) -> int:
+    """The number of pairs of a collated batch (a :class:`ResponseCoverCollator` batch has fewer rows)."""
+    return len(batch["chosen_index"] if "chosen_index" in batch else batch["chosen_input_ids"])
+
+
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:
     """The :class:`rlhf.engine.EpochSampler` that ``rlhf reward`` draws its batches from (``group_by_length``):
     examples of similar length in the same batch, in the ``"shuffled_batches"`` order (mega-batches of

@@ -189,6 +189,13 @@ reward:
   warmup_ratio: 0.05
   eval_every: 200  # was 25, then 100: each pass over the 1,200 held-out pairs costs ~1 s; the model is the same
   log_every: 5
+  # Pairs batched one by one, as before group_responses (the stage's default: each prompt's 6 pairs in one batch,
+  # its 4 responses run once). Tried on this file's SFT model and pairs (2026-12-25, runs/demo_w, 2 threads,
+  # each chain prefs -> eval; 200 x 2 samples at seed 0, then 200 x 8 at seed 1): grouped, 1 epoch: RM 0.825 /
+  # 0.891, Pearson 0.926, its training 1.5x the pairs/s (1592 against 1058), PPO +0.660 at KL 1.25 with 89.0% /
+  # 89.6% grammatical; grouped, 2 epochs (the stage 25 s against 19): RM 0.839, Pearson 0.943, PPO +0.639 at 1.20
+  # with 88.7% / 90.3%. Against this setting's RM 0.833, Pearson 0.939, PPO +0.656 at 1.37 with 90.75% / 92.2%.
+  group_responses: false
 ppo:
   # kl_coef 0.25, tried 2026-12-25 and not kept. 1-thread trials on this file's SFT and reward model, 200 prompts
   # x 8 samples at T=1, sampling seeds 1 / 2 (seed 0 x 2, the demo's own evaluation, in brackets): 0.25 +0.701 /

@@ -7,8 +7,12 @@ saved as such, so plain transformers and TRL load the result. The loss
 
     -log sigmoid(r(x, y_chosen) - r(x, y_rejected) - margin) + center_coef * (r_chosen + r_rejected)^2
 
-Each micro-batch is ONE forward pass over ``[chosen; rejected]`` stacked to ``[2B, T]``
-(:func:`rlhf.pairs.concat_pairs`). Metrics use TRL's RewardTrainer names: ``train/accuracy``,
+Each micro-batch is ONE forward pass: one row per pair with the prompt computed once
+(:func:`rlhf.sequence.shared_prompt_layout`) where the model supports it, else ``[chosen; rejected]`` stacked to
+``[2B, T]`` (:func:`rlhf.pairs.concat_pairs`). Where responses recur across pairs (all pairs of K responses per
+prompt, as ``rlhf preferences --pairing all`` writes), ``group_responses`` batches the pairs that share them
+together and runs each distinct response once per batch (InstructGPT's batching): the K(K-1)/2 comparisons of a
+prompt cost K responses' forward, about 2x the pairs/s on the demo's pairs of 4 responses per prompt. Metrics use TRL's RewardTrainer names: ``train/accuracy``,
 ``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
 held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
@@ -43,12 +47,16 @@ from rlhf.models import count_parameters, fit_max_length, load_reward_model, loa
 from rlhf.pairs import (
     PreferenceCollator,
     PreferenceStats,
+    ResponseCoverCollator,
+    batch_pairs,
     build_preference_dataset,
     concat_pairs,
     encode_prompt_response,
     fit_to_length,
     load_preference_rows,
+    pair_values,
     pair_widths,
+    response_groups,
 )
 from rlhf.reward_model import reward_scores, score_sequences
 from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
@@ -80,6 +88,11 @@ class RewardConfig(TrainConfig):
                                     "first, then the responses' tails)")
     group_by_length: bool = option(True, "batch pairs of similar length together (less padding, ~1.5x faster on "
                                    "the sentiment pairs); the order is still a seeded shuffle per epoch")
+    group_responses: bool = option(True, "where responses recur across pairs (all pairs of K responses per prompt), "
+                                   "batch the pairs that share them together and run each distinct response once "
+                                   "per batch: all K(K-1)/2 comparisons of a prompt from K sequences, as InstructGPT "
+                                   "trains its reward model (about 3x the pairs/s at K = 4); batch_size still counts "
+                                   "pairs. No effect on data where no response recurs")
     padding_side: Literal["left", "right"] = option("right", "padding side of training batches (scores do not "
                                                     "depend on it: position ids come from the attention mask)")
     eval_batch_size: int = option(64, "pairs per evaluation batch per process")
@@ -146,18 +159,27 @@ def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], *, margi
                 center_coef: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """The Bradley-Terry loss of a micro-batch and its stats as ``train/...`` metrics (plus the token count);
     ``margin`` (unless the batch has its own) and ``center_coef`` are :func:`rl_core.preference.bradley_terry_loss`'s."""
-    chosen, rejected = pair_rewards(model, batch)
+    chosen, rejected = pair_values(*pair_rewards(model, batch), batch)
     loss, stats = bradley_terry_loss(chosen, rejected, margin=_margin(batch, margin), center_coef=center_coef)
     out = {f"train/{k}": v for k, v in stats.items() if k != "loss"}  # the engine logs train/loss itself
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
     return loss, out
 
 
+def reward_step_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: RewardConfig,
+                     count_fn: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """:func:`reward_loss` of a training micro-batch: its mean, or with ``count_fn`` (batches of grouped pairs,
+    whose pair counts differ) its sum over the batch's pairs, which :meth:`rlhf.engine.Run.accumulate` turns
+    into the mean over the step's pairs."""
+    loss, stats = reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef)
+    return (loss * count_fn(batch) if count_fn is not None else loss), stats
+
+
 def reward_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], margin: float = 0.0
                      ) -> dict[str, torch.Tensor]:
     """Per-pair sums for held-out metrics (``[B]`` each): BT loss, correct, margin, reward sum and square; with
     the annotators' ``p_chosen``: the ceiling max(p, 1 - p) and the expected correctness of the model's pick."""
-    chosen, rejected = pair_rewards(model, batch)
+    chosen, rejected = pair_values(*pair_rewards(model, batch), batch)
     m = _margin(batch, margin)
     diff = chosen - rejected
     nll = -torch.nn.functional.logsigmoid(diff - (m if m is not None else 0.0))
@@ -183,6 +205,28 @@ def eval_metrics(totals: dict[str, float]) -> dict[str, float]:
         out["eval/bayes_accuracy"] = totals["bayes"] / n
         out["eval/expected_accuracy"] = totals["expected_correct"] / n
     return out
+
+
+def grouped_loader(run: Run, cfg: RewardConfig, train_set: list[dict[str, Any]], widths: list[int],
+                   collate: PreferenceCollator) -> tuple[Any, Any]:
+    """``(train_dl, count_fn)``: the training loader over the pairs (``count_fn`` None), or, with
+    ``group_responses`` where responses recur, over groups of the pairs that share them
+    (:func:`rlhf.pairs.response_groups`, at most ``batch_size`` pairs each), as many groups per batch as make
+    ``batch_size`` pairs on average, collated with each distinct response once
+    (:class:`rlhf.pairs.ResponseCoverCollator`); batches then hold unequal numbers of pairs, so the step's loss
+    is the mean over its pairs (``count_fn``: the pairs of a batch). Ouyang et al. 2022 (InstructGPT) train on
+    all K(K-1)/2 comparisons of a prompt as one batch element: K forward passes instead of K(K-1)/2 pairs', and
+    each response is in one gradient step per epoch, not K-1."""
+    groups = response_groups(train_set, cfg.batch_size) if cfg.group_responses else []
+    if len(groups) in (0, len(train_set)):
+        return run.dataloader(train_set, collate, shuffle=True, lengths=widths, length_order="shuffled_batches"), None
+    per_batch = max(1, round(cfg.batch_size * len(groups) / len(train_set)))
+    run.print(f"reward: {len(train_set):,} pairs in {len(groups):,} groups that share responses, {per_batch} groups "
+              "a batch: each batch runs its distinct responses once (group_responses)")
+    loader = run.dataloader([[train_set[i] for i in g] for g in groups], ResponseCoverCollator(collate),
+                            batch_size=per_batch, shuffle=True, lengths=[max(widths[i] for i in g) for g in groups],
+                            length_order="shuffled_batches")
+    return loader, batch_pairs
 
 
 def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
@@ -315,7 +359,7 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # group_by_length: megabatches of 8 batches sorted by the width of the layout the forward runs, then the
     # batches shuffled (rlhf.engine.EpochSampler)
     widths = pair_widths(train_set, functools.partial(runs_shared_prompt, model))
-    train_dl = run.dataloader(train_set, collate, shuffle=True, lengths=widths, length_order="shuffled_batches")
+    train_dl, count_fn = grouped_loader(run, cfg, train_set, widths, collate)
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
@@ -330,10 +374,10 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 6. train: one forward over [chosen; rejected] per micro-batch, BT loss, clip + guard + step, log, eval, save
     pairs_seen, t_start, t_other = 0, time.perf_counter(), 0.0  # throughput excludes evaluation and saving
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(model, micro_batches,
-                               lambda batch: reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef))
+        stats = run.accumulate(model, micro_batches, lambda batch: reward_step_loss(model, batch, cfg, count_fn),
+                               count_fn=count_fn)
         stats |= run.optimizer_step(model, optimizer, scheduler)
-        pairs_seen += sum(len(b["chosen_input_ids"]) for b in micro_batches)
+        pairs_seen += sum(batch_pairs(b) for b in micro_batches)
         run.track(stats)
         t = time.perf_counter()
         if run.due(cfg.eval_every):

@@ -184,3 +184,126 @@ def test_utility_pearson_is_reported_where_the_gold_rows_carry_a_utility(setup, 
         {"gold_pearson": summary["eval_gold_pearson"], "utility_pearson": summary["eval_utility_pearson"]}, abs=1e-5)
     # rows without a utility: gold only
     assert "eval_utility_pearson" not in train_reward(_cfg(root, "run_g", max_steps=1, eval_every=0))
+
+
+# ----------------------------------------------------------------------------- pairs that share responses
+def _all_pairs(n_prompts, k, seed):
+    """All k(k-1)/2 pairs of k completions of each of n_prompts openings, chosen = higher gold score, with
+    margins that differ from pair to pair."""
+    rng = random.Random(seed)
+    found: dict[str, list[str]] = {}
+    while sum(len(v) == k for v in found.values()) < n_prompts:
+        p, c = sample_review(rng)
+        rs = found.setdefault(p, [])
+        if len(rs) < k and c not in rs and gold_score([c])[0] not in gold_score(rs):
+            rs.append(c)
+    rows = []
+    for p, rs in found.items():
+        if len(rs) == k:
+            for i in range(k):
+                for j in range(i + 1, k):
+                    a, b = sorted((rs[i], rs[j]), key=lambda t: -gold_score([t])[0])
+                    rows.append({"prompt": p, "chosen": a, "rejected": b, "margin": 0.1 * (len(rows) % 3)})
+    return rows
+
+
+def test_response_groups_are_the_pairs_linked_by_a_shared_response():
+    from rlhf.pairs import response_groups
+
+    def ex(p, c, r):
+        return {"prompt_ids": [p], "chosen_ids": [c], "rejected_ids": [r]}
+
+    # prompt 1: a-b, c-d (apart), then b-c links them; prompt 2: the same response ids, another prompt
+    examples = [ex(1, 10, 11), ex(1, 12, 13), ex(2, 10, 11), ex(1, 11, 12), ex(3, 5, 6)]
+    assert response_groups(examples, max_pairs=8) == [[0, 1, 3], [2], [4]]
+    assert response_groups(examples, max_pairs=2) == [[0, 1], [3], [2], [4]]
+
+    # against a naive closure: i, j in one group iff linked by a chain of shared (prompt, response)
+    rng = random.Random(0)
+    examples = [ex(rng.randrange(3), rng.randrange(8), rng.randrange(8)) for _ in range(40)]
+    sides = [{(e["prompt_ids"][0], e["chosen_ids"][0]), (e["prompt_ids"][0], e["rejected_ids"][0])} for e in examples]
+    reach = [{i} for i in range(len(examples))]
+    for _ in range(len(examples)):
+        reach = [set().union(*(reach[j] for j in range(len(examples)) if sides[j] & set().union(*(sides[k] for k in r))))
+                 for r in reach]
+    groups = response_groups(examples, max_pairs=len(examples))
+    assert sorted(i for g in groups for i in g) == list(range(len(examples)))
+    assert all(set(g) == reach[g[0]] for g in groups)
+
+
+def test_grouped_batch_gives_each_pair_its_own_rewards_and_loss(setup, tmp_path):
+    """A batch of groups runs each distinct response once; every pair's rewards, its BT loss and the gradients
+    equal those of the same pairs collated one per row."""
+    from rlhf.pairs import PreferenceCollator, ResponseCoverCollator, build_preference_dataset, response_groups
+
+    root, tok = setup
+    path = tmp_path / "all.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _all_pairs(3, 4, seed=1)))
+    examples, _ = build_preference_dataset(path, tok)
+    groups = response_groups(examples, max_pairs=16)
+    assert [len(g) for g in groups] == [6, 6, 6]
+    plain = PreferenceCollator(tok.pad_token_id)
+    grouped = ResponseCoverCollator(plain)([[examples[i] for i in g] for g in groups])
+    flat = plain([examples[i] for g in groups for i in g])
+    assert grouped["chosen_input_ids"].shape[0] == 6 and flat["chosen_input_ids"].shape[0] == 18
+    assert torch.equal(grouped["margin"], flat["margin"]) and len(set(flat["margin"].tolist())) == 3
+    from rlhf.commands.reward import reward_step_loss
+    from rlhf.pairs import batch_pairs
+
+    model = load_reward_model(str(root / "lm"), tok)
+    cfg = _cfg(root, "unused", center_coef=0.01)
+    out = {}
+    for name, batch, count in (("grouped", grouped, batch_pairs), ("flat", flat, None)):
+        model.zero_grad()
+        loss, stats = reward_step_loss(model, batch, cfg, count)
+        loss = loss / batch_pairs(batch) if count else loss
+        loss.backward()
+        out[name] = (float(loss.detach()), stats["train/accuracy"], {n: p.grad.clone() for n, p in model.named_parameters()})
+    assert out["grouped"][0] == pytest.approx(out["flat"][0], rel=1e-5)
+    assert out["grouped"][1] == out["flat"][1]
+    for n, g in out["flat"][2].items():
+        torch.testing.assert_close(out["grouped"][2][n], g, atol=1e-6, rtol=1e-4, msg=n)
+    # a batch in which no response recurs is the plain one
+    alone = [[examples[groups[0][0]]], [examples[groups[1][0]]]]
+    assert ResponseCoverCollator(plain)(alone).keys() == plain([g[0] for g in alone]).keys()
+
+
+def test_group_responses_trains_on_groups_and_leaves_other_data_alone(setup, tmp_path):
+    root, tok = setup
+    path = tmp_path / "all.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _all_pairs(8, 4, seed=2)))
+    seen = []
+    import rlhf.commands.reward as reward
+
+    real = reward.reward_loss
+    reward.reward_loss = lambda m, b, **kw: seen.append(reward.batch_pairs(b)) or real(m, b, **kw)
+    try:
+        summary = train_reward(_cfg(root, "grouped", train_data=str(path), batch_size=12, max_steps=0, num_epochs=1,
+                                    eval_every=0, gold_eval_data=None))
+    finally:
+        reward.reward_loss = real
+    # 8 groups of 6 pairs, 2 groups a batch: 4 steps of 12 pairs, all 48 pairs once
+    assert summary["steps"] == 4 and seen == [12, 12, 12, 12]
+    # data where no response recurs: the same run with the option on and off, bit for bit
+    a = train_reward(_cfg(root, "on", max_steps=3, eval_every=0, gold_eval_data=None))
+    b = train_reward(_cfg(root, "off", max_steps=3, eval_every=0, gold_eval_data=None, group_responses=False))
+    assert a["train_loss"] == b["train_loss"]
+    wa, wb = load_file(str(root / "on" / "model.safetensors")), load_file(str(root / "off" / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_group_responses_resume_continues_exactly(setup, tmp_path):
+    import shutil
+
+    root, _ = setup
+    path = tmp_path / "all.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _all_pairs(8, 4, seed=3)))
+    kw = dict(train_data=str(path), batch_size=12, max_steps=4, save_every=2, eval_every=0, gold_eval_data=None)
+    train_reward(_cfg(root, "g_full", **kw))
+    cfg = _cfg(root, "g_cut", **kw)
+    train_reward(cfg)
+    shutil.rmtree(root / "g_cut" / "checkpoints" / "step-0000004")
+    (root / "g_cut" / "model.safetensors").unlink()
+    assert train_reward(cfg, resume=True)["resumed_from"].endswith("step-0000002")
+    a, b = load_file(str(root / "g_full" / "model.safetensors")), load_file(str(root / "g_cut" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
