@@ -14,6 +14,11 @@ Contenders:
 * ``rlhf`` -- :func:`rlhf.commands.dpo.train_dpo`, defaults: reference log-probs precomputed once, reference freed;
 * ``rlhf (live ref)`` -- ``precompute_ref: false`` (the reference model runs on every batch);
 * ``rlhf (HF forward)`` -- ``fast_forward: off``: our loop on transformers' own forward (not run by default);
+* ``rlhf (no response grouping)`` -- ``group_responses: false`` (not run by default). By default, on pairs whose
+  responses recur (the demo's: all 6 pairs of 4 responses per prompt), ours batches the pairs that share
+  responses together and runs each distinct response once per batch, and its pre-pass runs each distinct response
+  once: its steps then hold about ``--batch_size`` pairs (whole groups), and its pairs/s count the pairs it trained
+  on (``train_pairs`` of its summary);
 * ``trl`` -- ``trl.DPOTrainer`` with its defaults (``precompute_ref_log_probs=False``: the reference runs on
   every batch), except: fp32 (``bf16=False``), no activation checkpointing (neither side checkpoints), no
   reporting; same lr / schedule / warm-up / grad clipping / seed. It saves what ours saves: its default
@@ -76,7 +81,7 @@ TRL = ["trl", "trl (precompute)", "trl (group_by_length)", "trl (group_by_length
 # The "(bf16)" contenders train under bf16 autocast, which is TRL's own default (DPOConfig.bf16 is True unless
 # fp16 is set, on CPU too); the others are fp32 like ours. On a CPU with AMX its matrix products are several
 # times faster (benchmarks/README.md).
-CONTENDERS = ["rlhf", "rlhf (live ref)", "rlhf (HF forward)", "rlhf (bf16)", *TRL]
+CONTENDERS = ["rlhf", "rlhf (live ref)", "rlhf (HF forward)", "rlhf (bf16)", "rlhf (no response grouping)", *TRL]
 DEFAULT_CONTENDERS = ["rlhf", *TRL]
 
 
@@ -110,7 +115,7 @@ def _worker(args: argparse.Namespace) -> dict:
                         batch_size=args.batch_size, max_steps=args.steps, max_length=args.max_length,
                         beta=args.beta, lr_scheduler="linear", log_every=args.steps, save_every=0,
                         save_models=False, tensorboard=False, precompute_ref=args.worker != "rlhf (live ref)",
-                        ref_batch_size=args.batch_size,
+                        ref_batch_size=args.batch_size, group_responses=args.worker != "rlhf (no response grouping)",
                         fast_forward="off" if args.worker == "rlhf (HF forward)" else "auto",
                         precision="bf16" if "bf16" in args.worker else "fp32", **common)
         t0 = time.perf_counter()
@@ -118,6 +123,7 @@ def _worker(args: argparse.Namespace) -> dict:
         wall = time.perf_counter() - t0
         loop = summary["train_time_s"]
         loss = summary["train"].get("train/loss")
+        n_pairs = summary["train_pairs"]  # grouped pairs: steps of whole groups, about batch_size pairs each
     else:
         import transformers
         from datasets import load_dataset

@@ -511,10 +511,11 @@ class ResponseCoverCollator:
     """Collates a batch of pair groups (lists of tokenised pairs, :func:`response_groups`) with each distinct
     prompt + response of the batch once: :class:`PreferenceCollator` over the batch's :func:`response_cover`
     rows, plus ``chosen_index`` / ``rejected_index`` ``[P]`` (each pair's place in the rows' outputs flattened
-    as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own ``margin`` /
-    ``p_chosen``. A batch in which no response recurs is collated as its pairs, without indices."""
+    as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own ``per_pair`` columns
+    (``margin``, ``p_chosen``). A batch in which no response recurs is collated as its pairs, without indices."""
 
-    pairs: PreferenceCollator
+    pairs: Callable[[list[Any]], dict[str, torch.Tensor]]  # a PreferenceCollator, or one around it
+    per_pair: tuple[str, ...] = PAIR_SCALARS  # the pairs' own columns, carried as [P] float tensors
 
     def __call__(self, groups: Iterable[Sequence[Mapping[str, Any]]]) -> dict[str, torch.Tensor]:
         examples = [ex for group in groups for ex in group]
@@ -524,7 +525,7 @@ class ResponseCoverCollator:
         out = self.pairs(cover)
         out["chosen_index"] = torch.tensor([2 * row + side for (row, side), _ in where])
         out["rejected_index"] = torch.tensor([2 * row + side for _, (row, side) in where])
-        for key in PAIR_SCALARS:
+        for key in self.per_pair:
             if all(key in ex for ex in examples):
                 out[key] = torch.tensor([float(ex[key]) for ex in examples], dtype=torch.float32)
         return out
@@ -543,6 +544,34 @@ def pair_values(chosen: torch.Tensor, rejected: torch.Tensor, batch: Mapping[str
 def batch_pairs(batch: Mapping[str, torch.Tensor]) -> int:
     """The number of pairs of a collated batch (a :class:`ResponseCoverCollator` batch has fewer rows)."""
     return len(batch["chosen_index"] if "chosen_index" in batch else batch["chosen_input_ids"])
+
+
+def pair_loader(run: Any, train_set: list[dict[str, Any]], widths: list[int], collate: Callable[[list[Any]], Any], *,
+                group_responses: bool, length_order: Any = "transformers", per_pair: Sequence[str] = PAIR_SCALARS
+                ) -> tuple[torch.utils.data.DataLoader, Callable[[Mapping[str, torch.Tensor]], int] | None]:
+    """``(train_dl, count_fn)`` of a pair stage (:meth:`rlhf.engine.Run.dataloader`, shuffled, grouped by
+    ``widths`` in ``length_order``): over the pairs (``count_fn`` None), or, with ``group_responses`` where
+    responses recur, over groups of the pairs that share them (:func:`response_groups`, at most ``batch_size``
+    pairs each), as many groups a batch as make ``batch_size`` pairs on average, collated with each distinct
+    response once (:class:`ResponseCoverCollator` around ``collate``, carrying the ``per_pair`` columns).
+    Batches then hold unequal numbers of pairs, so a step's loss must be the mean over its pairs: ``count_fn``
+    (:func:`batch_pairs`) is for :meth:`rlhf.engine.Run.accumulate`.
+
+    Ouyang et al. 2022 (InstructGPT) train their reward model on all K(K-1)/2 comparisons of a prompt as one
+    batch element: K responses' forward passes instead of K(K-1)/2 pairs', and each response in one gradient
+    step per epoch, not K-1.
+    """
+    bs = run.cfg.batch_size
+    groups = response_groups(train_set, bs) if group_responses else []
+    if len(groups) in (0, len(train_set)):
+        return run.dataloader(train_set, collate, shuffle=True, lengths=widths, length_order=length_order), None
+    per_batch = max(1, round(bs * len(groups) / len(train_set)))
+    run.print(f"{run.stage}: {len(train_set):,} pairs in {len(groups):,} groups that share responses, {per_batch} "
+              "groups a batch: each batch runs its distinct responses once (group_responses)")
+    loader = run.dataloader([[train_set[i] for i in g] for g in groups], ResponseCoverCollator(collate, tuple(per_pair)),
+                            batch_size=per_batch, shuffle=True, lengths=[max(widths[i] for i in g) for g in groups],
+                            length_order=length_order)
+    return loader, batch_pairs
 
 
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:

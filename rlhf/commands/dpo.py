@@ -66,11 +66,13 @@ from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
 from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
-                         concat_pairs, load_preference_rows, pair_widths, response_cover, select_pairs,
-                         width_order)
+                         PAIR_SCALARS, batch_pairs, concat_pairs, load_preference_rows, pair_loader, pair_values,
+                         pair_widths, response_cover, select_pairs, width_order)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
+# the precomputed reference log-probs a pair carries (DPOCollator)
+REF_KEYS = ("ref_chosen_logps", "ref_rejected_logps")
 LossType = Literal["sigmoid", "ipo", "cdpo", "hinge", "orpo", "simpo"]
 # Losses with no reference model: the policy's own likelihood is the implicit reward (ORPO, SimPO).
 REFERENCE_FREE = ("orpo", "simpo")
@@ -114,6 +116,11 @@ class DPOConfig(TrainConfig):
     ref_dtype: FrozenDtype = option("fp32", FROZEN_DTYPE_HELP)
     group_by_length: bool = option(True, "batch pairs of similar length together (transformers' group_by_length: "
                                    "megabatches of 50 batches sorted by length), so batches carry little padding")
+    group_responses: bool = option(True, "where responses recur across pairs (pair_selection all on all pairs of K "
+                                   "responses per prompt), batch the pairs that share them together and run each "
+                                   "distinct response once per batch (the same per-pair losses, about half the "
+                                   "forward at K = 4); batch_size still counts pairs. No effect where no response "
+                                   "recurs (best_vs_worst)")
     eval_batch_size: int = option(64, "pairs per evaluation batch per process")
     max_eval_pairs: int = option(0, "evaluate on at most this many held-out pairs (0 = all)")
     save_models: bool = option(True, "save the policy as an HF directory in models/step-NNNNNNN every save_every steps "
@@ -171,6 +178,16 @@ def pair_logps(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> dict[s
             "chosen_lengths": chosen_lengths, "rejected_lengths": rejected_lengths}
 
 
+def per_pair_logps(lp: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """:func:`pair_logps` of a batch's rows as each pair's (:func:`rlhf.pairs.pair_values`: a batch of grouped
+    pairs runs each distinct response once)."""
+    out: dict[str, torch.Tensor] = {}
+    for value in ("logps", "lengths"):
+        out[f"chosen_{value}"], out[f"rejected_{value}"] = pair_values(lp[f"chosen_{value}"], lp[f"rejected_{value}"],
+                                                                       batch)
+    return out
+
+
 def pair_loss(lp: dict[str, torch.Tensor], ref_chosen: torch.Tensor | None, ref_rejected: torch.Tensor | None, *,
               beta: float, loss_type: LossType, label_smoothing: float = 0.0, simpo_gamma: float = 0.5,
               sft_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
@@ -202,7 +219,7 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, b
     the loss was computed from (policy, reference and lengths). ``beta``, ``loss_type``, ``label_smoothing``:
     :func:`rl_core.preference.dpo_loss`'s.
     """
-    lp = pair_logps(policy, batch)
+    lp = per_pair_logps(pair_logps(policy, batch), batch)
     if loss_type in REFERENCE_FREE:
         ref_chosen = ref_rejected = torch.zeros_like(lp["chosen_logps"])  # unused: no reference model
     elif reference is None:
@@ -211,7 +228,7 @@ def dpo_batch_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], *, b
         ref_chosen, ref_rejected = batch["ref_chosen_logps"], batch["ref_rejected_logps"]
     else:
         with torch.no_grad():
-            ref = pair_logps(reference, batch)
+            ref = per_pair_logps(pair_logps(reference, batch), batch)
         ref_chosen, ref_rejected = ref["chosen_logps"], ref["rejected_logps"]
     loss, stats = pair_loss(lp, ref_chosen, ref_rejected, beta=beta, loss_type=loss_type,
                             label_smoothing=label_smoothing, simpo_gamma=simpo_gamma, sft_weight=sft_weight)
@@ -262,7 +279,7 @@ class DPOCollator:
         if any(has_ref) and not all(has_ref):  # a pair outside the precomputed prefix of the run's order
             raise RuntimeError("dpo: a batch mixes pairs with and without precomputed reference log-probs")
         if has_ref and all(has_ref):
-            for key in ("ref_chosen_logps", "ref_rejected_logps"):
+            for key in REF_KEYS:
                 out[key] = torch.tensor([ex[key] for ex in examples], dtype=torch.float32)
         return out
 
@@ -328,30 +345,35 @@ def precompute_reference(run: Run, cfg: DPOConfig, reference: torch.nn.Module, t
                          eval_set: list[dict[str, Any]] | None, train_dl: Any, collate: Any) -> None:
     """Store ``ref_chosen_logps`` / ``ref_rejected_logps`` in every pair the run will draw (all of them, or, when
     ``max_steps`` ends the run inside the first epoch, the prefix of the epoch-0 order it consumes) and in the
-    held-out pairs; data parallel: each process computes a contiguous share, gathered on every process."""
+    held-out pairs; data parallel: each process computes a contiguous share, gathered on every process.
+    ``train_dl`` draws the pairs, or groups of them (``group_responses``: lists of ``train_set``'s very pairs)."""
     # (a run resumed on another process count drew its first steps with the checkpoint's count: bound both)
     processes = max(run.accelerator.num_processes, run.resume_processes)
-    drawn = cfg.max_steps * cfg.grad_accum_steps * cfg.batch_size * processes
-    used = list(train_dl.sampler)[:drawn] if 0 < drawn < len(train_set) else range(len(train_set))
-    for examples in ([train_set[i] for i in used], eval_set or []):
+    items = train_dl.dataset
+    drawn = cfg.max_steps * cfg.grad_accum_steps * train_dl.batch_size * processes
+    used = list(train_dl.sampler)[:drawn] if 0 < drawn < len(items) else range(len(items))
+    picked = [pair for i in used for pair in (items[i] if items is not train_set else [items[i]])]
+    for examples in (picked, eval_set or []):
         ref = run.map_sharded(lambda part: reference_logps(reference, part, collate, batch_size=cfg.ref_batch_size,
                                                            device=run.accelerator.device,
                                                            autocast=run.accelerator.autocast), examples)
         for ex, (rc, rr) in zip(examples, ref):
             ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
-    run.print(f"dpo: reference log-probs of {len(used)} training and {len(eval_set or [])} held-out pairs "
+    run.print(f"dpo: reference log-probs of {len(picked)} training and {len(eval_set or [])} held-out pairs "
               "precomputed; reference model freed")
 
 
 def train_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
-               reference: torch.nn.Module | None) -> tuple[torch.Tensor, dict[str, float]]:
-    """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count."""
+               reference: torch.nn.Module | None, count_fn: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count; with
+    ``count_fn`` (batches of grouped pairs, whose pair counts differ) the loss summed over the batch's pairs, which
+    :meth:`rlhf.engine.Run.accumulate` turns into the mean over the step's pairs."""
     loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
                                     label_smoothing=cfg.label_smoothing, reference=reference,
                                     simpo_gamma=cfg.simpo_gamma, sft_weight=cfg.sft_weight)
     out = {k: stats[k] for k in (*STAT_NAMES, "nll_loss") if k in stats}
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
-    return loss, out
+    return (loss * count_fn(batch) if count_fn is not None else loss), out
 
 
 def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
@@ -428,8 +450,9 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 4. the training order (a function of seed and epoch only; group_by_length: transformers' megabatches,
     #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed (a resumed
     #    run too: the policy holds the starting weights until setup_training restores the checkpoint's)
-    train_dl = run.dataloader(train_set, collate, shuffle=True,
-                              lengths=pair_widths(train_set, functools.partial(runs_shared_prompt, policy)))
+    widths = pair_widths(train_set, functools.partial(runs_shared_prompt, policy))
+    train_dl, count_fn = pair_loader(run, train_set, widths, collate, group_responses=cfg.group_responses,
+                                     per_pair=PAIR_SCALARS + REF_KEYS)
     reference_pass_s = 0.0  # the pre-pass's wall time: outside the training loop's, but the same work per pair
     if cfg.precompute_ref and reference is not None:
         t0 = time.perf_counter()
@@ -450,9 +473,12 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     initial = run.initial_evaluation(evaluate, data_metrics(train_stats, "pairs"))
 
     # 7. train: one concatenated policy forward per micro-batch, DPO loss, clip + guard + step, log, eval, save
+    pairs_seen = 0
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(policy, micro_batches, lambda batch: train_loss(policy, batch, cfg, reference))
+        stats = run.accumulate(policy, micro_batches, lambda batch: train_loss(policy, batch, cfg, reference, count_fn),
+                               count_fn=count_fn)
         stats |= run.optimizer_step(policy, optimizer, scheduler)
+        pairs_seen += sum(batch_pairs(b) for b in micro_batches)
         run.track(stats)
         if eval_dl is not None and run.due(cfg.eval_every):
             run.log(evaluate())
@@ -474,6 +500,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "precompute_ref": cfg.precompute_ref,
         "reference_model_loaded": reference_model_loaded,
         "reference_pass_s": reference_pass_s,
+        "train_pairs": pairs_seen * run.accelerator.num_processes,  # this run's (a resumed run: since the resume)
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,

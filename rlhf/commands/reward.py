@@ -47,16 +47,15 @@ from rlhf.models import count_parameters, fit_max_length, load_reward_model, loa
 from rlhf.pairs import (
     PreferenceCollator,
     PreferenceStats,
-    ResponseCoverCollator,
     batch_pairs,
     build_preference_dataset,
     concat_pairs,
     encode_prompt_response,
     fit_to_length,
     load_preference_rows,
+    pair_loader,
     pair_values,
     pair_widths,
-    response_groups,
 )
 from rlhf.reward_model import reward_scores, score_sequences
 from rlhf.sequence import core_model, shared_prompt_layout, supports_shared_prompt
@@ -207,28 +206,6 @@ def eval_metrics(totals: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def grouped_loader(run: Run, cfg: RewardConfig, train_set: list[dict[str, Any]], widths: list[int],
-                   collate: PreferenceCollator) -> tuple[Any, Any]:
-    """``(train_dl, count_fn)``: the training loader over the pairs (``count_fn`` None), or, with
-    ``group_responses`` where responses recur, over groups of the pairs that share them
-    (:func:`rlhf.pairs.response_groups`, at most ``batch_size`` pairs each), as many groups per batch as make
-    ``batch_size`` pairs on average, collated with each distinct response once
-    (:class:`rlhf.pairs.ResponseCoverCollator`); batches then hold unequal numbers of pairs, so the step's loss
-    is the mean over its pairs (``count_fn``: the pairs of a batch). Ouyang et al. 2022 (InstructGPT) train on
-    all K(K-1)/2 comparisons of a prompt as one batch element: K forward passes instead of K(K-1)/2 pairs', and
-    each response is in one gradient step per epoch, not K-1."""
-    groups = response_groups(train_set, cfg.batch_size) if cfg.group_responses else []
-    if len(groups) in (0, len(train_set)):
-        return run.dataloader(train_set, collate, shuffle=True, lengths=widths, length_order="shuffled_batches"), None
-    per_batch = max(1, round(cfg.batch_size * len(groups) / len(train_set)))
-    run.print(f"reward: {len(train_set):,} pairs in {len(groups):,} groups that share responses, {per_batch} groups "
-              "a batch: each batch runs its distinct responses once (group_responses)")
-    loader = run.dataloader([[train_set[i] for i in g] for g in groups], ResponseCoverCollator(collate),
-                            batch_size=per_batch, shuffle=True, lengths=[max(widths[i] for i in g) for g in groups],
-                            length_order="shuffled_batches")
-    return loader, batch_pairs
-
-
 def load_gold_eval(source: str, tokenizer: Any, max_length: int, skip_invalid: bool = False
                    ) -> tuple[list[list[int]], dict[str, list[float]]]:
     """Encoded ``prompt + response`` sequences of ``{prompt, response, score}`` rows and their targets:
@@ -359,7 +336,8 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # group_by_length: megabatches of 8 batches sorted by the width of the layout the forward runs, then the
     # batches shuffled (rlhf.engine.EpochSampler)
     widths = pair_widths(train_set, functools.partial(runs_shared_prompt, model))
-    train_dl, count_fn = grouped_loader(run, cfg, train_set, widths, collate)
+    train_dl, count_fn = pair_loader(run, train_set, widths, collate, group_responses=cfg.group_responses,
+                                     length_order="shuffled_batches")
     eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position

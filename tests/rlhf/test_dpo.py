@@ -580,3 +580,53 @@ def test_reference_pass_runs_each_distinct_response_once(tiny, tmp_path, monkeyp
         alone = [real(model, collate([e])) for e in examples]
     torch.testing.assert_close(torch.tensor(ref), torch.tensor([[a["chosen_logps"].item(), a["rejected_logps"].item()]
                                                                 for a in alone]), atol=1e-5, rtol=1e-5)
+
+
+def test_grouped_dpo_batch_gives_each_pair_its_own_loss_and_gradients(tiny, tmp_path):
+    """Pairs that share responses, collated with each distinct response once: the loss (summed, then over the
+    pairs), the stats and the gradients equal those of the same pairs one per row, with stored and live
+    reference log-probs alike."""
+    from rlhf.commands.dpo import REF_KEYS, reference_logps, train_loss
+    from rlhf.pairs import PAIR_SCALARS, ResponseCoverCollator, batch_pairs, response_groups
+
+    data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(3, 4, seed=4))
+    reference, tok = _load(tiny["model"])
+    policy = _perturbed(reference, seed=3)
+    examples, _ = build_preference_dataset(str(data), tok, max_length=64)
+    collate = DPOCollator(PreferenceCollator(tok.pad_token_id))
+    for ex, (rc, rr) in zip(examples, reference_logps(reference, examples, collate, batch_size=8, device="cpu")):
+        ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
+    groups = [[examples[i] for i in g] for g in response_groups(examples, 16)]
+    grouped = ResponseCoverCollator(collate, PAIR_SCALARS + REF_KEYS)(groups)
+    flat = collate(examples)
+    assert grouped["chosen_input_ids"].shape[0] == 6 and torch.equal(grouped["ref_chosen_logps"], flat["ref_chosen_logps"])
+    cfg = _cfg(tiny, tmp_path / "unused", beta=0.2, sft_weight=0.5)
+    for live in (None, reference):
+        out = {}
+        for name, batch, count in (("grouped", grouped, batch_pairs), ("flat", flat, None)):
+            policy.zero_grad()
+            loss, stats = train_loss(policy, batch, cfg, live, count)
+            loss = loss / batch_pairs(batch) if count else loss
+            loss.backward()
+            out[name] = (float(loss.detach()), stats, {n: p.grad.clone() for n, p in policy.named_parameters()})
+        assert out["grouped"][0] == pytest.approx(out["flat"][0], rel=1e-5)
+        for k in ("rewards/margins", "rewards/accuracies", "logps/chosen"):
+            assert out["grouped"][1][k] == pytest.approx(out["flat"][1][k], rel=1e-5, abs=1e-6), k
+        for n, g in out["flat"][2].items():
+            torch.testing.assert_close(out["grouped"][2][n], g, atol=1e-6, rtol=1e-4, msg=n)
+
+
+def test_group_responses_in_training(tiny, tmp_path):
+    """All pairs of 4 responses per prompt: steps of whole groups, the pre-pass over exactly the drawn pairs
+    (a batch beyond it would lack reference log-probs), a live reference too; pairs where no response recurs
+    train as without the option, bit for bit."""
+    data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(8, 4, seed=5))
+    common = dict(train_data=str(data), eval_data=None, batch_size=10, eval_every=0, save_every=0, save_models=False)
+    s = train_dpo(_cfg(tiny, tmp_path / "g", max_steps=3, **common))
+    assert s["train_pairs"] == 36 and s["steps"] == 3  # round(10 / 6) = 2 groups of 6 pairs a step
+    live = train_dpo(_cfg(tiny, tmp_path / "live", max_steps=3, precompute_ref=False, **common))
+    assert live["train_pairs"] == 36 and live["train_loss"] == pytest.approx(s["train_loss"], rel=1e-4)
+    a = train_dpo(_cfg(tiny, tmp_path / "on", max_steps=3, eval_every=0, save_every=0, save_models=False))
+    b = train_dpo(_cfg(tiny, tmp_path / "off", max_steps=3, eval_every=0, save_every=0, save_models=False,
+                       group_responses=False))
+    assert a["train_loss"] == b["train_loss"] and a["train_pairs"] == b["train_pairs"] == 12
