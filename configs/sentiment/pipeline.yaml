@@ -6,6 +6,16 @@
 # half of the preference prompts, higher DPO/PPO learning rates for fewer steps) so the whole demo fits its time
 # budget. A second `make demo` skips every finished stage; changing a section re-runs that stage and what
 # depends on it. RLOO / GRPO: add --run_rloo true / --run_grpo true.
+# Since 2026-12-25 14:15 UTC: 8 completions a prompt (was 4), all 28 pairs of each labelled (56k training pairs);
+# the reward model trains on them in batches of 128 pairs of whole prompts, each response run once
+# (reward.group_responses), in about the time the 12k pairs took one by one; DPO takes each prompt's best of 8
+# over its worst. From the same SFT model (runs/demo_w, 2 threads, idle; 200 x 2 samples at T=1, seed 0, then
+# 200 x 8 at seed 1): reward model 0.851 / 0.898, gold Pearson 0.962 (was 0.833 / 0.891, 0.939); PPO +0.670 gold
+# at KL 1.35 with 91.0% grammatical (seed 1: +0.664 at 1.41 with 91.0%); DPO +0.648 at KL 1.25 with 89.0% (seed
+# 1: +0.605 at 1.27 with 83.6%): more gold than before (+0.488 at 0.82 with 89%), no more fluency. Stages prefs
+# 11.8 s, reward 15.9, ppo 29.7, dpo 9.0, eval 8.1. DPO on these pairs with sft_weight 5, beta 0.35, lr 4e-4 or 24
+# steps: 83-87% grammatical (seed 0). The reward model on these pairs one by one was not run: at the 1,058 pairs/s
+# measured that way on the 12k pairs, its training alone would take about 53 s.
 # Since the afternoon of 2026-12-25: dpo and reward batch pairs by their one-row width (another draw from the
 # same SFT model and pairs), and preferences.train_temperature 1.15 (training pairs only; held-out pairs and
 # gold-eval samples at 1): the SFT model's ungrammatical completions, the ones PPO drifts to, are ranked more
@@ -170,8 +180,11 @@ preferences:
   max_train_prompts: 2000
   max_test_prompts: 200
   max_gold_eval_prompts: 200
-  completions_per_prompt: 4
-  pairing: all  # all 6 pairs of the 4 completions: 3x the comparisons for the same sampling cost
+  # 8 completions a prompt since 2026-12-25 14:10 UTC (was 4): all 28 pairs of each prompt's 8 (56k labelled pairs
+  # for the 2,000 training prompts, 5.6k held out), which the reward model trains on in batches of whole prompts
+  # (reward.group_responses: each response run once a batch), and DPO's best-vs-worst of 8 (see the header)
+  completions_per_prompt: 8
+  pairing: all  # all pairs of the completions: K(K-1)/2 comparisons for the sampling cost of K
   # annotators who, like people, prefer fluent text: u = gold + 1.0 * [grammatical] (see the header)
   annotator_utility: rlhf.tasks.sentiment:annotator_utility
   fluency_weight: 1.0
@@ -183,19 +196,16 @@ preferences:
 reward:
   max_length: 96
   center_coef: 0.01
-  batch_size: 32
+  # batches of 128 pairs: 5 prompts' 28 pairs each, from their 40 responses (group_responses, the default), 431
+  # steps over the 56k pairs. On the 4-completion pairs (12k), grouped batches of 32 gave RM 0.825 / 0.891,
+  # Pearson 0.926 and PPO 89.0% grammatical, against 0.833, 0.939 and 90.75% for the pairs one by one (see the
+  # header for the 8-completion figures).
+  batch_size: 128
   num_epochs: 1
   lr: 1.0e-3
   warmup_ratio: 0.05
-  eval_every: 200  # was 25, then 100: each pass over the 1,200 held-out pairs costs ~1 s; the model is the same
+  eval_every: 500  # start and end only: each pass over the 5.6k held-out pairs costs ~2 s; the model is the same
   log_every: 5
-  # Pairs batched one by one, as before group_responses (the stage's default: each prompt's 6 pairs in one batch,
-  # its 4 responses run once). Tried on this file's SFT model and pairs (2026-12-25, runs/demo_w, 2 threads,
-  # each chain prefs -> eval; 200 x 2 samples at seed 0, then 200 x 8 at seed 1): grouped, 1 epoch: RM 0.825 /
-  # 0.891, Pearson 0.926, its training 1.5x the pairs/s (1592 against 1058), PPO +0.660 at KL 1.25 with 89.0% /
-  # 89.6% grammatical; grouped, 2 epochs (the stage 25 s against 19): RM 0.839, Pearson 0.943, PPO +0.639 at 1.20
-  # with 88.7% / 90.3%. Against this setting's RM 0.833, Pearson 0.939, PPO +0.656 at 1.37 with 90.75% / 92.2%.
-  group_responses: false
 ppo:
   # kl_coef 0.25, tried 2026-12-25 and not kept. 1-thread trials on this file's SFT and reward model, 200 prompts
   # x 8 samples at T=1, sampling seeds 1 / 2 (seed 0 x 2, the demo's own evaluation, in brackets): 0.25 +0.701 /
@@ -241,6 +251,7 @@ dpo:
   lr: 6.0e-4
   warmup_ratio: 0.1
   eval_every: 32  # held-out-pair evaluations at the start and the end only (more of them give the same model)
+  max_eval_pairs: 1200  # of the 5.6k held-out pairs, as many as before the 8 completions a prompt
   save_every: 8
   log_every: 4
 rloo:
