@@ -15,7 +15,11 @@
 # 1: +0.605 at 1.27 with 83.6%): more gold than before (+0.488 at 0.82 with 89%), no more fluency. Stages prefs
 # 11.8 s, reward 15.9, ppo 29.7, dpo 9.0, eval 8.1. DPO on these pairs with sft_weight 5, beta 0.35, lr 4e-4 or 24
 # steps: 83-87% grammatical (seed 0). The reward model on these pairs one by one was not run: at the 1,058 pairs/s
-# measured that way on the 12k pairs, its training alone would take about 53 s.
+# measured that way on the 12k pairs, its training alone would take about 53 s. A fresh clone of cdf4278 (14:18
+# UTC, idle): make demo 4:38 with installation, pipeline 3:26 (task 3, base 82, sft 43, prefs 12, reward 14, ppo
+# 30, dpo 9, eval 7 s), the figures above; 200 x 8 at seeds 1 / 2: PPO +0.664 / +0.693 with 91.0% / 91.7%, DPO
+# +0.605 / +0.625 with 83.6% / 85.5%. a1f5e31 (this morning's file) in the same sitting: pipeline 3:26 (prefs 6,
+# reward 13, ppo 33, dpo 9 s).
 # Since the afternoon of 2026-12-25: dpo and reward batch pairs by their one-row width (another draw from the
 # same SFT model and pairs), and preferences.train_temperature 1.15 (training pairs only; held-out pairs and
 # gold-eval samples at 1): the SFT model's ungrammatical completions, the ones PPO drifts to, are ranked more
