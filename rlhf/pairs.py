@@ -512,13 +512,15 @@ class ResponseCoverCollator:
     prompt + response of the batch once: :class:`PreferenceCollator` over the batch's :func:`response_cover`
     rows, plus ``chosen_index`` / ``rejected_index`` ``[P]`` (each pair's place in the rows' outputs flattened
     as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own ``per_pair`` columns
-    (``margin``, ``p_chosen``). A batch in which no response recurs is collated as its pairs, without indices."""
+    (``margin``, ``p_chosen``). A batch in which no response recurs is collated as its pairs, without indices.
+    ``grouped`` false: the batch is a list of pairs (an evaluation loader's, whose items must stay pairs)."""
 
     pairs: Callable[[list[Any]], dict[str, torch.Tensor]]  # a PreferenceCollator, or one around it
     per_pair: tuple[str, ...] = PAIR_SCALARS  # the pairs' own columns, carried as [P] float tensors
+    grouped: bool = True
 
-    def __call__(self, groups: Iterable[Sequence[Mapping[str, Any]]]) -> dict[str, torch.Tensor]:
-        examples = [ex for group in groups for ex in group]
+    def __call__(self, items: Iterable[Any]) -> dict[str, torch.Tensor]:
+        examples = [ex for group in items for ex in group] if self.grouped else list(items)
         cover, where = response_cover(examples)
         if len(cover) == len(examples):
             return self.pairs(examples)

@@ -47,6 +47,7 @@ from rlhf.models import count_parameters, fit_max_length, load_reward_model, loa
 from rlhf.pairs import (
     PreferenceCollator,
     PreferenceStats,
+    ResponseCoverCollator,
     batch_pairs,
     build_preference_dataset,
     concat_pairs,
@@ -338,7 +339,10 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     widths = pair_widths(train_set, functools.partial(runs_shared_prompt, model))
     train_dl, count_fn = pair_loader(run, train_set, widths, collate, group_responses=cfg.group_responses,
                                      length_order="shuffled_batches")
-    eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
+    # held-out pairs in their order, each batch's distinct responses run once (the pairs of a prompt are
+    # consecutive in files of all pairs of K responses: the same sums from a third of the rows at K = 4)
+    eval_dl = (run.dataloader(eval_set, ResponseCoverCollator(collate, grouped=False), batch_size=cfg.eval_batch_size)
+               if eval_set else None)
 
     # 4. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
     model, optimizer, train_dl, eval_dl, scheduler = run.setup_training(model, train_dl, eval_dl)

@@ -307,3 +307,25 @@ def test_group_responses_resume_continues_exactly(setup, tmp_path):
     assert train_reward(cfg, resume=True)["resumed_from"].endswith("step-0000002")
     a, b = load_file(str(root / "g_full" / "model.safetensors")), load_file(str(root / "g_cut" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_held_out_metrics_from_each_distinct_response_once(setup, tmp_path):
+    """The held-out evaluation collates each batch's distinct responses once: the same sums as the pairs one
+    per row, from fewer rows (all pairs of 4 responses per prompt, in file order)."""
+    from rlhf.commands.reward import reward_eval_sums
+    from rlhf.pairs import PreferenceCollator, ResponseCoverCollator, build_preference_dataset
+
+    root, tok = setup
+    path = tmp_path / "all.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _all_pairs(4, 4, seed=4)))
+    examples, _ = build_preference_dataset(path, tok)
+    model = load_reward_model(str(root / "lm"), tok).eval()
+    plain = PreferenceCollator(tok.pad_token_id)
+    covered = ResponseCoverCollator(plain, grouped=False)(examples[:16])
+    assert covered["chosen_input_ids"].shape[0] < 16
+    with torch.no_grad():
+        a = reward_eval_sums(model, covered)
+        b = reward_eval_sums(model, plain(examples[:16]))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-5, msg=k)
