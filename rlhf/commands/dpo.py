@@ -500,7 +500,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "precompute_ref": cfg.precompute_ref,
         "reference_model_loaded": reference_model_loaded,
         "reference_pass_s": reference_pass_s,
-        "train_pairs": pairs_seen * run.accelerator.num_processes,  # this run's (a resumed run: since the resume)
+        # this run's (a resumed run's: since the resume), over all processes (whole groups: unequal shares)
+        "train_pairs": round(run.mean_over_processes(pairs_seen) * run.accelerator.num_processes),
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,

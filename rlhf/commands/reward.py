@@ -372,5 +372,6 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 7. the stage epilogue (final checkpoint, held-out evaluation), the plain HF directory
     #    (AutoModelForSequenceClassification) and summary.json
     final = run.final_evaluation(evaluate)
-    pairs_per_second = pairs_seen * run.accelerator.num_processes / t_train if t_train > 0 else None
+    pairs_seen = run.mean_over_processes(pairs_seen) * run.accelerator.num_processes  # whole groups: unequal shares
+    pairs_per_second = pairs_seen / t_train if t_train > 0 else None
     return run.finish(model, tokenizer, summarize(run, model, initial, final, train_stats, eval_stats, pairs_per_second))
