@@ -12,9 +12,11 @@ Each micro-batch is ONE forward pass: one row per pair with the prompt computed 
 ``[2B, T]`` (:func:`rlhf.pairs.concat_pairs`). Where responses recur across pairs (all pairs of K responses per
 prompt, as ``rlhf preferences --pairing all`` writes), ``group_responses`` batches the pairs that share them
 together and runs each distinct response once per batch (InstructGPT's batching): the K(K-1)/2 comparisons of a
-prompt cost K responses' forward, about 2x the pairs/s on the demo's pairs of 4 responses per prompt. Metrics use TRL's RewardTrainer names: ``train/accuracy``,
-``train/margin``, ``train/mean_reward``, ``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the
-held-out pairs every ``eval_every`` steps, at the start and at the end). When ``gold_eval_data`` names rows of
+prompt cost K responses' forward, about 2x the pairs/s on the demo's pairs of 4 responses per prompt.
+
+Metrics use TRL's RewardTrainer names: ``train/accuracy``, ``train/margin``, ``train/mean_reward``,
+``train/min_reward``, ``train/max_reward`` (and ``eval/...`` on the held-out pairs every ``eval_every`` steps, at
+the start and at the end). When ``gold_eval_data`` names rows of
 ``{prompt, response, score}`` (fresh policy samples with their gold scores, as ``rlhf preferences`` writes),
 ``eval/gold_pearson`` is the Pearson correlation of the reward model's scores with the gold scores (and
 ``eval/utility_pearson`` with the annotators' utility, where the rows carry it: when annotators prefer more than
@@ -91,7 +93,7 @@ class RewardConfig(TrainConfig):
     group_responses: bool = option(True, "where responses recur across pairs (all pairs of K responses per prompt), "
                                    "batch the pairs that share them together and run each distinct response once "
                                    "per batch: all K(K-1)/2 comparisons of a prompt from K sequences, as InstructGPT "
-                                   "trains its reward model (about 3x the pairs/s at K = 4); batch_size still counts "
+                                   "trains its reward model (about 2x the pairs/s at K = 4); batch_size still counts "
                                    "pairs. No effect on data where no response recurs")
     padding_side: Literal["left", "right"] = option("right", "padding side of training batches (scores do not "
                                                     "depend on it: position ids come from the attention mask)")
