@@ -557,7 +557,9 @@ def pair_loader(run: Any, train_set: list[dict[str, Any]], widths: list[int], co
     pairs each), as many groups a batch as make ``batch_size`` pairs on average, collated with each distinct
     response once (:class:`ResponseCoverCollator` around ``collate``, carrying the ``per_pair`` columns).
     Batches then hold unequal numbers of pairs, so a step's loss must be the mean over its pairs: ``count_fn``
-    (:func:`batch_pairs`) is for :meth:`rlhf.engine.Run.accumulate`.
+    (:func:`batch_pairs`) is for :meth:`rlhf.engine.Run.accumulate`. Where group sizes differ widely (large groups
+    among single pairs) a batch that draws several large groups holds several times ``batch_size`` pairs: size
+    memory for that, or set ``group_responses`` false.
 
     Ouyang et al. 2022 (InstructGPT) train their reward model on all K(K-1)/2 comparisons of a prompt as one
     batch element: K responses' forward passes instead of K(K-1)/2 pairs', and each response in one gradient

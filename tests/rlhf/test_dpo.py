@@ -630,3 +630,20 @@ def test_group_responses_in_training(tiny, tmp_path):
     b = train_dpo(_cfg(tiny, tmp_path / "off", max_steps=3, eval_every=0, save_every=0, save_models=False,
                        group_responses=False))
     assert a["train_loss"] == b["train_loss"] and a["train_pairs"] == b["train_pairs"] == 12
+
+
+def test_group_responses_resume_reproduces_the_uninterrupted_run(tiny, tmp_path):
+    """Grouped pairs, killed after the step-2 checkpoint inside the first epoch: the resumed run precomputes the
+    same drawn prefix of groups and ends where the uninterrupted run does."""
+    data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(8, 4, seed=6))
+    kw = dict(train_data=str(data), eval_data=None, batch_size=12, max_steps=4, save_every=2, eval_every=0,
+              save_models=False)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    train_dpo(_cfg(tiny, full, **kw))
+    shutil.copytree(full, cut)
+    shutil.rmtree(cut / "checkpoints" / "step-0000004")
+    (cut / "model.safetensors").unlink()
+    assert train_dpo(_cfg(tiny, cut, **kw), resume=True)["resumed_from"].endswith("step-0000002")
+    a, b = _weights(full), _weights(cut)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-6, msg=k)
