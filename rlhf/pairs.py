@@ -572,9 +572,9 @@ def pair_loader(run: Any, train_set: list[dict[str, Any]], widths: list[int], co
     per_batch = max(1, round(bs * len(groups) / len(train_set)))
     run.print(f"{run.stage}: {len(train_set):,} pairs in {len(groups):,} groups that share responses, {per_batch} "
               "groups a batch: each batch runs its distinct responses once (group_responses)")
-    loader = run.dataloader([[train_set[i] for i in g] for g in groups], ResponseCoverCollator(collate, tuple(per_pair)),
-                            batch_size=per_batch, shuffle=True, lengths=[max(widths[i] for i in g) for g in groups],
-                            length_order=length_order)
+    cover = ResponseCoverCollator(collate, tuple(per_pair))
+    loader = run.dataloader([[train_set[i] for i in g] for g in groups], cover, batch_size=per_batch, shuffle=True,
+                            lengths=[max(widths[i] for i in g) for g in groups], length_order=length_order)
     return loader, batch_pairs
 
 

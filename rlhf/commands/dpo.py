@@ -65,9 +65,10 @@ from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
-from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, build_preference_dataset,
-                         PAIR_SCALARS, batch_pairs, concat_pairs, load_preference_rows, pair_loader, pair_values,
-                         pair_widths, response_cover, select_pairs, width_order)
+from rlhf.pairs import (GROUP_FIELD, PAIR_SCALARS, PairSelection, PreferenceCollator, PreferenceStats,
+                         ResponseCoverCollator, batch_pairs, build_preference_dataset, concat_pairs,
+                         load_preference_rows, pair_loader, pair_values, pair_widths, response_cover, select_pairs,
+                         width_order)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -459,9 +460,14 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         precompute_reference(run, cfg, reference, train_set, eval_set, train_dl, collate)
         reference_pass_s = time.perf_counter() - t0
         reference = None
-    if eval_set:  # evaluation sums over every pair, so its order is free: by length, for little padding
+    # evaluation sums over every pair, so its order is free: where responses recur, in their order (a prompt's
+    # pairs together) with each batch's distinct responses run once; else by length, for little padding
+    eval_collate: Any = collate
+    if eval_set and len(response_cover(eval_set)[0]) < len(eval_set):
+        eval_collate = ResponseCoverCollator(collate, PAIR_SCALARS + REF_KEYS, grouped=False)
+    elif eval_set:
         eval_set = [eval_set[i] for i in width_order(eval_set, functools.partial(runs_shared_prompt, policy))]
-    eval_dl = run.dataloader(eval_set, collate, batch_size=cfg.eval_batch_size) if eval_set else None
+    eval_dl = run.dataloader(eval_set, eval_collate, batch_size=cfg.eval_batch_size) if eval_set else None
 
     # 5. optimiser and schedule, accelerate preparation, then --resume restores weights/optimiser/RNG/position
     policy, optimizer, train_dl, eval_dl, scheduler = run.setup_training(policy, train_dl, eval_dl)

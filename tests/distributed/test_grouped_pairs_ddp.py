@@ -45,8 +45,9 @@ def test_grouped_pairs_on_two_processes_equal_one(tmp_path, stage):
     _all_pairs(data, [4, 3] * 4, seed=0)  # 8 groups of 6 or 3 pairs: 36 pairs, 4.5 a group
     # group_by_length off: the order of the groups is then a function of seed and epoch alone; at seed 1 both steps
     # pair a group of 6 with one of 3, so a mean of the processes' means would differ from the mean over pairs
-    common = [stage, "--seed", "1", "--model", str(model), "--train_data", str(data), "--eval_data", "null", "--max_length", "64",
-              "--max_steps", "2", "--lr", "1e-2", "--tensorboard", "false", "--group_by_length", "false",
+    common = [stage, "--seed", "1", "--model", str(model), "--train_data", str(data), "--eval_data", "null",
+              "--max_length", "64", "--max_steps", "2", "--lr", "1e-2", "--tensorboard", "false",
+              "--group_by_length", "false",
               "--save_every", "0", "--threads", "1"]
     if stage == "dpo":
         common += ["--save_models", "false"]

@@ -599,7 +599,8 @@ def test_grouped_dpo_batch_gives_each_pair_its_own_loss_and_gradients(tiny, tmp_
     groups = [[examples[i] for i in g] for g in response_groups(examples, 16)]
     grouped = ResponseCoverCollator(collate, PAIR_SCALARS + REF_KEYS)(groups)
     flat = collate(examples)
-    assert grouped["chosen_input_ids"].shape[0] == 6 and torch.equal(grouped["ref_chosen_logps"], flat["ref_chosen_logps"])
+    assert grouped["chosen_input_ids"].shape[0] == 6
+    assert torch.equal(grouped["ref_chosen_logps"], flat["ref_chosen_logps"])
     cfg = _cfg(tiny, tmp_path / "unused", beta=0.2, sft_weight=0.5)
     for live in (None, reference):
         out = {}
@@ -647,3 +648,22 @@ def test_group_responses_resume_reproduces_the_uninterrupted_run(tiny, tmp_path)
     a, b = _weights(full), _weights(cut)
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-6, msg=k)
+
+
+def test_held_out_pairs_that_share_responses_evaluate_from_each_once(tiny, tmp_path, monkeypatch):
+    """Held-out pairs of 4 responses per prompt: the evaluation runs each batch's distinct responses once and gives
+    the metrics of the pairs one per row."""
+    import rlhf.commands.dpo as dpo
+
+    data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(4, 4, seed=7))
+    kw = dict(eval_data=str(data), max_steps=2, eval_every=0, save_every=0, save_models=False, eval_batch_size=8)
+    rows, real = [], dpo.pair_logps
+    monkeypatch.setattr(dpo, "pair_logps", lambda m, b: rows.append(b["chosen_input_ids"].shape[0]) or real(m, b))
+    covered = train_dpo(_cfg(tiny, tmp_path / "covered", **kw))
+    n_cover = sum(rows)
+    monkeypatch.setattr(dpo, "response_cover", lambda ex: (list(ex), [((i, 0), (i, 1)) for i in range(len(ex))]))
+    rows.clear()
+    plain = train_dpo(_cfg(tiny, tmp_path / "plain", **kw))
+    assert n_cover < sum(rows)
+    for k, v in plain["final_eval"].items():
+        assert covered["final_eval"][k] == pytest.approx(v, rel=1e-5, abs=1e-6), k

@@ -224,8 +224,8 @@ def test_response_groups_are_the_pairs_linked_by_a_shared_response():
     sides = [{(e["prompt_ids"][0], e["chosen_ids"][0]), (e["prompt_ids"][0], e["rejected_ids"][0])} for e in examples]
     reach = [{i} for i in range(len(examples))]
     for _ in range(len(examples)):
-        reach = [set().union(*(reach[j] for j in range(len(examples)) if sides[j] & set().union(*(sides[k] for k in r))))
-                 for r in reach]
+        reach = [set().union(*(reach[j] for j in range(len(examples))
+                               if sides[j] & set().union(*(sides[k] for k in r)))) for r in reach]
     groups = response_groups(examples, max_pairs=len(examples))
     assert sorted(i for g in groups for i in g) == list(range(len(examples)))
     assert all(set(g) == reach[g[0]] for g in groups)
@@ -258,7 +258,8 @@ def test_grouped_batch_gives_each_pair_its_own_rewards_and_loss(setup, tmp_path)
         loss, stats = reward_step_loss(model, batch, cfg, count)
         loss = loss / batch_pairs(batch) if count else loss
         loss.backward()
-        out[name] = (float(loss.detach()), stats["train/accuracy"], {n: p.grad.clone() for n, p in model.named_parameters()})
+        grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+        out[name] = (float(loss.detach()), stats["train/accuracy"], grads)
     assert out["grouped"][0] == pytest.approx(out["flat"][0], rel=1e-5)
     assert out["grouped"][1] == out["flat"][1]
     for n, g in out["flat"][2].items():
