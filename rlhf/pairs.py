@@ -72,6 +72,7 @@ OPTIONAL_FIELDS: dict[str, FieldKind] = {"prompt": "text_or_messages", "margin":
 # Per-pair numbers carried from rows to examples to batches ([B] float tensors): the Bradley-Terry margin, and the
 # annotator's probability of the drawn label (simulated preferences), which evaluation uses.
 PAIR_SCALARS = ("margin", "p_chosen")
+PAIR_IDS = frozenset({"prompt_ids", "chosen_ids", "rejected_ids"})  # a tokenised pair's token columns
 SEQUENCE_KEYS = ("input_ids", "attention_mask", "response_mask")
 
 
@@ -511,12 +512,12 @@ class ResponseCoverCollator:
     """Collates a batch of pair groups (lists of tokenised pairs, :func:`response_groups`) with each distinct
     prompt + response of the batch once: :class:`PreferenceCollator` over the batch's :func:`response_cover`
     rows, plus ``chosen_index`` / ``rejected_index`` ``[P]`` (each pair's place in the rows' outputs flattened
-    as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own ``per_pair`` columns
-    (``margin``, ``p_chosen``). A batch in which no response recurs is collated as its pairs, without indices.
-    ``grouped`` false: the batch is a list of pairs (an evaluation loader's, whose items must stay pairs)."""
+    as ``stack([chosen, rejected], 1).flatten()``: :func:`pair_values`) and the pairs' own scalar columns, every
+    one all its pairs have (``margin``, ``p_chosen``, DPO's stored reference log-probs) as ``[P]`` float tensors.
+    A batch in which no response recurs is collated as its pairs, without indices. ``grouped`` false: the batch
+    is a list of pairs (an evaluation loader's, whose items must stay pairs)."""
 
     pairs: Callable[[list[Any]], dict[str, torch.Tensor]]  # a PreferenceCollator, or one around it
-    per_pair: tuple[str, ...] = PAIR_SCALARS  # the pairs' own columns, carried as [P] float tensors
     grouped: bool = True
 
     def __call__(self, items: Iterable[Any]) -> dict[str, torch.Tensor]:
@@ -527,7 +528,7 @@ class ResponseCoverCollator:
         out = self.pairs(cover)
         out["chosen_index"] = torch.tensor([2 * row + side for (row, side), _ in where])
         out["rejected_index"] = torch.tensor([2 * row + side for _, (row, side) in where])
-        for key in self.per_pair:
+        for key in examples[0].keys() - PAIR_IDS:
             if all(key in ex for ex in examples):
                 out[key] = torch.tensor([float(ex[key]) for ex in examples], dtype=torch.float32)
         return out
@@ -549,15 +550,15 @@ def batch_pairs(batch: Mapping[str, torch.Tensor]) -> int:
 
 
 def pair_loader(run: Any, train_set: list[dict[str, Any]], widths: list[int], collate: Callable[[list[Any]], Any], *,
-                group_responses: bool, length_order: Any = "transformers", per_pair: Sequence[str] = PAIR_SCALARS
+                group_responses: bool, length_order: Any = "transformers"
                 ) -> tuple[torch.utils.data.DataLoader, Callable[[Mapping[str, torch.Tensor]], int] | None]:
     """``(train_dl, count_fn)`` of a pair stage (:meth:`rlhf.engine.Run.dataloader`, shuffled, grouped by
     ``widths`` in ``length_order``): over the pairs (``count_fn`` None), or, with ``group_responses`` where
     responses recur, over groups of the pairs that share them (:func:`response_groups`, at most ``batch_size``
     pairs each), as many groups a batch as make ``batch_size`` pairs on average, collated with each distinct
-    response once (:class:`ResponseCoverCollator` around ``collate``, carrying the ``per_pair`` columns).
-    Batches then hold unequal numbers of pairs, so a step's loss must be the mean over its pairs: ``count_fn``
-    (:func:`batch_pairs`) is for :meth:`rlhf.engine.Run.accumulate`. Where group sizes differ widely (large groups
+    response once (:class:`ResponseCoverCollator` around ``collate``). Batches then hold unequal numbers of
+    pairs, so a step's loss must be the mean over its pairs: ``count_fn`` (:func:`batch_pairs`) is for
+    :func:`accumulate_pairs`. Where group sizes differ widely (large groups
     among single pairs) a batch that draws several large groups holds several times ``batch_size`` pairs: size
     memory for that, or set ``group_responses`` false.
 
@@ -572,10 +573,26 @@ def pair_loader(run: Any, train_set: list[dict[str, Any]], widths: list[int], co
     per_batch = max(1, round(bs * len(groups) / len(train_set)))
     run.print(f"{run.stage}: {len(train_set):,} pairs in {len(groups):,} groups that share responses, {per_batch} "
               "groups a batch: each batch runs its distinct responses once (group_responses)")
-    cover = ResponseCoverCollator(collate, tuple(per_pair))
-    loader = run.dataloader([[train_set[i] for i in g] for g in groups], cover, batch_size=per_batch, shuffle=True,
-                            lengths=[max(widths[i] for i in g) for g in groups], length_order=length_order)
+    loader = run.dataloader([[train_set[i] for i in g] for g in groups], ResponseCoverCollator(collate),
+                            batch_size=per_batch, shuffle=True, lengths=[max(widths[i] for i in g) for g in groups],
+                            length_order=length_order)
     return loader, batch_pairs
+
+
+def accumulate_pairs(run: Any, model: torch.nn.Module, micro_batches: list[Any],
+                     loss_fn: Callable[[Any], tuple[torch.Tensor, dict[str, float]]],
+                     count_fn: Callable[[Mapping[str, torch.Tensor]], int] | None) -> dict[str, float]:
+    """:meth:`rlhf.engine.Run.accumulate` of a pair stage's step, ``loss_fn`` giving each micro-batch's mean loss
+    over its pairs. With :func:`pair_loader`'s ``count_fn`` (batches of whole groups, unequal numbers of pairs)
+    each mean is taken back to its sum, so the step optimises the mean over all its pairs, on every process."""
+    if count_fn is None:
+        return run.accumulate(model, micro_batches, loss_fn)
+
+    def summed(batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        loss, stats = loss_fn(batch)
+        return loss * count_fn(batch), stats
+
+    return run.accumulate(model, micro_batches, summed, count_fn=count_fn)
 
 
 def length_grouped_sampler(lengths: Sequence[int], batch_size: int, seed: int, mega_batch_mult: int = 8) -> EpochSampler:

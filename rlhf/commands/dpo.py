@@ -65,10 +65,9 @@ from rlhf.data import Truncation
 from rlhf.engine import TOKENS_KEY, Run, TrainConfig, data_metrics, start_run
 from rlhf.models import (FROZEN_DTYPE_HELP, FrozenDtype, count_parameters, disable_dropout, fit_max_length,
                          load_causal_lm, load_frozen_lm, load_tokenizer, save_model_atomic)
-from rlhf.pairs import (GROUP_FIELD, PAIR_SCALARS, PairSelection, PreferenceCollator, PreferenceStats,
-                         ResponseCoverCollator, batch_pairs, build_preference_dataset, concat_pairs,
-                         load_preference_rows, pair_loader, pair_values, pair_widths, response_cover, select_pairs,
-                         width_order)
+from rlhf.pairs import (GROUP_FIELD, PairSelection, PreferenceCollator, PreferenceStats, ResponseCoverCollator,
+                         accumulate_pairs, batch_pairs, build_preference_dataset, concat_pairs, load_preference_rows,
+                         pair_loader, pair_values, pair_widths, response_cover, select_pairs, width_order)
 from rlhf.sequence import accepts_logits_to_keep, shared_prompt_layout, shared_prompt_logprobs, summed_logprobs
 from rlhf.sequence import supports_shared_prompt
 
@@ -365,16 +364,15 @@ def precompute_reference(run: Run, cfg: DPOConfig, reference: torch.nn.Module, t
 
 
 def train_loss(policy: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
-               reference: torch.nn.Module | None, count_fn: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """One micro-batch's DPO loss and its ``rewards/*``, ``logps/*`` stats plus the token count; with
-    ``count_fn`` (batches of grouped pairs, whose pair counts differ) the loss summed over the batch's pairs, which
-    :meth:`rlhf.engine.Run.accumulate` turns into the mean over the step's pairs."""
+               reference: torch.nn.Module | None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One micro-batch's DPO loss (the mean over its pairs) and its ``rewards/*``, ``logps/*`` stats plus the
+    token count."""
     loss, stats, _ = dpo_batch_loss(policy, batch, beta=cfg.beta, loss_type=cfg.loss_type,
                                     label_smoothing=cfg.label_smoothing, reference=reference,
                                     simpo_gamma=cfg.simpo_gamma, sft_weight=cfg.sft_weight)
     out = {k: stats[k] for k in (*STAT_NAMES, "nll_loss") if k in stats}
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
-    return (loss * count_fn(batch) if count_fn is not None else loss), out
+    return loss, out
 
 
 def eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: DPOConfig,
@@ -452,8 +450,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     #    rlhf.engine.EpochSampler), then the reference log-probs, once, and the reference model is freed (a resumed
     #    run too: the policy holds the starting weights until setup_training restores the checkpoint's)
     widths = pair_widths(train_set, functools.partial(runs_shared_prompt, policy))
-    train_dl, count_fn = pair_loader(run, train_set, widths, collate, group_responses=cfg.group_responses,
-                                     per_pair=PAIR_SCALARS + REF_KEYS)
+    train_dl, count_fn = pair_loader(run, train_set, widths, collate, group_responses=cfg.group_responses)
     reference_pass_s = 0.0  # the pre-pass's wall time: outside the training loop's, but the same work per pair
     if cfg.precompute_ref and reference is not None:
         t0 = time.perf_counter()
@@ -464,7 +461,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # pairs together) with each batch's distinct responses run once; else by length, for little padding
     eval_collate: Any = collate
     if eval_set and len(response_cover(eval_set)[0]) < len(eval_set):
-        eval_collate = ResponseCoverCollator(collate, PAIR_SCALARS + REF_KEYS, grouped=False)
+        eval_collate = ResponseCoverCollator(collate, grouped=False)
     elif eval_set:
         eval_set = [eval_set[i] for i in width_order(eval_set, functools.partial(runs_shared_prompt, policy))]
     eval_dl = run.dataloader(eval_set, eval_collate, batch_size=cfg.eval_batch_size) if eval_set else None
@@ -481,8 +478,8 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
     # 7. train: one concatenated policy forward per micro-batch, DPO loss, clip + guard + step, log, eval, save
     pairs_seen = 0
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(policy, micro_batches, lambda batch: train_loss(policy, batch, cfg, reference, count_fn),
-                               count_fn=count_fn)
+        stats = accumulate_pairs(run, policy, micro_batches, lambda batch: train_loss(policy, batch, cfg, reference),
+                                 count_fn)
         stats |= run.optimizer_step(policy, optimizer, scheduler)
         pairs_seen += sum(batch_pairs(b) for b in micro_batches)
         run.track(stats)

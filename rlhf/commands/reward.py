@@ -50,6 +50,7 @@ from rlhf.pairs import (
     PreferenceCollator,
     PreferenceStats,
     ResponseCoverCollator,
+    accumulate_pairs,
     batch_pairs,
     build_preference_dataset,
     concat_pairs,
@@ -166,15 +167,6 @@ def reward_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], *, margi
     out = {f"train/{k}": v for k, v in stats.items() if k != "loss"}  # the engine logs train/loss itself
     out[TOKENS_KEY] = float(batch["chosen_attention_mask"].sum() + batch["rejected_attention_mask"].sum())
     return loss, out
-
-
-def reward_step_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: RewardConfig,
-                     count_fn: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """:func:`reward_loss` of a training micro-batch: its mean, or with ``count_fn`` (batches of grouped pairs,
-    whose pair counts differ) its sum over the batch's pairs, which :meth:`rlhf.engine.Run.accumulate` turns
-    into the mean over the step's pairs."""
-    loss, stats = reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef)
-    return (loss * count_fn(batch) if count_fn is not None else loss), stats
 
 
 def reward_eval_sums(model: torch.nn.Module, batch: dict[str, torch.Tensor], margin: float = 0.0
@@ -358,8 +350,9 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 6. train: one forward over [chosen; rejected] per micro-batch, BT loss, clip + guard + step, log, eval, save
     pairs_seen, t_start, t_other = 0, time.perf_counter(), 0.0  # throughput excludes evaluation and saving
     for micro_batches in run.train_steps(train_dl):
-        stats = run.accumulate(model, micro_batches, lambda batch: reward_step_loss(model, batch, cfg, count_fn),
-                               count_fn=count_fn)
+        stats = accumulate_pairs(run, model, micro_batches,
+                                 lambda batch: reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef),
+                                 count_fn)
         stats |= run.optimizer_step(model, optimizer, scheduler)
         pairs_seen += sum(batch_pairs(b) for b in micro_batches)
         run.track(stats)

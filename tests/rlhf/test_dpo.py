@@ -583,11 +583,11 @@ def test_reference_pass_runs_each_distinct_response_once(tiny, tmp_path, monkeyp
 
 
 def test_grouped_dpo_batch_gives_each_pair_its_own_loss_and_gradients(tiny, tmp_path):
-    """Pairs that share responses, collated with each distinct response once: the loss (summed, then over the
+    """Pairs that share responses, collated with each distinct response once: the loss (the mean over the
     pairs), the stats and the gradients equal those of the same pairs one per row, with stored and live
     reference log-probs alike."""
-    from rlhf.commands.dpo import REF_KEYS, reference_logps, train_loss
-    from rlhf.pairs import PAIR_SCALARS, ResponseCoverCollator, batch_pairs, response_groups
+    from rlhf.commands.dpo import reference_logps, train_loss
+    from rlhf.pairs import ResponseCoverCollator, response_groups
 
     data = _write_jsonl(tmp_path / "all.jsonl", _all_pairs_rows(3, 4, seed=4))
     reference, tok = _load(tiny["model"])
@@ -597,17 +597,16 @@ def test_grouped_dpo_batch_gives_each_pair_its_own_loss_and_gradients(tiny, tmp_
     for ex, (rc, rr) in zip(examples, reference_logps(reference, examples, collate, batch_size=8, device="cpu")):
         ex["ref_chosen_logps"], ex["ref_rejected_logps"] = rc, rr
     groups = [[examples[i] for i in g] for g in response_groups(examples, 16)]
-    grouped = ResponseCoverCollator(collate, PAIR_SCALARS + REF_KEYS)(groups)
+    grouped = ResponseCoverCollator(collate)(groups)
     flat = collate(examples)
     assert grouped["chosen_input_ids"].shape[0] == 6
     assert torch.equal(grouped["ref_chosen_logps"], flat["ref_chosen_logps"])
     cfg = _cfg(tiny, tmp_path / "unused", beta=0.2, sft_weight=0.5)
     for live in (None, reference):
         out = {}
-        for name, batch, count in (("grouped", grouped, batch_pairs), ("flat", flat, None)):
+        for name, batch in (("grouped", grouped), ("flat", flat)):
             policy.zero_grad()
-            loss, stats = train_loss(policy, batch, cfg, live, count)
-            loss = loss / batch_pairs(batch) if count else loss
+            loss, stats = train_loss(policy, batch, cfg, live)
             loss.backward()
             out[name] = (float(loss.detach()), stats, {n: p.grad.clone() for n, p in policy.named_parameters()})
         assert out["grouped"][0] == pytest.approx(out["flat"][0], rel=1e-5)

@@ -247,16 +247,12 @@ def test_grouped_batch_gives_each_pair_its_own_rewards_and_loss(setup, tmp_path)
     flat = plain([examples[i] for g in groups for i in g])
     assert grouped["chosen_input_ids"].shape[0] == 6 and flat["chosen_input_ids"].shape[0] == 18
     assert torch.equal(grouped["margin"], flat["margin"]) and len(set(flat["margin"].tolist())) == 3
-    from rlhf.commands.reward import reward_step_loss
-    from rlhf.pairs import batch_pairs
-
     model = load_reward_model(str(root / "lm"), tok)
     cfg = _cfg(root, "unused", center_coef=0.01)
     out = {}
-    for name, batch, count in (("grouped", grouped, batch_pairs), ("flat", flat, None)):
+    for name, batch in (("grouped", grouped), ("flat", flat)):
         model.zero_grad()
-        loss, stats = reward_step_loss(model, batch, cfg, count)
-        loss = loss / batch_pairs(batch) if count else loss
+        loss, stats = reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef)
         loss.backward()
         grads = {n: p.grad.clone() for n, p in model.named_parameters()}
         out[name] = (float(loss.detach()), stats["train/accuracy"], grads)
