@@ -19,9 +19,11 @@ autocast are switched off so the comparison is of the loops, not of precision).
 Runs (``--runs``): ``trl``; ``grpo_trl_settings`` (our GRPO with TRL's exact update: one gradient step per
 batch, k3 KL in the loss with beta = kl_coef); ``ppo`` and ``grpo`` (our sentiment configs' updates: KL in the
 reward, 2 epochs of minibatches of 32), ``rloo`` (configs/sentiment/rloo.yaml's update: one step per batch, kl_coef
-0.02); ``--overrides`` changes
+0.02), ``ppo_adaptive`` (configs/sentiment/ppo_adaptive.yaml's: ppo's update under the adaptive KL controller,
+the coefficient annealed from 1.0); ``--overrides`` changes
 any of their PPOConfig fields (e.g. ``'{"rloo": {"kl_coef": 0.05}}'``), and for ``trl`` / ``trl_fast`` GRPOConfig
-fields (e.g. ``'{"trl": {"lr_scheduler_type": "constant_with_warmup", "warmup_steps": 10}}'``).
+fields (e.g. ``'{"trl": {"lr_scheduler_type": "constant_with_warmup", "warmup_steps": 10}}'``). A run named with
+fields of its own, ``trl:beta=0.05``, is one more row at those settings beside the plain ``trl``.
 
     nice .venv/bin/python benchmarks/ppo_vs_trl_grpo.py --steps 50 --eval_every 10 --out runs/bench/ppo_vs_trl_grpo
 
@@ -67,7 +69,31 @@ VARIANTS = {
     "rloo": ("rloo", dict(ppo_epochs=1, minibatch_size=None, kl_coef=0.02)),
     # configs/sentiment/grpo.yaml's update tuned for speed: twice the learning rate, a weaker KL penalty
     "grpo_fast": ("grpo", dict(ppo_epochs=2, minibatch_size=32, grpo_kl="reward", lr=FAST_LR, kl_coef=FAST_KL)),
+    # configs/sentiment/ppo_adaptive.yaml's update: ppo's, with the adaptive KL controller of Ziegler et al. 2019
+    # annealing the coefficient from 1.0 (by up to 20% per 130 responses, ~10% a step of 64) while the KL is below
+    # 0.8 x 8 nats. A strong penalty at first, a weak one later: the policy moves out along the KL-regularised
+    # optimum of each coefficient in turn instead of jumping to one (with --kl_coef 0.15, ppo is at KL ~2.4 by
+    # step 5 and stays there), so one run covers the frontier from KL 0 to ~8 (see the file's header)
+    "ppo_adaptive": ("ppo", dict(ppo_epochs=2, minibatch_size=32, kl_coef=1.0, adaptive_kl=True, kl_target=8.0,
+                                 kl_horizon=130.0)),
 }
+
+
+def parse_run(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"ppo"`` -> ``("ppo", {})``; ``"trl:beta=0.05:learning_rate=1e-4"`` -> ``("trl", {"beta": 0.05, ...})``:
+    a run and field overrides of its own (values read as JSON where they parse), so that one invocation can hold
+    the same run at several settings (each its own row, named with them)."""
+    which, *fields = spec.split(":")
+    extra: dict[str, Any] = {}
+    for field in fields:
+        key, sep, raw = field.partition("=")
+        if not sep:
+            raise SystemExit(f"error: run {spec!r}: expected field=value after ':', got {field!r}")
+        try:
+            extra[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            extra[key] = raw
+    return which, extra
 
 
 def ours(args: argparse.Namespace, variant: str, out: Path, overrides: dict[str, Any]) -> dict[str, Any]:
@@ -312,8 +338,9 @@ def main() -> None:
     ap.add_argument("--temperature", type=float, default=0.5, help="sampling temperature (training and evaluation)")
     ap.add_argument("--overrides", default="{}", help='JSON {variant: {field: value}}: PPOConfig fields for our '
                     'variants, GRPOConfig fields for "trl" / "trl_fast"')
-    ap.add_argument("--runs", default="trl,grpo_trl_settings,ppo,grpo",
-                    help=f"which runs, in order: trl, trl_fast and any of {', '.join(VARIANTS)}")
+    ap.add_argument("--runs", default="trl,ppo,rloo,grpo,ppo_adaptive",
+                    help=f"which runs, in order: trl, trl_fast and any of {', '.join(VARIANTS)}; each may add "
+                    "its own field overrides, 'trl:beta=0.05' (another row)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench/ppo_vs_trl_grpo")
@@ -328,14 +355,18 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     results = []
     overrides = json.loads(args.overrides)
-    for which in args.runs.split(","):
-        d = out / which
+    for spec in args.runs.split(","):
+        which, extra = parse_run(spec)
+        d = out / spec.replace(":", "_")
         shutil.rmtree(d, ignore_errors=True)
-        print(f"== {which}", flush=True)
+        print(f"== {spec}", flush=True)
         if which in ("trl", "trl_fast"):
-            results.append(trl_grpo(args, d, overrides.get(which, {}), fast=which == "trl_fast"))
+            result = trl_grpo(args, d, {**overrides.get(which, {}), **extra}, fast=which == "trl_fast")
         else:
-            results.append(ours(args, which, d, overrides.get(which, {})))
+            result = ours(args, which, d, {**overrides.get(which, {}), **extra})
+        if extra:  # the same run at other settings is another row
+            result["name"] += " [" + ", ".join(f"{k}={v}" for k, v in extra.items()) + "]"
+        results.append(result)
         (out / "results.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=2))
     if any(r["name"] == "TRL GRPOTrainer" for r in results):
         text = report(results, args)
