@@ -57,6 +57,14 @@ GRAMMAR = "rlhf.tasks.sentiment:grammatical_fraction"
 FAST_LR, FAST_KL = 6e-4, 0.02
 
 
+def _config_update(name: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The update's fields ``keys`` as configs/sentiment/``name`` sets them (one place for the values)."""
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sentiment" / name).read_text())
+    return {k: cfg[k] for k in keys}
+
+
 VARIANTS = {
     # configs/sentiment/ppo.yaml's update: critic from the RM, KL in the reward, 2 epochs of minibatches of 32
     "ppo": ("ppo", dict(ppo_epochs=2, minibatch_size=32)),
@@ -74,8 +82,8 @@ VARIANTS = {
     # 0.8 x 8 nats. A strong penalty at first, a weak one later: the policy moves out along the KL-regularised
     # optimum of each coefficient in turn instead of jumping to one (with --kl_coef 0.15, ppo is at KL ~2.4 by
     # step 5 and stays there), so one run covers the frontier from KL 0 to ~8 (see the file's header)
-    "ppo_adaptive": ("ppo", dict(ppo_epochs=2, minibatch_size=32, kl_coef=1.0, adaptive_kl=True, kl_target=8.0,
-                                 kl_horizon=130.0)),
+    "ppo_adaptive": ("ppo", _config_update("ppo_adaptive.yaml", ("ppo_epochs", "minibatch_size", "kl_coef",
+                                                                 "adaptive_kl", "kl_target", "kl_horizon"))),
 }
 
 
