@@ -811,10 +811,18 @@ class Run:
 
     def mean_over_processes(self, value: float) -> float:
         """The mean of a per-process scalar over all processes (every process must call it)."""
+        return self._reduce_scalar(value, "mean")
+
+    def total_over_processes(self, value: float) -> float:
+        """The sum of a per-process scalar over all processes (every process must call it), e.g. a count that
+        the processes' shares do not split evenly."""
+        return self._reduce_scalar(value, "sum")
+
+    def _reduce_scalar(self, value: float, op: str) -> float:
         if self.accelerator.num_processes == 1:
             return float(value)
         t = torch.tensor(float(value), dtype=torch.float64, device=self.accelerator.device)
-        return float(self.accelerator.reduce(t, "mean"))
+        return float(self.accelerator.reduce(t, op))
 
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()

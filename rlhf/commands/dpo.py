@@ -504,7 +504,7 @@ def train_dpo(cfg: DPOConfig, resume: bool = False) -> dict[str, Any]:
         "reference_model_loaded": reference_model_loaded,
         "reference_pass_s": reference_pass_s,
         # this run's (a resumed run's: since the resume), over all processes (whole groups: unequal shares)
-        "train_pairs": round(run.mean_over_processes(pairs_seen) * run.accelerator.num_processes),
+        "train_pairs": round(run.total_over_processes(pairs_seen)),
         "train_loss": run.last_train_metrics.get("train/loss"),
         "train": run.last_train_metrics,
         "initial_eval": initial,

@@ -170,7 +170,8 @@ def make_preferences(cfg: PreferencesConfig, resume: bool = False) -> dict[str, 
                            name=f"annotator_utility {cfg.annotator_utility}")
 
     stats.update(temperature=cfg.temperature, train_temperature=train_temperature, tau=cfg.tau, judge=cfg.judge,
-                 model=cfg.model, completions_per_prompt=cfg.completions_per_prompt, pairing=cfg.pairing, annotator_utility=cfg.annotator_utility,
+                 model=cfg.model, completions_per_prompt=cfg.completions_per_prompt, pairing=cfg.pairing,
+                 annotator_utility=cfg.annotator_utility,
                  fluency_weight=cfg.fluency_weight if utility else None)
     k = cfg.completions_per_prompt
     splits = [("train", cfg.train_prompts, cfg.max_train_prompts), ("test", cfg.test_prompts, cfg.max_test_prompts)]

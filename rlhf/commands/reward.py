@@ -350,9 +350,9 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 6. train: one forward over [chosen; rejected] per micro-batch, BT loss, clip + guard + step, log, eval, save
     pairs_seen, t_start, t_other = 0, time.perf_counter(), 0.0  # throughput excludes evaluation and saving
     for micro_batches in run.train_steps(train_dl):
-        stats = accumulate_pairs(run, model, micro_batches,
-                                 lambda batch: reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef),
-                                 count_fn)
+        stats = accumulate_pairs(
+            run, model, micro_batches,
+            lambda batch: reward_loss(model, batch, margin=cfg.margin, center_coef=cfg.center_coef), count_fn)
         stats |= run.optimizer_step(model, optimizer, scheduler)
         pairs_seen += sum(batch_pairs(b) for b in micro_batches)
         run.track(stats)
@@ -367,6 +367,6 @@ def train_reward(cfg: RewardConfig, resume: bool = False) -> dict[str, Any]:
     # 7. the stage epilogue (final checkpoint, held-out evaluation), the plain HF directory
     #    (AutoModelForSequenceClassification) and summary.json
     final = run.final_evaluation(evaluate)
-    pairs_seen = run.mean_over_processes(pairs_seen) * run.accelerator.num_processes  # whole groups: unequal shares
+    pairs_seen = run.total_over_processes(pairs_seen)  # whole groups: the processes' shares are unequal
     pairs_per_second = pairs_seen / t_train if t_train > 0 else None
     return run.finish(model, tokenizer, summarize(run, model, initial, final, train_stats, eval_stats, pairs_per_second))
